@@ -1,0 +1,174 @@
+"""The skill vocabulary, goal layout and goal distances shared by every stage.
+
+The cell evaluates rewards with these distances, the dataset labels goals in this layout, and the
+relabeling transforms recompute rewards with the same functions, so there is exactly one
+definition of ``d_z(s, g)`` in the project.
+
+A goal (and the *achieved* state it is compared with) is a flat vector in the layout of
+:data:`GOAL_FIELDS`: the end-effector pose, the leg pose, the thread depth and the gripper
+opening, all in the frame of the furniture top (metres, unit quaternions ``wxyz``).
+
+Examples:
+    >>> import torch
+    >>> from torchrl_test.skills import Skill, GOAL_DIM, goal_distance
+    >>> s = torch.zeros(GOAL_DIM); g = torch.zeros(GOAL_DIM)
+    >>> s[3] = g[3] = 1.0; s[10] = g[10] = 1.0        # identity quaternions
+    >>> g[7] = 0.1                                     # leg 10 cm away along x
+    >>> round(float(goal_distance(s, g, Skill.REACH)), 3)
+    1.0
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+
+import torch
+
+__all__ = [
+    "Skill",
+    "SKILL_NAMES",
+    "NUM_SKILLS",
+    "GOAL_FIELDS",
+    "GOAL_DIM",
+    "goal_slice",
+    "quat_angle",
+    "goal_distance",
+    "goal_reward",
+    "DistanceFn",
+    "POSITION_SCALE",
+    "ANGLE_SCALE",
+    "DEPTH_SCALE",
+]
+
+
+class Skill(enum.IntEnum):
+    """The five skills of the paper, in the index order used by every key that stores a skill."""
+
+    PICK = 0
+    REACH = 1
+    INSERT = 2
+    SCREW = 3
+    ADJUST = 4
+
+    @classmethod
+    def from_name(cls, name: str) -> Skill:
+        try:
+            return cls[name.upper()]
+        except KeyError:
+            raise ValueError(f"unknown skill {name!r}; known skills: {SKILL_NAMES}") from None
+
+
+SKILL_NAMES: tuple[str, ...] = tuple(s.name.lower() for s in Skill)
+NUM_SKILLS = len(Skill)
+
+#: name -> (start, stop) of each field in the goal / achieved-state vector.
+GOAL_FIELDS: dict[str, tuple[int, int]] = {
+    "ee_pos": (0, 3),
+    "ee_quat": (3, 7),
+    "leg_pos": (7, 10),
+    "leg_quat": (10, 14),
+    "thread_depth": (14, 15),
+    "gripper_width": (15, 16),
+}
+GOAL_DIM = 16
+
+#: distance units: 10 cm of position, 1 rad of orientation and 1 cm of thread depth each count 1.
+POSITION_SCALE = 10.0
+ANGLE_SCALE = 1.0
+DEPTH_SCALE = 100.0
+
+DistanceFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def goal_slice(x: torch.Tensor, field: str) -> torch.Tensor:
+    """The ``field`` part of goal-layout vectors ``x`` of shape ``[..., GOAL_DIM]``."""
+    start, stop = GOAL_FIELDS[field]
+    return x[..., start:stop]
+
+
+def quat_angle(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
+    """Rotation angle (radians, in [0, pi]) between unit quaternions, sign-invariant."""
+    dot = (q1 * q2).sum(-1).abs().clamp(max=1.0)
+    return 2.0 * torch.arccos(dot)
+
+
+def _pos(s, g, field):
+    return POSITION_SCALE * (goal_slice(s, field) - goal_slice(g, field)).norm(dim=-1)
+
+
+def _ang(s, g, field):
+    return ANGLE_SCALE * quat_angle(goal_slice(s, field), goal_slice(g, field))
+
+
+def _depth(s, g):
+    return DEPTH_SCALE * (goal_slice(s, "thread_depth") - goal_slice(g, "thread_depth")).abs()[..., 0]
+
+
+# Which body each skill moves towards its goal: the "relevant body" of the skill.
+_PER_SKILL = {
+    Skill.PICK: lambda s, g: _pos(s, g, "ee_pos") + _ang(s, g, "ee_quat"),
+    Skill.REACH: lambda s, g: _pos(s, g, "leg_pos") + _ang(s, g, "leg_quat"),
+    Skill.INSERT: lambda s, g: _pos(s, g, "leg_pos") + _ang(s, g, "leg_quat"),
+    Skill.SCREW: lambda s, g: _depth(s, g) + _pos(s, g, "leg_pos"),
+    Skill.ADJUST: lambda s, g: _ang(s, g, "ee_quat") + _pos(s, g, "ee_pos"),
+}
+
+
+def goal_distance(achieved: torch.Tensor, goal: torch.Tensor, skill) -> torch.Tensor:
+    """The paper's ``d_z(s, g)`` for goal-layout vectors.
+
+    Args:
+        achieved: ``[..., GOAL_DIM]`` achieved state ``s``.
+        goal: ``[..., GOAL_DIM]`` goal ``g`` (broadcastable to ``achieved``).
+        skill: an int, a :class:`Skill`, or an integer tensor of shape ``[...]`` giving the skill
+            of each row.
+
+    Returns:
+        A tensor of shape ``[...]``.
+    """
+    if achieved.shape[-1] != GOAL_DIM or goal.shape[-1] != GOAL_DIM:
+        raise ValueError(
+            f"goal_distance expects vectors of size {GOAL_DIM} in the last dimension, got "
+            f"achieved {tuple(achieved.shape)} and goal {tuple(goal.shape)}"
+        )
+    achieved, goal = torch.broadcast_tensors(achieved, goal)
+    if not torch.is_tensor(skill):
+        return _PER_SKILL[Skill(int(skill))](achieved, goal)
+    skill = skill.to(torch.long).expand(achieved.shape[:-1])
+    if ((skill < 0) | (skill >= NUM_SKILLS)).any():
+        raise ValueError(f"skill indices must lie in [0, {NUM_SKILLS}), got {skill.unique().tolist()}")
+    out = torch.zeros(achieved.shape[:-1], dtype=achieved.dtype, device=achieved.device)
+    for z, fn in _PER_SKILL.items():
+        mask = skill == z
+        if mask.any():
+            out = torch.where(mask, fn(achieved, goal), out)
+    return out
+
+
+def goal_reward(
+    achieved: torch.Tensor,
+    goal: torch.Tensor,
+    skill,
+    *,
+    r_penalty: float = 0.1,
+    alpha: float = 5.0,
+    tolerance: float = 0.1,
+    reached: torch.Tensor | None = None,
+    distance_fn: DistanceFn | None = None,
+) -> torch.Tensor:
+    """The paper's goal-conditioned reward ``r(s, g; z) = -r_penalty - d_z(s, g) + alpha 1[s reaches g]``.
+
+    ``reached`` overrides the arrival test ``d_z(s, g) <= tolerance`` (the cell passes its
+    termination function ``beta_z(s)`` there).
+
+    Examples:
+        >>> import torch
+        >>> s = torch.zeros(16); s[3] = s[10] = 1.0
+        >>> float(goal_reward(s, s, 0))  # at the goal: penalty plus bonus
+        4.9
+    """
+    d = (distance_fn or goal_distance)(achieved, goal, skill)
+    if reached is None:
+        reached = d <= tolerance
+    return -r_penalty - d + alpha * reached.to(d.dtype).reshape(d.shape)

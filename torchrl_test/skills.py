@@ -165,7 +165,7 @@ def goal_reward(
     Examples:
         >>> import torch
         >>> s = torch.zeros(16); s[3] = s[10] = 1.0
-        >>> float(goal_reward(s, s, 0))  # at the goal: penalty plus bonus
+        >>> round(float(goal_reward(s, s, 0)), 3)  # at the goal: penalty plus bonus
         4.9
     """
     d = (distance_fn or goal_distance)(achieved, goal, skill)

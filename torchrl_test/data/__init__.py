@@ -1,0 +1,1 @@
+"""Demonstrations, the offline dataset and its samplers."""

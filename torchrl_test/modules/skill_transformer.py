@@ -1,0 +1,448 @@
+"""The Tactile Ensemble Skill Transformer: token layout, causal encoder and the TEST TensorDict model.
+
+Each step ``t`` of a context window contributes the tokens of the paper's figure, in order::
+
+    R_t, o^p_t, o^v_t, o^c_t, [pixels_t], z_t, a_t
+
+(reward-to-go, one token per configured modality, skill, action). Tokens are interleaved by
+stacking per step and reshaping (``[B, H, T, D] -> [B, H*T, D]``), never by concatenating along
+time. The STM and TEPO heads read the hidden state of the ``z_t`` token, which has seen the whole
+history up to and including ``z_t`` but not ``a_t``.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_test.data.synthetic import synthetic_trajectories
+    >>> from torchrl_test.modules import TESTModel
+    >>> steps = synthetic_trajectories(2, seed=0)
+    >>> window = steps[:10].unsqueeze(0)          # one [1, 10] context window
+    >>> model = TESTModel.from_example(window, embed_dim=32, num_layers=1, num_heads=2, seed=0)
+    >>> out = model(window.copy())
+    >>> out["skill_logits"].shape, out["loc"].shape, out["ensemble", "loc"].shape
+    (torch.Size([1, 10, 5]), torch.Size([1, 10, 7]), torch.Size([1, 10, 5, 7]))
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterable, Mapping, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torch.distributions import MultivariateNormal
+from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal
+
+from torchrl_test.modules.heads import EnsembleGaussianHead, SkillTransitionHead
+from torchrl_test.modules.tokenizers import (
+    PixelTokenizer,
+    TactileTokenizer,
+    VectorTokenizer,
+    check_feature_shape,
+)
+from torchrl_test.modules.transformer import CausalTransformer
+from torchrl_test.skills import NUM_SKILLS
+
+__all__ = ["SkillTransformer", "TESTModel", "DEFAULT_MODALITIES", "DISTRIBUTIONS", "resolve_device"]
+
+DEFAULT_MODALITIES = ("proprio", "vision", "tactile", "pixels")
+DISTRIBUTIONS = {"normal": IndependentNormal, "tanh_normal": TanhNormal}
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``"auto"`` (or None) -> CUDA when available, else CPU; anything else -> ``torch.device``."""
+    if device is None or device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def _make_tokenizer(name: str, shape: tuple[int, ...], embed_dim: int) -> nn.Module:
+    if len(shape) == 1:
+        return VectorTokenizer(shape[0], embed_dim)
+    if len(shape) == 3:
+        return PixelTokenizer(shape, embed_dim)
+    if len(shape) == 4:
+        return TactileTokenizer(shape, embed_dim)
+    raise ValueError(
+        f"modality {name!r}: no tokenizer for feature shape {shape} (expected a vector, an image "
+        "(C, H, W) or a taxel stack (pads, C, rows, cols))"
+    )
+
+
+class SkillTransformer(TensorDictModuleBase):
+    """Tokenizers + causal transformer: writes the hidden state of every ``z_t`` token.
+
+    Reads a ``[..., H]`` TensorDict (``H`` = context length, left-padded windows) and writes
+    ``out_key`` with shape ``[..., H, embed_dim]``.
+
+    Args:
+        feature_shapes: modality name -> per-step feature shape, e.g.
+            ``{"proprio": (16,), "tactile": (2, 4, 9, 7)}``. Vectors get a linear tokenizer,
+            ``(C, H, W)`` images a small CNN, ``(pads, C, rows, cols)`` taxel grids the tactile CNN.
+        action_dim: action size.
+
+    Keyword Args:
+        modalities: the modalities that get a token, in token order (default: the keys of
+            ``feature_shapes``). The w/o-TEPO ablation leaves ``"tactile"`` out.
+        num_skills: skill vocabulary size.
+        embed_dim, num_layers, num_heads, dropout: backbone size.
+        context_length: maximum window length ``H``.
+        max_timestep: size of the timestep embedding table (larger timesteps are clamped).
+        rtg_scale: reward-to-go multiplier before its tokenizer.
+        modality_dropout: in training mode, probability of replacing a modality's tokens of a
+            window by its learned "missing" token (robustness to failed sensors).
+        drop_modalities: modalities replaced by their "missing" token at all times (see also
+            :meth:`dropping` and :attr:`dropped_modalities` for run-time dropping). A dropped
+            modality need not be present in the input.
+        modality_keys: modality -> input key (default ``("observation", name)``).
+        return_to_go_key, skill_key, action_key, timestep_key, mask_key: input keys.
+            ``mask_key`` (bool, True = real step) is optional in the input; absent means no padding.
+        out_key: output key.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> enc = SkillTransformer({"proprio": (4,)}, action_dim=2, embed_dim=16, num_layers=1, num_heads=2)
+        >>> td = TensorDict({
+        ...     ("observation", "proprio"): torch.randn(3, 5, 4), "return_to_go": torch.zeros(3, 5, 1),
+        ...     "skill": torch.zeros(3, 5, dtype=torch.long), "action": torch.zeros(3, 5, 2),
+        ...     "timestep": torch.arange(5).expand(3, 5)}, batch_size=[3, 5])
+        >>> enc(td)["hidden"].shape
+        torch.Size([3, 5, 16])
+        >>> enc.token_names
+        ('return_to_go', 'proprio', 'skill', 'action')
+    """
+
+    def __init__(
+        self,
+        feature_shapes: Mapping[str, Sequence[int]],
+        action_dim: int,
+        *,
+        modalities: Sequence[str] | None = None,
+        num_skills: int = NUM_SKILLS,
+        embed_dim: int = 128,
+        num_layers: int = 3,
+        num_heads: int = 4,
+        dropout: float = 0.1,
+        context_length: int = 10,
+        max_timestep: int = 1024,
+        rtg_scale: float = 0.01,
+        modality_dropout: float = 0.0,
+        drop_modalities: Iterable[str] = (),
+        modality_keys: Mapping[str, NestedKey] | None = None,
+        return_to_go_key: NestedKey = "return_to_go",
+        skill_key: NestedKey = "skill",
+        action_key: NestedKey = "action",
+        timestep_key: NestedKey = "timestep",
+        mask_key: NestedKey = "mask",
+        out_key: NestedKey = "hidden",
+    ) -> None:
+        super().__init__()
+        modalities = tuple(feature_shapes) if modalities is None else tuple(modalities)
+        unknown = [m for m in modalities if m not in feature_shapes]
+        if unknown:
+            raise ValueError(f"modalities {unknown} have no entry in feature_shapes {sorted(feature_shapes)}")
+        if not 0.0 <= modality_dropout < 1.0:
+            raise ValueError(f"modality_dropout must lie in [0, 1), got {modality_dropout}")
+        self.modalities = modalities
+        self.feature_shapes = {m: tuple(int(s) for s in feature_shapes[m]) for m in modalities}
+        self.action_dim = int(action_dim)
+        self.num_skills = int(num_skills)
+        self.embed_dim = int(embed_dim)
+        self.context_length = int(context_length)
+        self.max_timestep = int(max_timestep)
+        self.modality_dropout = float(modality_dropout)
+        self.token_names = ("return_to_go", *modalities, "skill", "action")
+        self.tokens_per_step = len(self.token_names)
+        self.skill_token = self.tokens_per_step - 2
+
+        keys = dict(modality_keys or {})
+        self.modality_keys = {m: keys.get(m, ("observation", m)) for m in modalities}
+        self.return_to_go_key = return_to_go_key
+        self.skill_key = skill_key
+        self.action_key = action_key
+        self.timestep_key = timestep_key
+        self.mask_key = mask_key
+        self.out_key = out_key
+        self.in_keys = [return_to_go_key, *self.modality_keys.values(), skill_key, action_key, timestep_key]
+        self.out_keys = [out_key]
+
+        self.rtg_tokenizer = VectorTokenizer(1, embed_dim, scale=rtg_scale)
+        self.tokenizers = nn.ModuleDict({m: _make_tokenizer(m, self.feature_shapes[m], embed_dim) for m in modalities})
+        self.missing_tokens = nn.ParameterDict({m: nn.Parameter(torch.zeros(embed_dim)) for m in modalities})
+        self.skill_tokenizer = nn.Embedding(num_skills, embed_dim)
+        self.action_tokenizer = VectorTokenizer(self.action_dim, embed_dim)
+        self.timestep_embedding = nn.Embedding(max_timestep, embed_dim)
+        self.token_type = nn.Parameter(torch.zeros(self.tokens_per_step, embed_dim))
+        self.backbone = CausalTransformer(
+            embed_dim, num_layers, num_heads, dropout, max_tokens=self.context_length * self.tokens_per_step
+        )
+        self.dropped_modalities = frozenset(drop_modalities)
+
+    @property
+    def dropped_modalities(self) -> frozenset[str]:
+        """Modalities currently replaced by their learned "missing" token."""
+        return self._dropped
+
+    @dropped_modalities.setter
+    def dropped_modalities(self, names: Iterable[str]) -> None:
+        names = frozenset(names)
+        unknown = names - set(self.modalities)
+        if unknown:
+            raise ValueError(f"cannot drop {sorted(unknown)}: the model has modalities {list(self.modalities)}")
+        self._dropped = names
+
+    @contextlib.contextmanager
+    def dropping(self, *names: str):
+        """Context manager dropping ``names`` (in addition to those already dropped)."""
+        previous = self.dropped_modalities
+        self.dropped_modalities = previous | set(names)
+        try:
+            yield self
+        finally:
+            self.dropped_modalities = previous
+
+    def _get(self, td: TensorDictBase, key: NestedKey, hint: str = "") -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(f"{type(self).__name__}: the input has no entry {key!r}{hint}")
+        return value
+
+    def _check(self, x: torch.Tensor, key: NestedKey, lead: torch.Size, feature: tuple[int, ...]) -> None:
+        if tuple(x.shape) != (*lead, *feature):
+            raise ValueError(
+                f"{type(self).__name__}: entry {key!r} has shape {tuple(x.shape)}, expected "
+                f"{(*lead, *feature)} (batch {tuple(lead)} x features {feature})"
+            )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lead = tensordict.batch_size
+        if len(lead) == 0:
+            raise ValueError(f"{type(self).__name__} needs a TensorDict with a time dimension, got batch_size []")
+        horizon = lead[-1]
+        if horizon > self.context_length:
+            raise ValueError(f"context of {horizon} steps exceeds context_length={self.context_length}")
+        flat = torch.Size([lead[:-1].numel(), horizon])
+        dim = self.embed_dim
+
+        rtg = self._get(tensordict, self.return_to_go_key)
+        if rtg.shape == lead:
+            rtg = rtg.unsqueeze(-1)
+        self._check(rtg, self.return_to_go_key, lead, (1,))
+        tokens = [self.rtg_tokenizer(rtg.reshape(*flat, 1))]
+        drop_windows = None
+        if self.training and self.modality_dropout > 0:
+            drop_windows = torch.rand(len(self.modalities), flat[0], 1, 1, device=tokens[0].device)
+            drop_windows = drop_windows < self.modality_dropout
+        for i, name in enumerate(self.modalities):
+            missing = self.missing_tokens[name].expand(*flat, dim)
+            if name in self._dropped:
+                tokens.append(missing)
+                continue
+            key = self.modality_keys[name]
+            x = self._get(tensordict, key, hint=f" (modality {name!r}; drop it with drop_modalities=[{name!r}])")
+            self._check(x, key, lead, self.feature_shapes[name])
+            token = self.tokenizers[name](x.reshape(*flat, *self.feature_shapes[name]))
+            if drop_windows is not None:
+                token = torch.where(drop_windows[i], missing, token)
+            tokens.append(token)
+
+        skill = self._get(tensordict, self.skill_key)
+        self._check(skill, self.skill_key, lead, ())
+        tokens.append(self.skill_tokenizer(skill.reshape(flat).long()))
+        action = self._get(tensordict, self.action_key)
+        self._check(action, self.action_key, lead, (self.action_dim,))
+        tokens.append(self.action_tokenizer(action.reshape(*flat, self.action_dim)))
+
+        timestep = self._get(tensordict, self.timestep_key)
+        if timestep.shape != lead and timestep.shape == (*lead, 1):
+            timestep = timestep.squeeze(-1)
+        self._check(timestep, self.timestep_key, lead, ())
+        timestep = timestep.reshape(flat).long().clamp(0, self.max_timestep - 1)
+
+        per_step = torch.stack(tokens, dim=-2)  # [B, H, T, D]: stack, then reshape (never concat)
+        per_step = per_step + self.timestep_embedding(timestep).unsqueeze(-2) + self.token_type
+        sequence = per_step.reshape(flat[0], horizon * self.tokens_per_step, dim)
+
+        mask = tensordict.get(self.mask_key, None)
+        valid = None
+        if mask is not None:
+            if mask.shape == (*lead, 1):
+                mask = mask.squeeze(-1)
+            self._check(mask, self.mask_key, lead, ())
+            valid = mask.reshape(flat).bool().repeat_interleave(self.tokens_per_step, dim=-1)
+        hidden = self.backbone(sequence, valid)
+        hidden = hidden.reshape(*flat, self.tokens_per_step, dim)[:, :, self.skill_token]
+        tensordict.set(self.out_key, hidden.reshape(*lead, dim))
+        return tensordict
+
+
+class TESTModel(TensorDictSequential):
+    """The TEST model: :class:`SkillTransformer` followed by the STM and TEPO heads.
+
+    A :class:`~tensordict.nn.TensorDictSequential` of three modules. Reads the encoder's keys and
+    writes (defaults):
+
+    - ``"hidden"`` ``[..., H, D]``: the encoder output at the ``z_t`` tokens;
+    - ``"skill_logits"`` ``[..., H, num_skills]``: STM logits of the next skill;
+    - ``"loc"`` and ``"scale"`` (or ``"scale_tril"`` with full covariance) ``[..., H, A]``: the
+      ensemble's Gaussian; ``("ensemble", "loc" | "scale" | "scale_tril")`` ``[..., H, K, A]``:
+      the members'; ``"action_uncertainty"`` ``[..., H, A]``: the spread of the members' means.
+
+    Build it with :meth:`from_example` (sizes inferred from a batch) and get TorchRL actors from
+    :meth:`make_actor`.
+
+    Examples:
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> window = synthetic_trajectories(1, seed=0)[:6].unsqueeze(0)
+        >>> model = TESTModel.from_example(window, embed_dim=16, num_layers=1, num_heads=2, seed=0)
+        >>> actor = model.make_actor()
+        >>> actor.get_dist(window.copy()).batch_shape
+        torch.Size([1, 6])
+        >>> model.encoder.modalities
+        ('proprio', 'vision', 'tactile')
+    """
+
+    def __init__(
+        self,
+        encoder: SkillTransformer,
+        stm_head: nn.Module,
+        tepo_head: EnsembleGaussianHead,
+        *,
+        skill_logits_key: NestedKey = "skill_logits",
+        loc_key: NestedKey = "loc",
+        scale_key: NestedKey = "scale",
+        ensemble_key: str = "ensemble",
+        uncertainty_key: NestedKey = "action_uncertainty",
+    ) -> None:
+        scale_name = "scale" if tepo_head.covariance == "diag" else "scale_tril"
+        if tepo_head.covariance == "full" and scale_key == "scale":
+            scale_key = "scale_tril"
+        ensemble_loc_key, ensemble_scale_key = (ensemble_key, "loc"), (ensemble_key, scale_name)
+        stm = TensorDictModule(stm_head, in_keys=[encoder.out_key], out_keys=[skill_logits_key])
+        tepo = TensorDictModule(
+            tepo_head,
+            in_keys=[encoder.out_key, encoder.skill_key],
+            out_keys=[loc_key, scale_key, ensemble_loc_key, ensemble_scale_key, uncertainty_key],
+        )
+        super().__init__(encoder, stm, tepo)
+        self.covariance = tepo_head.covariance
+        self.loc_key, self.scale_key = loc_key, scale_key
+        self.ensemble_loc_key, self.ensemble_scale_key = ensemble_loc_key, ensemble_scale_key
+        self.skill_logits_key = skill_logits_key
+        self.uncertainty_key = uncertainty_key
+
+    @property
+    def encoder(self) -> SkillTransformer:
+        """The :class:`SkillTransformer`."""
+        return self.module[0]
+
+    @property
+    def stm(self) -> TensorDictModule:
+        """The STM head as a TensorDictModule (reads the hidden state, writes skill logits)."""
+        return self.module[1]
+
+    @property
+    def tepo(self) -> TensorDictModule:
+        """The TEPO ensemble head as a TensorDictModule."""
+        return self.module[2]
+
+    @classmethod
+    def from_example(
+        cls,
+        example: TensorDictBase,
+        *,
+        modalities: Sequence[str] | None = None,
+        observation_key: str = "observation",
+        ensemble_size: int = 5,
+        covariance: str = "diag",
+        min_scale: float = 1e-3,
+        seed: int | None = None,
+        device: str | torch.device | None = "cpu",
+        **encoder_kwargs,
+    ) -> TESTModel:
+        """Build a model whose feature sizes are read from ``example``.
+
+        ``example`` is any TensorDict in the batch schema (a flat ``[N]`` dataset slice or a
+        ``[B, H]`` window batch): the feature shape of each modality is the shape of
+        ``example[observation_key, name]`` after its batch dimensions, the action size that of
+        ``example[action_key]``. ``modalities`` defaults to every known modality
+        (``proprio``, ``vision``, ``tactile``, ``pixels``) present in ``example``. Remaining
+        keyword arguments go to :class:`SkillTransformer`; the same ``seed`` gives the same
+        weights. ``device="auto"`` picks CUDA when available.
+        """
+        nbatch = example.batch_dims
+        observations = example.get(observation_key)
+        if modalities is None:
+            modalities = [m for m in DEFAULT_MODALITIES if m in observations.keys()]
+        feature_shapes = {}
+        for name in modalities:
+            value = observations.get(name, None)
+            if value is None:
+                raise KeyError(f"example has no entry {(observation_key, name)!r} to size modality {name!r}")
+            feature_shapes[name] = tuple(value.shape[nbatch:])
+        action_key = encoder_kwargs.get("action_key", "action")
+        action_dim = example.get(action_key).shape[-1]
+        encoder_kwargs.setdefault("modality_keys", {m: (observation_key, m) for m in modalities})
+        fork = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
+        with fork:
+            if seed is not None:
+                torch.manual_seed(seed)
+            encoder = SkillTransformer(feature_shapes, action_dim, modalities=modalities, **encoder_kwargs)
+            stm = SkillTransitionHead(encoder.embed_dim, encoder.num_skills)
+            tepo = EnsembleGaussianHead(
+                encoder.embed_dim,
+                action_dim,
+                encoder.num_skills,
+                ensemble_size=ensemble_size,
+                covariance=covariance,
+                min_scale=min_scale,
+            )
+            model = cls(encoder, stm, tepo)
+        return model.to(resolve_device(device))
+
+    def make_actor(
+        self,
+        distribution: str = "normal",
+        *,
+        ensemble: bool = False,
+        action_key: NestedKey = "action",
+        return_log_prob: bool = False,
+    ) -> ProbabilisticActor:
+        """A :class:`~torchrl.modules.ProbabilisticActor` over this model.
+
+        Args:
+            distribution: ``"normal"`` (:class:`~torchrl.modules.IndependentNormal`) or
+                ``"tanh_normal"`` (:class:`~torchrl.modules.TanhNormal`, bounded to [-1, 1]); with
+                full covariance the distribution is a
+                :class:`~torch.distributions.MultivariateNormal`.
+            ensemble: build the distribution over the members (batch shape ``[..., H, K]``, as
+                :class:`~torchrl_test.objectives.TEPOLoss` uses to train each member) instead
+                of the ensemble's moment-matched Gaussian (the acting policy).
+            action_key: where the actor writes its sample.
+            return_log_prob: also write the sample's log-probability.
+
+        The default interaction type is deterministic (the distribution's mode); use
+        :func:`torchrl.envs.utils.set_exploration_type` to sample.
+        """
+        scale_name = "scale" if self.covariance == "diag" else "scale_tril"
+        loc_key = self.ensemble_loc_key if ensemble else self.loc_key
+        scale_key = self.ensemble_scale_key if ensemble else self.scale_key
+        if self.covariance == "full":
+            distribution_class = MultivariateNormal
+        elif distribution in DISTRIBUTIONS:
+            distribution_class = DISTRIBUTIONS[distribution]
+        else:
+            raise ValueError(f"distribution must be one of {sorted(DISTRIBUTIONS)}, got {distribution!r}")
+        return ProbabilisticActor(
+            module=self,
+            in_keys={"loc": loc_key, scale_name: scale_key},
+            out_keys=[action_key],
+            distribution_class=distribution_class,
+            return_log_prob=return_log_prob,
+            default_interaction_type=InteractionType.DETERMINISTIC,
+        )
+
+    def skill_network(self) -> TensorDictSequential:
+        """The encoder followed by the STM head only (what :class:`~torchrl_test.objectives.STMLoss` needs)."""
+        return TensorDictSequential(self.encoder, self.stm)

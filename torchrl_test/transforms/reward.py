@@ -25,9 +25,8 @@ def get_entry(tensordict: TensorDictBase, key: NestedKey, who: str) -> torch.Ten
     value = tensordict.get(key, None)
     if value is None:
         raise KeyError(
-            f"{who} needs the entry {key!r}, which is missing from the input tensordict "
-            f"(its keys: {sorted(map(str, tensordict.keys(True, True)))}). "
-            "Pass the key under which your data stores it to the constructor."
+            f"{who} needs the entry {key!r}, which is missing from the input tensordict; "
+            "pass the key under which your data stores it to the constructor (or set_keys)."
         )
     return value
 
@@ -129,10 +128,11 @@ class GoalConditionedReward(Transform):
         return self
 
     def _sync_keys(self):
-        self.in_keys = [self.achieved_key, self.goal_key, self.skill_key] + (
-            [self.reached_key] if self.reached_key is not None else []
+        # Env-relative (no "next" prefix), as TransformedEnv checks them against the step's specs.
+        self.in_keys = [strip_next(self.achieved_key), self.goal_key, self.skill_key] + (
+            [strip_next(self.reached_key)] if self.reached_key is not None else []
         )
-        self.out_keys = [self.reward_key]
+        self.out_keys = [strip_next(self.reward_key)]
 
     def reward(
         self,

@@ -1,0 +1,331 @@
+"""The physics of the assembly cell: model and data, the 100 Hz Cartesian controller, the thread,
+the sensors and the contact-safety monitor.
+
+:class:`AssemblyCell` knows nothing of skills, rewards or episodes (that is
+:mod:`torchrl_test.envs.task`); it moves the tool, engages and drives the thread, and reports
+what the sensors see.
+
+Examples:
+    >>> import numpy as np
+    >>> from torchrl_test.envs.cell import AssemblyCell
+    >>> cell = AssemblyCell("square_table")
+    >>> cell.reset(np.random.default_rng(0))
+    >>> outcome = cell.move(cell.tcp_pos + [0, 0, 0.02], cell.tcp_quat, grip=-1.0)
+    >>> outcome.reason
+    'reached'
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+
+from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
+from torchrl_test.envs.geometry import (
+    angle_between,
+    axis_angle_quat,
+    quat_conj,
+    quat_mul,
+    quat_rotate,
+    rotvec_of,
+    yaw_of_tool,
+)
+from torchrl_test.envs.safety import SafetyMonitor, SafetyRule
+from torchrl_test.envs.scene import CAMERA_POS, build_scene, hole_frame
+from torchrl_test.envs.sensors import PoseCamera, TactilePads
+
+__all__ = ["AssemblyCell", "CellConfig", "MoveOutcome", "TOOL_DOWN"]
+
+#: Orientation of a tool pointing straight down (its +z along world -z), closing along world y.
+TOOL_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+@dataclass
+class CellConfig:
+    """Rates, limits and sensor settings of the cell (SI units)."""
+
+    control_dt: float = 0.01
+    tactile_hz: float = 30.0
+    vision_hz: float = 15.0
+    vision_latency: float = 0.05
+    vision_noise: float = 0.0
+    vision_rotation_noise: float = 0.0
+    max_speed: float = 0.3
+    max_angular_speed: float = 3.0
+    max_grip_force: float = 40.0
+    open_force: float = 10.0
+    workspace_low: tuple[float, float, float] = (-0.25, -0.25, 0.01)
+    workspace_high: tuple[float, float, float] = (0.25, 0.25, 0.32)
+    max_tilt: float = math.radians(35.0)
+    wrist_limit: float = math.radians(100.0)
+    reach_tolerance: float = 0.002
+    reach_angle_tolerance: float = math.radians(3.0)
+    engage_lateral_tolerance: float = 0.0015
+    engage_angle_tolerance: float = math.radians(5.0)
+    safety: dict = field(default_factory=dict)
+
+
+@dataclass
+class MoveOutcome:
+    """How a controlled move ended: ``reached``, ``timeout``, ``safety`` or ``diverged``."""
+
+    reason: str
+    ticks: int
+    safety: SafetyRule = SafetyRule.NONE
+    message: str = ""
+
+
+class AssemblyCell:
+    """Compiled cell for one furniture and embodiment, with controller and sensors.
+
+    Args:
+        furniture: registered name or a :class:`~torchrl_test.envs.furniture.FurnitureSpec`.
+        embodiment: ``"floating"`` (a 6-DoF gripper driven through a mocap weld) or ``"jaco"``
+            (dm_control's Kinova Jaco arm, damped least-squares differential IK).
+        config: a :class:`CellConfig`.
+    """
+
+    def __init__(self, furniture: str | FurnitureSpec, embodiment: str = "floating", config: CellConfig | None = None,
+                 render_quality: str = "fast"):
+        self.spec = get_furniture(furniture)
+        self.embodiment = embodiment
+        self.config = config or CellConfig()
+        self.root, self.names = build_scene(self.spec, embodiment=embodiment, render_quality=render_quality)
+        self.physics = mjcf.Physics.from_mjcf_model(self.root)
+        self.model: mujoco.MjModel = self.physics.model.ptr
+        self.data: mujoco.MjData = self.physics.data.ptr
+        m, n = self.model, self.names
+        body = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
+        self._substeps = max(1, round(self.config.control_dt / m.opt.timestep))
+        self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n.tcp)
+        self.leg_body, self.top_body, self.rack_body = body(n.leg), body(n.top), body(n.rack)
+        self.thread_body = body(n.thread)
+        self.palm_body = body(n.palm)
+        self.top_mocap = int(m.body_mocapid[self.top_body])
+        self.rack_mocap = int(m.body_mocapid[self.rack_body])
+        self.weld_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, n.thread_weld)
+        self.ledge_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n.ledge)
+        joint = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)  # noqa: E731
+        self.slide_qadr = int(m.jnt_qposadr[joint(n.thread_slide)])
+        self.hinge_qadr = int(m.jnt_qposadr[joint(n.thread_hinge)])
+        self.leg_qadr = int(m.jnt_qposadr[joint("leg_free")])
+        self.finger_qadr = [int(m.jnt_qposadr[joint(j)]) for j in n.finger_joints]
+        self.finger_act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in n.finger_actuators]
+        self.leg_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self.leg_body}
+        self.tactile = TactilePads(m, n.tactile_sensors, n.pads, n.tactile_geoms)
+        self.camera = PoseCamera(
+            m, CAMERA_POS, {"leg": (n.leg, n.leg_tag), "top": (n.top, n.top_tag)},
+            rate_hz=self.config.vision_hz, latency_s=self.config.vision_latency,
+            noise_std=self.config.vision_noise, rotation_noise_std=self.config.vision_rotation_noise,
+        )
+        self.safety = SafetyMonitor(**self.config.safety)
+        self.hole_pos_local, self.hole_quat_local = hole_frame(self.spec.hole, self.spec.top_size[2])
+        if embodiment == "floating":
+            from torchrl_test.envs.embodiment import FloatingDriver
+
+            self.driver = FloatingDriver(self)
+        else:
+            from torchrl_test.envs.jaco import JacoDriver
+
+            self.driver = JacoDriver(self)
+        self.tactile_image, self.pad_force = self.tactile.read(self.data)
+        self._tactile_period = 1.0 / self.config.tactile_hz
+        self.warnings: list[str] = []
+
+    # -- state -------------------------------------------------------------------------
+    @property
+    def tcp_pos(self) -> np.ndarray:
+        return self.data.site_xpos[self.tcp_site].copy()
+
+    @property
+    def tcp_quat(self) -> np.ndarray:
+        q = np.empty(4)
+        mujoco.mju_mat2Quat(q, self.data.site_xmat[self.tcp_site])
+        return q
+
+    def body_pose(self, body: int) -> np.ndarray:
+        return np.concatenate([self.data.xpos[body], self.data.xquat[body]])
+
+    @property
+    def hole_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position (on the top's face) and orientation (+z out of the hole) of the target hole."""
+        top = self.body_pose(self.top_body)
+        return top[:3] + quat_rotate(top[3:], self.hole_pos_local), quat_mul(top[3:], self.hole_quat_local)
+
+    @property
+    def thread_depth(self) -> float:
+        """How far the thread has been driven since engagement, m (0 when not engaged)."""
+        return float(self.data.qpos[self.slide_qadr])
+
+    @property
+    def engaged(self) -> bool:
+        return bool(self.data.eq_active[self.weld_eq])
+
+    @property
+    def gripper_width(self) -> float:
+        return float(sum(self.data.qpos[a] for a in self.finger_qadr))
+
+    @property
+    def wrist_twist(self) -> float:
+        """Twist of the wrist about its axis, relative to the neutral twist (radians)."""
+        return self.driver.wrist_twist()
+
+    def leg_contacts(self) -> tuple[bool, bool]:
+        """Whether each pad touches the leg."""
+        touching = [False, False]
+        for i in range(self.data.ncon):
+            c = self.data.contact[i]
+            for pad, g in enumerate(self.tactile.pad_geoms):
+                if (c.geom1 == g and c.geom2 in self.leg_geoms) or (c.geom2 == g and c.geom1 in self.leg_geoms):
+                    touching[pad] = True
+        return touching[0], touching[1]
+
+    @property
+    def grasped(self) -> bool:
+        left, right = self.leg_contacts()
+        return left and right and self.gripper_width > 0.5 * self.spec.leg_width
+
+    def leg_axis(self) -> np.ndarray:
+        return quat_rotate(self.data.xquat[self.leg_body], [0.0, 0.0, 1.0])
+
+    # -- reset -------------------------------------------------------------------------
+    def reset(self, rng: np.random.Generator, *, top_xy=(0.0, -0.07), top_yaw=0.0, rack_xy=(0.0, 0.1),
+              leg_yaw=0.0, tool_pos=(0.0, 0.02, 0.2)) -> None:
+        """Place the top, the rack and the leg, open the gripper above the cell, settle physics."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.mocap_pos[self.top_mocap] = [top_xy[0], top_xy[1], 0.0]
+        d.mocap_quat[self.top_mocap] = axis_angle_quat([0, 0, top_yaw])
+        d.mocap_pos[self.rack_mocap] = [rack_xy[0], rack_xy[1], 0.0]
+        d.mocap_quat[self.rack_mocap] = [1, 0, 0, 0]
+        d.eq_active[self.weld_eq] = 0
+        m.geom_contype[self.ledge_geom] = 1
+        m.geom_conaffinity[self.ledge_geom] = 1
+        leg = d.qpos[self.leg_qadr : self.leg_qadr + 7]
+        leg[:3] = [rack_xy[0], rack_xy[1], 0.0021]
+        leg[3:] = axis_angle_quat([0, 0, leg_yaw])
+        self.driver.reset(np.asarray(tool_pos, float), TOOL_DOWN.copy())
+        mujoco.mj_forward(m, d)
+        self.safety.reset()
+        self.camera.rng = rng
+        self._next_tactile = 0.0
+        self.warnings = []
+        for _ in range(20):
+            self._physics_tick()
+        self.camera.reset(d, rng)
+        self.tactile_image, self.pad_force = self.tactile.read(d)
+
+    # -- control -----------------------------------------------------------------------
+    def clip_target(self, pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project a tool target into the workspace and the rotation limits (tilt and wrist twist)."""
+        cfg = self.config
+        pos = np.clip(pos, cfg.workspace_low, cfg.workspace_high)
+        quat = quat / np.linalg.norm(quat)
+        # Tilt: angle of the tool axis from straight down.
+        axis = quat_rotate(quat, [0, 0, 1.0])
+        tilt = angle_between(axis, [0, 0, -1.0])
+        if tilt > cfg.max_tilt:
+            correction_axis = np.cross(axis, [0, 0, -1.0])
+            norm = np.linalg.norm(correction_axis)
+            if norm > 1e-9:
+                quat = quat_mul(axis_angle_quat(correction_axis / norm * (tilt - cfg.max_tilt)), quat)
+        twist = self.driver.twist_of(quat)
+        if abs(twist) > cfg.wrist_limit:
+            # A rotation about world z changes the closing axis' heading one for one.
+            excess = twist - math.copysign(cfg.wrist_limit, twist)
+            quat = quat_mul(axis_angle_quat([0.0, 0.0, -excess]), quat)
+        return pos, quat
+
+    def _set_grip(self, grip: float) -> None:
+        cfg = self.config
+        for act in self.finger_act:
+            if grip <= 0:
+                self.data.ctrl[act] = 0.035
+                self.model.actuator_forcerange[act] = [-cfg.open_force, cfg.open_force]
+            else:
+                force = grip * cfg.max_grip_force
+                self.data.ctrl[act] = 0.0
+                self.model.actuator_forcerange[act] = [-force, force]
+
+    def _physics_tick(self) -> None:
+        for _ in range(self._substeps):
+            mujoco.mj_step(self.model, self.data)
+        self._update_thread()
+
+    def _update_thread(self) -> None:
+        if self.engaged:
+            return
+        hole_pos, hole_quat = self.hole_pose
+        tip = self.data.xpos[self.leg_body]
+        rel = quat_rotate(quat_conj(hole_quat), tip - hole_pos)
+        hole_axis = quat_rotate(hole_quat, [0, 0, 1.0])
+        depth = -rel[2]
+        lateral = math.hypot(rel[0], rel[1])
+        cfg = self.config
+        if (depth >= self.spec.entry_depth and lateral <= cfg.engage_lateral_tolerance
+                and angle_between(self.leg_axis(), hole_axis) <= cfg.engage_angle_tolerance):
+            self._engage()
+
+    def _engage(self) -> None:
+        d, m = self.data, self.model
+        thread_pos, thread_quat = d.xpos[self.thread_body], d.xquat[self.thread_body]
+        leg_pos, leg_quat = d.xpos[self.leg_body], d.xquat[self.leg_body]
+        # relpose: the leg's pose in the thread frame, locked as it is now (no jump).
+        m.eq_data[self.weld_eq, 0:3] = 0.0
+        m.eq_data[self.weld_eq, 3:6] = quat_rotate(quat_conj(thread_quat), leg_pos - thread_pos)
+        m.eq_data[self.weld_eq, 6:10] = quat_mul(quat_conj(thread_quat), leg_quat)
+        m.eq_data[self.weld_eq, 10] = 1.0
+        # Keep the weld's anchor at the leg tip so it constrains the tip position.
+        m.eq_data[self.weld_eq, 0:3] = 0.0
+        d.eq_active[self.weld_eq] = 1
+        m.geom_contype[self.ledge_geom] = 0
+        m.geom_conaffinity[self.ledge_geom] = 0
+
+    def move(self, pos, quat, grip: float, *, max_ticks: int | None = None) -> MoveOutcome:
+        """Drive the tool to ``(pos, quat)`` with gripper command ``grip`` at 100 Hz until it is
+        reached (and the fingers have settled), a timeout, or a safety halt."""
+        cfg = self.config
+        pos, quat = self.clip_target(np.asarray(pos, float), np.asarray(quat, float))
+        self._set_grip(grip)
+        start_pos, start_quat = self.driver.command_pose()
+        distance = float(np.linalg.norm(pos - start_pos))
+        angle = float(np.linalg.norm(rotvec_of(quat_mul(quat, quat_conj(start_quat)))))
+        duration = max(distance / cfg.max_speed, angle / cfg.max_angular_speed)
+        n_motion = max(1, math.ceil(duration / cfg.control_dt))
+        if max_ticks is None:
+            max_ticks = n_motion + 60
+        self.safety.start_move(grip, self)
+        rotvec = rotvec_of(quat_mul(quat, quat_conj(start_quat)))
+        settled = 0
+        for tick in range(1, max_ticks + 1):
+            frac = min(1.0, tick / n_motion)
+            self.driver.command(start_pos + frac * (pos - start_pos), quat_mul(axis_angle_quat(frac * rotvec), start_quat))
+            self._physics_tick()
+            if not np.isfinite(self.data.qpos).all() or self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+                return MoveOutcome("diverged", tick, message="physics diverged (NaN or bad acceleration)")
+            self.camera.update(self.data, self.data.time)
+            if self.data.time + 1e-9 >= self._next_tactile:
+                self._next_tactile += self._tactile_period
+                self.tactile_image, self.pad_force = self.tactile.read(self.data)
+                rule = self.safety.check(self.tactile_image, self.pad_force, self)
+                if rule is not SafetyRule.NONE:
+                    self.driver.hold()
+                    return MoveOutcome("safety", tick, rule, self.safety.message)
+            if frac >= 1.0:
+                err = float(np.linalg.norm(self.tcp_pos - pos))
+                ang = float(np.linalg.norm(rotvec_of(quat_mul(self.tcp_quat, quat_conj(quat)))))
+                settled = settled + 1 if self._fingers_still() else 0
+                if err < cfg.reach_tolerance and ang < cfg.reach_angle_tolerance and settled >= 3:
+                    return MoveOutcome("reached", tick)
+        return MoveOutcome("timeout", max_ticks)
+
+    def _fingers_still(self) -> bool:
+        return all(abs(self.data.qvel[self.model.jnt_dofadr[self.model.actuator_trnid[a, 0]]]) < 0.005 for a in self.finger_act)
+
+    def render(self, width: int = 320, height: int = 240, camera: str | None = None) -> np.ndarray:
+        """An RGB frame from the fixed camera (or ``camera``)."""
+        return self.physics.render(height=height, width=width, camera_id=camera or self.names.camera)

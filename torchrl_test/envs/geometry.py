@@ -1,0 +1,68 @@
+"""Small rigid-body helpers on numpy arrays (quaternions are ``wxyz``, as in MuJoCo)."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+__all__ = ["quat_mul", "quat_conj", "quat_rotate", "axis_angle_quat", "rotvec_of", "quat_to_mat", "yaw_of_tool",
+           "angle_between", "normalize"]
+
+
+def normalize(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
+    return out
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(v, float), np.asarray(q, float))
+    return out
+
+
+def axis_angle_quat(rotvec: np.ndarray) -> np.ndarray:
+    """Quaternion of the rotation vector ``rotvec`` (axis times angle, radians)."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    axis = np.asarray(rotvec) / angle
+    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
+
+
+def rotvec_of(q: np.ndarray) -> np.ndarray:
+    """Rotation vector of quaternion ``q`` (shortest rotation)."""
+    q = np.asarray(q, float)
+    if q[0] < 0:
+        q = -q
+    s = np.linalg.norm(q[1:])
+    if s < 1e-12:
+        return np.zeros(3)
+    return 2.0 * math.atan2(s, q[0]) * q[1:] / s
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    out = np.empty(9)
+    mujoco.mju_quat2Mat(out, np.asarray(q, float))
+    return out.reshape(3, 3)
+
+
+def angle_between(u: np.ndarray, v: np.ndarray) -> float:
+    c = float(np.dot(u, v) / (np.linalg.norm(u) * np.linalg.norm(v)))
+    return math.acos(max(-1.0, min(1.0, c)))
+
+
+def yaw_of_tool(q: np.ndarray) -> float:
+    """Wrist twist of a downward-pointing tool: the heading of its closing (y) axis in the world plane."""
+    y_axis = quat_to_mat(q)[:, 1]
+    return math.atan2(y_axis[1], y_axis[0])

@@ -1,0 +1,185 @@
+"""Tactile pads and the camera pose estimate of the cell.
+
+:class:`TactilePads` turns MuJoCo's native tactile sensor (per-taxel penetration depth and
+unsigned tangential slip speeds) and the pad contact forces (signed shear, from
+``mj_contactForce`` in the pad frame) into a GelSight-like image per pad:
+``[pad, channel, row, col]`` with channels depth (mm), marker displacement along the pad's x and
+y (mm) and slip speed (mm/s).
+
+:class:`PoseCamera` estimates the 6D pose of the leg and the top from a fixed camera, as an
+AprilTag tracker would: a part is visible only when the camera's line of sight to its tag is
+clear (a ray cast through the scene), frames come at a fixed rate with a latency, and positions
+carry Gaussian noise of a configurable standard deviation.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import mujoco
+import numpy as np
+
+from torchrl_test.envs.geometry import axis_angle_quat, quat_mul
+
+__all__ = ["TactilePads", "PoseCamera", "TACTILE_CHANNELS"]
+
+TACTILE_CHANNELS = ("depth", "shear_x", "shear_y", "slip")
+#: Marker displacement per newton of shear on a taxel neighbourhood (gel compliance), mm/N.
+SHEAR_COMPLIANCE_MM_PER_N = 0.4
+_SPLAT_SIGMA = 0.004
+
+
+class TactilePads:
+    """Reads both pads' taxel grids from a compiled model and its data."""
+
+    def __init__(self, model: mujoco.MjModel, sensor_names, pad_geom_names, surface_geom_names):
+        self.model = model
+        self._sensor_adr = []
+        self._grid_index = None
+        self.pad_geoms = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in pad_geom_names]
+        self._pad_set = set(self.pad_geoms)
+        self.pad_bodies = [int(model.geom_bodyid[g]) for g in self.pad_geoms]
+        for name in sensor_names:
+            sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
+            if sid < 0:
+                raise ValueError(f"tactile sensor {name!r} not found in the model")
+            self._sensor_adr.append((int(model.sensor_adr[sid]), int(model.sensor_dim[sid]) // 3))
+        # Taxel vertices of the plate mesh, ordered into a (rows, cols) grid: rows along the
+        # pad's y (finger length), cols along x.
+        geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, surface_geom_names[0])
+        mesh = int(model.geom_dataid[geom])
+        start, count = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
+        # The compiler re-frames meshes; the geom's pose maps the vertices back into the pad frame.
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[geom])
+        verts = model.mesh_vert[start : start + count] @ rot.reshape(3, 3).T + model.geom_pos[geom]
+        xs, ys = np.unique(np.round(verts[:, 0], 6)), np.unique(np.round(verts[:, 1], 6))
+        self.shape = (len(ys), len(xs))
+        if len(xs) * len(ys) != count:
+            raise ValueError(f"tactile mesh of {count} vertices is not a regular grid")
+        order = np.lexsort((np.round(verts[:, 0], 6), -np.round(verts[:, 1], 6)))
+        self._grid_index = order
+        # Taxel positions in the pad frame, for splatting contact shear.
+        self._taxel_xy = verts[order][:, :2].reshape(*self.shape, 2)
+        self._force = np.zeros(6)
+
+    def read(self, data: mujoco.MjData, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The ``[2, 4, rows, cols]`` tactile image and the normal force on each pad (N)."""
+        rows, cols = self.shape
+        if out is None:
+            out = np.zeros((2, 4, rows, cols), dtype=np.float32)
+        else:
+            out[:] = 0.0
+        normal = np.zeros(2)
+        for pad, (adr, n) in enumerate(self._sensor_adr):
+            raw = data.sensordata[adr : adr + 3 * n]
+            out[pad, 0] = raw[:n][self._grid_index].reshape(rows, cols) * 1e3
+            slip = np.hypot(raw[n : 2 * n], raw[2 * n :])
+            out[pad, 3] = slip[self._grid_index].reshape(rows, cols) * 1e3
+        if data.ncon:
+            self._splat_shear(data, out, normal)
+        return out, normal
+
+    def _splat_shear(self, data, out, normal):
+        model = self.model
+        for i in range(data.ncon):
+            contact = data.contact[i]
+            g1, g2 = int(contact.geom1), int(contact.geom2)
+            if g1 not in self._pad_set and g2 not in self._pad_set:
+                continue
+            pad = self.pad_geoms.index(g1 if g1 in self._pad_set else g2)
+            mujoco.mj_contactForce(model, data, i, self._force)
+            frame = contact.frame.reshape(3, 3)
+            # Force on geom2 from geom1 in world; flip so it is the force the pad feels from the part.
+            world = frame.T @ self._force[:3]
+            if g2 in self._pad_set:
+                world = -world
+            body = self.pad_bodies[pad]
+            rot = data.xmat[body].reshape(3, 3)
+            local = rot.T @ world
+            normal[pad] += abs(local[2])
+            p = rot.T @ (contact.pos - data.xpos[body])
+            d2 = ((self._taxel_xy - p[:2]) ** 2).sum(-1)
+            weights = np.exp(-d2 / (2 * _SPLAT_SIGMA**2))
+            weights /= weights.sum() + 1e-9
+            out[pad, 1] += (SHEAR_COMPLIANCE_MM_PER_N * local[0]) * weights * weights.size / 4
+            out[pad, 2] += (SHEAR_COMPLIANCE_MM_PER_N * local[1]) * weights * weights.size / 4
+
+
+class PoseCamera:
+    """Multi-rate, latent, noisy, occludable 6D pose estimates of named bodies from a fixed camera.
+
+    Args:
+        model: the compiled model.
+        camera_pos: camera position in the world (ray origin).
+        targets: ``{name: (body_name, tag_site_name)}`` of the parts to track.
+        rate_hz: frame rate.
+        latency_s: delay between a frame's capture and its availability.
+        noise_std: standard deviation of the position noise, metres (per axis).
+        rotation_noise_std: standard deviation of the rotation noise, radians.
+    """
+
+    def __init__(self, model, camera_pos, targets, *, rate_hz=15.0, latency_s=0.05, noise_std=0.0,
+                 rotation_noise_std=0.0):
+        if not (isinstance(noise_std, (int, float)) and math.isfinite(noise_std) and 0 <= noise_std <= 0.05):
+            raise ValueError(f"vision noise_std must be a number in [0, 0.05] m, got {noise_std!r}")
+        if rate_hz <= 0 or latency_s < 0:
+            raise ValueError(f"vision rate_hz must be > 0 and latency_s >= 0, got {rate_hz}, {latency_s}")
+        self.model = model
+        self.camera_pos = np.asarray(camera_pos, float)
+        self.period = 1.0 / rate_hz
+        self.latency = latency_s
+        self.noise_std = float(noise_std)
+        self.rotation_noise_std = float(rotation_noise_std)
+        self.names = list(targets)
+        self._bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b, _ in targets.values()]
+        self._tags = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for _, s in targets.values()]
+        self._geomid = np.zeros(1, dtype=np.int32)
+        self._group = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)
+        self.reset(None, np.random.default_rng(0))
+
+    def reset(self, data, rng: np.random.Generator):
+        self.rng = rng
+        self._frames = collections.deque()
+        self._next_capture = 0.0
+        n = len(self.names)
+        self.estimate = np.zeros((n, 7))
+        self.estimate[:, 3] = 1.0
+        self.visible = np.zeros(n, dtype=bool)
+        self.frame_time = -math.inf
+        if data is not None:
+            self.update(data, data.time)
+
+    def is_visible(self, data, k: int) -> bool:
+        tag = data.site_xpos[self._tags[k]]
+        vec = tag - self.camera_pos
+        dist = float(np.linalg.norm(vec))
+        hit = mujoco.mj_ray(self.model, data, self.camera_pos, vec / dist, self._group, 1, self._bodies[k], self._geomid)
+        return hit < 0 or hit > dist - 1e-3
+
+    def _capture(self, data):
+        poses = np.zeros((len(self.names), 7))
+        visible = np.zeros(len(self.names), dtype=bool)
+        for k, body in enumerate(self._bodies):
+            visible[k] = self.is_visible(data, k)
+            pos = data.xpos[body] + self.rng.normal(0.0, self.noise_std, 3) if self.noise_std else data.xpos[body].copy()
+            quat = data.xquat[body].copy()
+            if self.rotation_noise_std:
+                quat = quat_mul(axis_angle_quat(self.rng.normal(0.0, self.rotation_noise_std, 3)), quat)
+            poses[k, :3], poses[k, 3:] = pos, quat
+        return poses, visible
+
+    def update(self, data, now: float) -> bool:
+        """Capture due frames and publish those whose latency has elapsed; True if a frame was published."""
+        while now + 1e-9 >= self._next_capture:
+            self._frames.append((self._next_capture, *self._capture(data)))
+            self._next_capture += self.period
+        published = False
+        while self._frames and self._frames[0][0] + self.latency <= now + 1e-9:
+            t, poses, visible = self._frames.popleft()
+            self.estimate[visible] = poses[visible]
+            self.visible = visible
+            self.frame_time = t
+            published = True
+        return published

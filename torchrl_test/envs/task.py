@@ -1,0 +1,316 @@
+"""The one-leg assembly task: initial states, skills with goals and termination functions, the
+paper's reward, success, and the policy step.
+
+A policy step is a bounded end-effector target relative to the current pose, a gripper command
+and the index of the skill the agent says it executes; the cell's 100 Hz controller runs it until
+the target is reached, a timeout, or a safety halt. After the step the task evaluates the
+skill's termination ``beta_z(s)`` (``skill_done``) and the reward
+``r = -r_penalty - d_z(s, g) + alpha * 1[beta_z(s)]`` with the skill's goal ``g`` (a 6D pose
+of the skill's relevant body, in :data:`torchrl_test.skills.GOAL_FIELDS` layout, expressed in
+the frame of the furniture top).
+
+Examples:
+    >>> import numpy as np
+    >>> from torchrl_test.envs.task import OneLegAssembly
+    >>> task = OneLegAssembly("square_table")
+    >>> task.reset(np.random.default_rng(0))
+    >>> result = task.step(np.zeros(7), skill=0)
+    >>> sorted(result)[:3]
+    ['diverged', 'reward', 'safety']
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+
+from torchrl_test.envs.cell import AssemblyCell, CellConfig
+from torchrl_test.envs.furniture import FurnitureSpec
+from torchrl_test.envs.geometry import angle_between, axis_angle_quat, quat_conj, quat_mul, quat_rotate, rotvec_of
+from torchrl_test.envs.scene import leg_geometry
+from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
+
+__all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM"]
+
+log = logging.getLogger(__name__)
+
+ACTION_DIM = 7
+PROPRIO_DIM = 16
+VISION_DIM = 16
+
+
+@dataclass
+class TaskConfig:
+    """Episode, action, reward and initial-state settings (SI units, radians)."""
+
+    max_steps: int = 80
+    max_translation: float = 0.06
+    max_rotation: float = math.pi / 2
+    r_penalty: float = 0.1
+    alpha: float = 5.0
+    top_x: tuple[float, float] = (-0.03, 0.03)
+    top_y: tuple[float, float] = (-0.10, -0.06)
+    top_yaw: tuple[float, float] = (-math.radians(15), math.radians(15))
+    rack_x: tuple[float, float] = (-0.06, 0.06)
+    rack_y: tuple[float, float] = (0.08, 0.12)
+    leg_yaw: tuple[float, float] = (-math.radians(45), math.radians(45))
+    success_position_tolerance: float = 0.005
+    success_angle_tolerance: float = math.radians(10)
+    depth_tolerance: float = 0.0005
+    cell: CellConfig = field(default_factory=CellConfig)
+
+
+def _to_frame(frame_pos, frame_quat, pos, quat):
+    inv = quat_conj(frame_quat)
+    return quat_rotate(inv, pos - frame_pos), quat_mul(inv, quat)
+
+
+class OneLegAssembly:
+    """The task over an :class:`~torchrl_test.envs.cell.AssemblyCell` (dm_control style: the
+    physics lives in the cell, the task defines episodes, goals and rewards).
+
+    Args:
+        furniture: registered name or spec.
+        embodiment: ``"floating"`` or ``"jaco"``.
+        config: a :class:`TaskConfig`.
+        pixels: also render ``pixels`` observations of ``pixels_size`` (height, width).
+    """
+
+    def __init__(self, furniture: str | FurnitureSpec = "square_table", embodiment: str = "floating",
+                 config: TaskConfig | None = None, *, pixels: bool = False, pixels_size=(84, 84)):
+        self.config = config or TaskConfig()
+        self.cell = AssemblyCell(furniture, embodiment, self.config.cell)
+        self.spec = self.cell.spec
+        self.pixels = pixels
+        self.pixels_size = tuple(pixels_size)
+        self._geo = leg_geometry(self.spec)
+        self._grasp_offset = None
+        self.steps = 0
+        self.skill = Skill.PICK
+
+    # -- episode -----------------------------------------------------------------------
+    def sample_initial_state(self, rng: np.random.Generator) -> dict:
+        c = self.config
+        u = lambda r: float(rng.uniform(*r))  # noqa: E731
+        return dict(top_xy=(u(c.top_x), u(c.top_y)), top_yaw=u(c.top_yaw), rack_xy=(u(c.rack_x), u(c.rack_y)),
+                    leg_yaw=u(c.leg_yaw))
+
+    def reset(self, rng: np.random.Generator, initial_state: dict | None = None) -> None:
+        self.initial_state = initial_state or self.sample_initial_state(rng)
+        self.cell.reset(rng, **self.initial_state)
+        self.steps = 0
+        self.skill = Skill.PICK
+        self.assembled = False
+
+    def decode_action(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Tool target pose and gripper command of a normalized action in ``[-1, 1]^7``."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"action contains NaN or inf: {action.tolist()}")
+        action = np.clip(action, -1.0, 1.0)
+        c, cell = self.config, self.cell
+        pos = cell.tcp_pos + action[:3] * c.max_translation
+        quat = quat_mul(axis_angle_quat(action[3:6] * c.max_rotation), cell.tcp_quat)
+        return pos, quat, float(action[6])
+
+    def encode_target(self, pos, quat, grip: float) -> np.ndarray:
+        """The normalized action that asks for tool target ``(pos, quat)`` (clipped to bounds)."""
+        c, cell = self.config, self.cell
+        delta = (np.asarray(pos) - cell.tcp_pos) / c.max_translation
+        rot = rotvec_of(quat_mul(quat, quat_conj(cell.tcp_quat))) / c.max_rotation
+        return np.clip(np.concatenate([delta, rot, [grip]]), -1.0, 1.0)
+
+    def step(self, action: np.ndarray, skill: int) -> dict:
+        """Run one policy step; returns reward, skill_done, success, terminated, truncated, safety."""
+        if not (isinstance(skill, (int, np.integer)) and 0 <= int(skill) < NUM_SKILLS):
+            raise ValueError(f"unknown skill index {skill!r}; skills are {dict(enumerate(SKILL_NAMES))}")
+        pos, quat, grip = self.decode_action(action)
+        self.skill = Skill(int(skill))
+        outcome = self.cell.move(pos, quat, grip)
+        self.steps += 1
+        diverged = outcome.reason == "diverged"
+        if diverged:
+            log.warning("physics diverged at policy step %d: %s; truncating the episode", self.steps, outcome.message)
+        self.assembled = self.is_success()
+        skill_done = self.skill_done(self.skill)
+        dropped = self.leg_dropped()
+        reward = self.reward(self.skill, skill_done)
+        return {
+            "reward": reward,
+            "skill_done": skill_done,
+            "success": self.assembled,
+            "terminated": self.assembled or dropped,
+            "truncated": diverged or self.steps >= self.config.max_steps,
+            "safety": int(outcome.safety),
+            "diverged": diverged,
+            "move": outcome.reason,
+            "ticks": outcome.ticks,
+        }
+
+    # -- geometry of the goals ---------------------------------------------------------
+    def top_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        pose = self.cell.body_pose(self.cell.top_body)
+        return pose[:3], pose[3:]
+
+    def hole_axis(self) -> np.ndarray:
+        return quat_rotate(self.cell.hole_pose[1], [0.0, 0.0, 1.0])
+
+    def tip_in_hole(self) -> np.ndarray:
+        """Leg tip position in the hole frame (z < 0 below the top's face)."""
+        hole_pos, hole_quat = self.cell.hole_pose
+        return quat_rotate(quat_conj(hole_quat), self.cell.data.xpos[self.cell.leg_body] - hole_pos)
+
+    def grasp_tool_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tool pose that grasps the leg where it is now: tool axis down the bar, closing across
+        the bar face nearest the current wrist heading."""
+        cell = self.cell
+        leg_pos, leg_quat = cell.body_pose(cell.leg_body)[:3], cell.body_pose(cell.leg_body)[3:]
+        grasp = leg_pos + quat_rotate(leg_quat, self._geo["grasp_pos"])
+        bar_quat = quat_mul(leg_quat, self._geo["bar_quat"])
+        # Tool frame: z = -bar axis; y across a face. Candidate twists every 90 degrees about the bar.
+        base = quat_mul(bar_quat, np.array([0.0, 1.0, 0.0, 0.0]))
+        best, best_cost = base, math.inf
+        for k in range(4):
+            cand = quat_mul(base, axis_angle_quat([0, 0, k * math.pi / 2]))
+            cost = abs(cell.driver.twist_of(cand))
+            if cost < best_cost:
+                best, best_cost = cand, cost
+        return grasp, best
+
+    def achieved(self) -> np.ndarray:
+        """The achieved state in goal layout, in the top frame."""
+        cell = self.cell
+        top_pos, top_quat = self.top_frame()
+        ee_pos, ee_quat = _to_frame(top_pos, top_quat, cell.tcp_pos, cell.tcp_quat)
+        leg = cell.body_pose(cell.leg_body)
+        leg_pos, leg_quat = _to_frame(top_pos, top_quat, leg[:3], leg[3:])
+        return np.concatenate([ee_pos, ee_quat, leg_pos, leg_quat, [cell.thread_depth], [cell.gripper_width]])
+
+    def goal(self, skill: int) -> np.ndarray:
+        """The task's goal for ``skill`` from the current true state, in goal layout (top frame)."""
+        cell, spec = self.cell, self.spec
+        skill = Skill(int(skill))
+        top_pos, top_quat = self.top_frame()
+        g = self.achieved()
+        hole_pos, hole_quat = cell.hole_pose
+        axis = quat_rotate(hole_quat, [0, 0, 1.0])
+        leg = cell.body_pose(cell.leg_body)
+        aligned = quat_mul(axis_angle_quat(np.cross(self.cell.leg_axis(), axis) /
+                                           max(1e-9, np.linalg.norm(np.cross(self.cell.leg_axis(), axis)))
+                                           * angle_between(self.cell.leg_axis(), axis)), leg[3:])
+
+        def put_leg(tip_world, quat_world):
+            p, q = _to_frame(top_pos, top_quat, tip_world, quat_world)
+            g[7:10], g[10:14] = p, q
+            # Keep the tool where a rigid grasp would carry it.
+            tool_in_leg = _to_frame(leg[:3], leg[3:], cell.tcp_pos, cell.tcp_quat)
+            ee_w = tip_world + quat_rotate(quat_world, tool_in_leg[0])
+            g[0:3], g[3:7] = _to_frame(top_pos, top_quat, ee_w, quat_mul(quat_world, tool_in_leg[1]))
+
+        if skill == Skill.PICK:
+            pos, quat = self.grasp_tool_pose() if not cell.grasped else (cell.tcp_pos, cell.tcp_quat)
+            g[0:3], g[3:7] = _to_frame(top_pos, top_quat, pos + [0, 0, 0.04], quat)
+            g[15] = spec.leg_width
+        elif skill == Skill.REACH:
+            put_leg(hole_pos + axis * 0.012, aligned)
+        elif skill == Skill.INSERT:
+            put_leg(hole_pos - axis * (spec.entry_depth + 0.0005), aligned)
+        elif skill == Skill.SCREW:
+            room = max(0.0, cell.wrist_twist + cell.config.wrist_limit)
+            depth = min(spec.thread_travel, cell.thread_depth + room * spec.thread_pitch / (2 * math.pi))
+            g[14] = depth
+            put_leg(hole_pos - axis * (spec.entry_depth + depth), aligned)
+        elif skill == Skill.ADJUST:
+            ready = quat_mul(axis_angle_quat([0, 0, cell.config.wrist_limit * 0.9 - cell.wrist_twist]), cell.tcp_quat)
+            g[3:7] = _to_frame(top_pos, top_quat, cell.tcp_pos, ready)[1]
+            g[15] = spec.leg_width
+        return g
+
+    # -- termination, reward, success --------------------------------------------------
+    def skill_done(self, skill: int) -> bool:
+        """The termination function ``beta_z(s)`` of ``skill`` on the current true state."""
+        cell, spec = self.cell, self.spec
+        skill = Skill(int(skill))
+        if skill == Skill.PICK:
+            rack_top = spec.thread_length * 0.6
+            return cell.grasped and cell.data.xpos[cell.leg_body][2] > rack_top + 0.01
+        if skill == Skill.REACH:
+            tip = self.tip_in_hole()
+            return (cell.grasped and math.hypot(tip[0], tip[1]) < 0.003 and 0.0 < tip[2] < 0.025
+                    and angle_between(cell.leg_axis(), self.hole_axis()) < math.radians(5))
+        if skill == Skill.INSERT:
+            return cell.engaged
+        if skill == Skill.SCREW:
+            out_of_room = cell.grasped and cell.wrist_twist < -cell.config.wrist_limit + math.radians(15)
+            return self.thread_complete() or (cell.engaged and out_of_room)
+        # ADJUST: a fresh grasp with room to twist.
+        return cell.grasped and cell.wrist_twist > cell.config.wrist_limit - math.radians(25)
+
+    def thread_complete(self) -> bool:
+        return self.cell.engaged and self.cell.thread_depth >= self.spec.thread_travel - self.config.depth_tolerance
+
+    def is_success(self) -> bool:
+        """Leg within tolerance of the assembled pose (tip on the hole axis at full depth, axis
+        aligned) and the thread fully driven."""
+        if not self.thread_complete():
+            return False
+        c, spec = self.config, self.spec
+        tip = self.tip_in_hole()
+        target_depth = -(spec.entry_depth + spec.thread_travel)
+        error = math.sqrt(tip[0] ** 2 + tip[1] ** 2 + (tip[2] - target_depth) ** 2)
+        return (error < c.success_position_tolerance
+                and angle_between(self.cell.leg_axis(), self.hole_axis()) < c.success_angle_tolerance)
+
+    def leg_dropped(self) -> bool:
+        """The leg left the work area (fell off the surface): the episode cannot be recovered."""
+        pos = self.cell.data.xpos[self.cell.leg_body]
+        return bool(pos[2] < -0.02 or np.abs(pos[:2]).max() > 0.4)
+
+    def reward(self, skill: int, skill_done: bool) -> float:
+        g = torch.as_tensor(self.goal(skill))
+        s = torch.as_tensor(self.achieved())
+        c = self.config
+        return float(goal_reward(s, g, int(skill), r_penalty=c.r_penalty, alpha=c.alpha,
+                                 reached=torch.tensor(skill_done)))
+
+    # -- observations ------------------------------------------------------------------
+    def observation(self) -> dict[str, np.ndarray]:
+        """Proprio (100 Hz, current), tactile (last 30 Hz frame), vision (last 15 Hz frame past
+        its latency) and optional pixels."""
+        cell = self.cell
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(cell.model, cell.data, mujoco.mjtObj.mjOBJ_SITE, cell.tcp_site, vel, 0)
+        proprio = np.concatenate([cell.tcp_pos, cell.tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force])
+        cam = cell.camera
+        vision = np.concatenate([cam.estimate[0], cam.estimate[1], cam.visible.astype(np.float64)])
+        obs = {
+            "proprio": proprio.astype(np.float32),
+            "vision": vision.astype(np.float32),
+            "tactile": cell.tactile_image.copy(),
+        }
+        if self.pixels:
+            h, w = self.pixels_size
+            obs["pixels"] = np.ascontiguousarray(cell.render(width=w, height=h).transpose(2, 0, 1))
+        return obs
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Privileged truth: 6D poses of the parts (world), thread depth, the achieved state."""
+        cell = self.cell
+        return {
+            "leg_pose": cell.body_pose(cell.leg_body).astype(np.float32),
+            "top_pose": cell.body_pose(cell.top_body).astype(np.float32),
+            "thread_depth": np.array([cell.thread_depth], dtype=np.float32),
+            "achieved": self.achieved().astype(np.float32),
+        }
+
+    @property
+    def tactile_shape(self) -> tuple[int, ...]:
+        return tuple(self.cell.tactile_image.shape)
+

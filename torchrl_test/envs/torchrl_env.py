@@ -1,0 +1,168 @@
+"""TorchRL interface of the one-leg assembly: :class:`FurnitureEnv`.
+
+Keys (the contract every later stage reads):
+
+- inputs: ``"action"`` (7 floats in [-1, 1]: position delta, rotation vector, gripper) and
+  ``"skill"`` (the index of the skill being executed, see :class:`torchrl_test.skills.Skill`);
+- observations: ``("observation", "proprio" | "vision" | "tactile" [| "pixels"])``;
+- privileged truth, never needed by a policy: ``("state", "leg_pose" | "top_pose" |
+  "thread_depth" | "achieved")``;
+- ``"goal"`` (the current skill's goal in goal layout), ``"skill_done"``, ``"success"``,
+  ``"safety"`` (a :class:`~torchrl_test.envs.safety.SafetyRule` index), ``"diverged"``,
+  ``"timestep"``, plus ``"reward"``, ``"done"``, ``"terminated"``, ``"truncated"`` under
+  ``"next"`` after a step.
+
+Examples:
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> from torchrl_test.envs import FurnitureEnv
+    >>> env = FurnitureEnv("square_table", seed=0)
+    >>> check_env_specs(env, seed=0)
+    >>> td = env.rollout(3)
+    >>> td["next", "observation", "tactile"].shape
+    torch.Size([3, 2, 4, 9, 7])
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
+from torchrl_test.envs.safety import SafetyRule
+from torchrl_test.envs.task import ACTION_DIM, PROPRIO_DIM, VISION_DIM, OneLegAssembly, TaskConfig
+from torchrl_test.skills import GOAL_DIM, NUM_SKILLS, SKILL_NAMES
+
+__all__ = ["FurnitureEnv"]
+
+
+class FurnitureEnv(EnvBase):
+    """One-leg furniture assembly with tactile sensing, as a TorchRL environment.
+
+    Args:
+        furniture: registered furniture name (``"square_table"``, ``"stool"``, or one of
+            :func:`~torchrl_test.envs.furniture.register_furniture`) or a spec.
+        embodiment: ``"floating"`` (default, fastest) or ``"jaco"``.
+        vision_noise: standard deviation of the camera's position estimate, metres.
+        pixels: add ``("observation", "pixels")`` RGB frames of ``pixels_size``.
+        max_steps: policy steps per episode.
+        task_config: full :class:`~torchrl_test.envs.task.TaskConfig` (``vision_noise`` and
+            ``max_steps`` override it).
+        seed: seed of the initial-state and sensor-noise generator.
+        initial_states: optional fixed list of initial states (see
+            :meth:`OneLegAssembly.sample_initial_state`), consumed in order at each reset, so
+            that several methods meet the same episodes.
+    """
+
+    batch_locked = True
+
+    def __init__(self, furniture: str | FurnitureSpec = "square_table", embodiment: str = "floating", *,
+                 vision_noise: float | None = None, pixels: bool = False, pixels_size=(84, 84),
+                 max_steps: int | None = None, task_config: TaskConfig | None = None, seed: int | None = None,
+                 initial_states: list[dict] | None = None, device="cpu"):
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.furniture = get_furniture(furniture)
+        config = task_config or TaskConfig()
+        if vision_noise is not None:
+            config.cell.vision_noise = vision_noise
+        if max_steps is not None:
+            if max_steps < 1:
+                raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+            config.max_steps = max_steps
+        self.task = OneLegAssembly(self.furniture, embodiment, config, pixels=pixels, pixels_size=pixels_size)
+        self.embodiment = embodiment
+        self.initial_states = list(initial_states) if initial_states is not None else None
+        self._episode = 0
+        self._make_specs()
+        self._rng = np.random.default_rng(seed)
+
+    def _make_specs(self) -> None:
+        task = self.task
+        obs = Composite(
+            proprio=Unbounded(shape=(PROPRIO_DIM,)),
+            vision=Unbounded(shape=(VISION_DIM,)),
+            tactile=Unbounded(shape=task.tactile_shape),
+        )
+        if task.pixels:
+            h, w = task.pixels_size
+            obs["pixels"] = Bounded(0, 255, shape=(3, h, w), dtype=torch.uint8)
+        state = Composite(
+            leg_pose=Unbounded(shape=(7,)),
+            top_pose=Unbounded(shape=(7,)),
+            thread_depth=Unbounded(shape=(1,)),
+            achieved=Unbounded(shape=(GOAL_DIM,)),
+        )
+        flag = lambda: Categorical(2, shape=(1,), dtype=torch.bool)  # noqa: E731
+        self.observation_spec = Composite(
+            observation=obs,
+            state=state,
+            goal=Unbounded(shape=(GOAL_DIM,)),
+            skill_done=flag(),
+            success=flag(),
+            diverged=flag(),
+            safety=Categorical(len(SafetyRule), shape=(1,), dtype=torch.int64),
+            timestep=Unbounded(shape=(), dtype=torch.int64),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(ACTION_DIM,))
+        self.full_action_spec["skill"] = Categorical(NUM_SKILLS, shape=(), dtype=torch.int64)
+        self.reward_spec = Unbounded(shape=(1,))
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag())
+
+    # -- EnvBase API ---------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def _observe(self, skill: int, **flags) -> TensorDict:
+        task = self.task
+        obs = {k: torch.from_numpy(v) for k, v in task.observation().items()}
+        state = {k: torch.from_numpy(v) for k, v in task.state().items()}
+        out = {
+            "observation": obs,
+            "state": state,
+            "goal": torch.from_numpy(task.goal(skill).astype(np.float32)),
+            "timestep": torch.tensor(task.steps),
+        }
+        for key, value in flags.items():
+            out[key] = torch.tensor([value], dtype=torch.int64 if key == "safety" else torch.bool)
+        return TensorDict(out, batch_size=[], device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        initial = None
+        if self.initial_states is not None:
+            if self._episode >= len(self.initial_states):
+                raise IndexError(f"all {len(self.initial_states)} fixed initial states have been used")
+            initial = self.initial_states[self._episode]
+        self._episode += 1
+        self.task.reset(self._rng, initial)
+        return self._observe(0, skill_done=False, success=False, diverged=False, safety=0,
+                             done=False, terminated=False, truncated=False)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action", None)
+        if action is None:
+            raise KeyError("FurnitureEnv.step: the input tensordict has no 'action' key")
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"'action' must have shape ({ACTION_DIM},), got {tuple(action.shape)}")
+        if not torch.isfinite(action).all():
+            raise ValueError(f"'action' contains NaN or inf: {action.tolist()}")
+        skill = tensordict.get("skill", None)
+        if skill is None:
+            raise KeyError(f"FurnitureEnv.step: the input tensordict has no 'skill' key (one of {SKILL_NAMES})")
+        skill = int(skill.reshape(-1)[0])
+        if not 0 <= skill < NUM_SKILLS:
+            raise ValueError(f"unknown skill index {skill}; skills are {dict(enumerate(SKILL_NAMES))}")
+        result = self.task.step(action.detach().cpu().numpy(), skill)
+        out = self._observe(
+            skill, skill_done=result["skill_done"], success=result["success"], diverged=result["diverged"],
+            safety=result["safety"], terminated=result["terminated"], truncated=result["truncated"],
+            done=result["terminated"] or result["truncated"],
+        )
+        out["reward"] = torch.tensor([result["reward"]], dtype=torch.float32)
+        return out
+
+    # -- conveniences --------------------------------------------------------------------
+    def render(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """An RGB frame of the cell from the fixed camera."""
+        return self.task.cell.render(width=width, height=height)

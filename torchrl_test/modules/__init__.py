@@ -16,7 +16,11 @@ from torchrl_test.modules.skill_transformer import (
     resolve_device,
 )
 from torchrl_test.modules.tokenizers import PixelTokenizer, TactileTokenizer, VectorTokenizer
-from torchrl_test.modules.transformer import CausalSelfAttention, CausalTransformer, TransformerBlock
+from torchrl_test.modules.transformer import (
+    CausalSelfAttention,
+    CausalTransformer,
+    TransformerBlock,
+)
 
 __all__ = [
     "CausalSelfAttention",

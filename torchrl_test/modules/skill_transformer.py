@@ -28,7 +28,12 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import (
+    InteractionType,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
 from torch import nn
 from torch.distributions import MultivariateNormal
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal
@@ -38,7 +43,6 @@ from torchrl_test.modules.tokenizers import (
     PixelTokenizer,
     TactileTokenizer,
     VectorTokenizer,
-    check_feature_shape,
 )
 from torchrl_test.modules.transformer import CausalTransformer
 from torchrl_test.skills import NUM_SKILLS

@@ -1,0 +1,439 @@
+"""Offline training on :class:`torchrl.trainers.Trainer`: buffer batches instead of a collector.
+
+:class:`OfflineBatches` is the small iterable the Trainer iterates in place of a data collector;
+:func:`make_offline_trainer` assembles a Trainer with AdamW, linear warmup (then cosine decay),
+gradient clipping, a logger, a progress bar, an evaluation hook point and checkpoints
+(:func:`save_checkpoint` / :func:`load_checkpoint`, loadable with ``weights_only=True``).
+
+Examples:
+    >>> import torch
+    >>> from torchrl_test.trainers.offline import WarmupCosine
+    >>> schedule = WarmupCosine(warmup_steps=10, total_steps=100, min_ratio=0.1)
+    >>> [round(schedule(s), 2) for s in (0, 9, 10, 100)]
+    [0.1, 1.0, 1.0, 0.1]
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import pathlib
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.trainers import DefaultOptimizationStepper, LRSchedulerHook, Trainer
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CheckpointError",
+    "CheckpointHook",
+    "EvaluationHook",
+    "OfflineBatches",
+    "WarmupCosine",
+    "load_checkpoint",
+    "make_logger",
+    "make_offline_trainer",
+    "make_optimizer",
+    "save_checkpoint",
+]
+
+CHECKPOINT_FORMAT = "torchrl_test.trainer_checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class OfflineBatches:
+    """Iterable of ``num_batches`` batches sampled from an offline buffer, for ``Trainer(collector=...)``.
+
+    Args:
+        buffer: anything with ``sample()`` returning a batch (a TorchRL replay buffer, a window
+            sampler such as :class:`~torchrl_test.trainers.ContextWindows`). If it has
+            ``set_rng``, it samples from this object's generator, whose state is checkpointed.
+        num_batches: batches in a full run.
+
+    Keyword Args:
+        seed: seed of the sampling generator (the Trainer's ``seed`` re-seeds it).
+        device: where batches are sent.
+
+    Iterating yields the batches not yet consumed, so a Trainer restored from a checkpoint
+    continues where the run stopped.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> from torchrl_test.trainers import ContextWindows
+        >>> source = OfflineBatches(ContextWindows(synthetic_trajectories(2), 5, 3), num_batches=2)
+        >>> [b.batch_size for b in source]
+        [torch.Size([3, 5]), torch.Size([3, 5])]
+    """
+
+    init_random_frames = 0
+
+    def __init__(
+        self,
+        buffer,
+        num_batches: int,
+        *,
+        seed: int = 0,
+        device: str | torch.device | None = None,
+    ) -> None:
+        if not callable(getattr(buffer, "sample", None)):
+            raise TypeError(f"OfflineBatches needs a buffer with sample(), got {type(buffer).__name__}")
+        self.buffer = buffer
+        self.num_batches = int(num_batches)
+        self.device = device
+        self.generator = torch.Generator()
+        self.generator.manual_seed(seed)
+        if callable(getattr(buffer, "set_rng", None)):
+            buffer.set_rng(self.generator)
+        self.batches_done = 0
+
+    def __len__(self) -> int:
+        return self.num_batches
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        while self.batches_done < self.num_batches:
+            batch = self.buffer.sample()
+            if self.device is not None:
+                batch = batch.to(self.device)
+            self.batches_done += 1
+            yield batch
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """Re-seed the sampling generator (called by ``Trainer(seed=...)``)."""
+        self.generator.manual_seed(seed)
+        return seed
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"batches_done": self.batches_done, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        self.batches_done = int(state_dict["batches_done"])
+        self.generator.set_state(state_dict["generator"])
+
+    def shutdown(self) -> None:
+        """Nothing to release (the Trainer calls this at the end of training)."""
+
+
+class WarmupCosine:
+    """Learning-rate factor: linear warmup to 1 over ``warmup_steps``, then cosine decay to ``min_ratio``.
+
+    With ``total_steps=None`` the factor stays at 1 after warmup. Warmup starts at
+    ``1 / warmup_steps``. A plain object (not a closure) so the scheduler's state is saved.
+
+    Examples:
+        >>> WarmupCosine(warmup_steps=0)(5)
+        1.0
+    """
+
+    def __init__(self, warmup_steps: int = 0, total_steps: int | None = None, min_ratio: float = 0.0) -> None:
+        self.warmup_steps = int(warmup_steps)
+        self.total_steps = None if total_steps is None else int(total_steps)
+        self.min_ratio = float(min_ratio)
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup_steps:
+            return (step + 1) / self.warmup_steps
+        if self.total_steps is None or self.total_steps <= self.warmup_steps:
+            return 1.0
+        progress = min(1.0, (step - self.warmup_steps) / (self.total_steps - self.warmup_steps))
+        return self.min_ratio + (1.0 - self.min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def make_optimizer(module: nn.Module, lr: float = 3e-4, weight_decay: float = 0.1, betas=(0.9, 0.95)) -> torch.optim.AdamW:
+    """AdamW over ``module``'s parameters; weight decay only on matrices (not biases, norms, scalars).
+
+    Examples:
+        >>> opt = make_optimizer(torch.nn.Linear(3, 2), lr=1e-3)
+        >>> [len(g["params"]) for g in opt.param_groups]
+        [1, 1]
+    """
+    decay, no_decay = [], []
+    for param in module.parameters():
+        if param.requires_grad:
+            (decay if param.ndim >= 2 else no_decay).append(param)
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas))
+
+
+def make_logger(backend: str | None, log_dir: str | pathlib.Path, exp_name: str) -> Logger | None:
+    """A TorchRL logger: ``"csv"`` (default, no dependency), ``"tensorboard"``, ``"wandb"`` or ``"none"``.
+
+    Examples:
+        >>> make_logger("none", "logs", "run") is None
+        True
+    """
+    backend = (backend or "none").lower()
+    if backend == "none":
+        return None
+    if backend == "csv":
+        return CSVLogger(exp_name=exp_name, log_dir=str(log_dir))
+    if backend == "tensorboard":
+        if importlib.util.find_spec("tensorboard") is None:
+            raise ImportError("logger 'tensorboard' needs the tensorboard package: pip install 'torchrl_test[tensorboard]'")
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
+    if backend == "wandb":
+        if importlib.util.find_spec("wandb") is None:
+            raise ImportError("logger 'wandb' needs the wandb package: pip install 'torchrl_test[wandb]'")
+        from torchrl.record.loggers import WandbLogger
+
+        return WandbLogger(exp_name=exp_name, save_dir=str(log_dir))
+    raise ValueError(f"unknown logger backend {backend!r}; choose csv, tensorboard, wandb or none")
+
+
+class CheckpointError(RuntimeError):
+    """A file that is not a torchrl_test checkpoint, or one written for another configuration."""
+
+
+def _canonical(config: Mapping | None) -> str:
+    return json.dumps(config or {}, sort_keys=True, default=str)
+
+
+def save_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping | None = None) -> pathlib.Path:
+    """Write the trainer's state (loss module, optimizer, scheduler, sampler, counters) and RNG state.
+
+    ``config`` (a JSON-serialisable mapping, e.g. the model and loss configuration) is stored so
+    :func:`load_checkpoint` can refuse a checkpoint of another configuration. The file is written
+    atomically and loads with ``torch.load(path, weights_only=True)``.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "config": _canonical(config),
+        "trainer": trainer.state_dict(),
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        },
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping | None = None) -> dict:
+    """Restore a :func:`save_checkpoint` file into ``trainer`` (and the global RNG); returns the payload.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: not a torchrl_test checkpoint, or saved with a different ``config``.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # torch raises several types for a non-checkpoint file
+        raise CheckpointError(f"{path} is not a torchrl_test checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a torchrl_test checkpoint (no {CHECKPOINT_FORMAT!r} header)")
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {payload.get('version')}, expected {CHECKPOINT_VERSION}")
+    saved, current = json.loads(payload["config"]), json.loads(_canonical(config))
+    if saved != current:
+        differ = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+        raise CheckpointError(
+            f"{path} was saved with another configuration (differs in {differ}): saved {saved}, current {current}"
+        )
+    try:
+        trainer.load_state_dict(payload["trainer"])
+    except (KeyError, RuntimeError, ValueError) as err:
+        raise CheckpointError(f"{path} does not match this trainer: {err}") from err
+    torch.set_rng_state(payload["rng"]["torch"])
+    if payload["rng"]["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(payload["rng"]["cuda"])
+    return payload
+
+
+class CheckpointHook:
+    """Save a checkpoint every ``interval`` batches (``0``: only at the end) and when training ends.
+
+    Examples:
+        >>> CheckpointHook("ckpt.pt", interval=10).interval
+        10
+    """
+
+    def __init__(self, path: str | pathlib.Path, interval: int = 0, config: Mapping | None = None) -> None:
+        self.path = pathlib.Path(path)
+        self.interval = int(interval)
+        self.config = config
+        self.trainer: Trainer | None = None
+        self.batches = 0
+
+    def __call__(self) -> None:
+        self.batches += 1
+        if self.interval and self.batches % self.interval == 0:
+            self.save()
+
+    def save(self) -> None:
+        save_checkpoint(self.trainer, self.path, self.config)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"batches": self.batches}
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        self.batches = int(state_dict["batches"])
+
+    def register(self, trainer: Trainer, name: str = "checkpoint") -> None:
+        self.trainer = trainer
+        trainer.register_op("post_steps", self)
+        trainer.register_op("shutdown", self.save)
+        trainer.register_module(name, self)
+
+
+class EvaluationHook:
+    """Periodic evaluation: every ``interval`` batches, log ``evaluate()``'s metrics under ``eval/``.
+
+    ``evaluate`` is any zero-argument callable returning a mapping of scalars (the evaluation
+    issue plugs its rollouts in here). It runs without gradients, in evaluation mode of
+    ``module`` when given, and inside :func:`torch.random.fork_rng`, so evaluating does not change
+    the training curve.
+
+    Examples:
+        >>> EvaluationHook(lambda: {"success": 1.0}, interval=5).interval
+        5
+    """
+
+    def __init__(self, evaluate: Callable[[], Mapping[str, float]], interval: int, module: nn.Module | None = None) -> None:
+        if interval < 1:
+            raise ValueError(f"interval must be >= 1, got {interval}")
+        self.evaluate = evaluate
+        self.interval = int(interval)
+        self.module = module
+        self.batches = 0
+
+    def __call__(self, batch: TensorDictBase | None = None) -> dict[str, float] | None:
+        self.batches += 1
+        if self.batches % self.interval:
+            return None
+        was_training = self.module.training if self.module is not None else None
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            if self.module is not None:
+                self.module.eval()
+            try:
+                metrics = self.evaluate()
+            finally:
+                if self.module is not None:
+                    self.module.train(was_training)
+        return {f"eval/{k}": float(v) for k, v in metrics.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"batches": self.batches}
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        self.batches = int(state_dict["batches"])
+
+    def register(self, trainer: Trainer, name: str = "evaluation") -> None:
+        trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)
+
+
+class _DetachedStepper(DefaultOptimizationStepper):
+    """TorchRL's default step (sum of ``loss_*``, backward, clip, step), returning detached values."""
+
+    def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        return super().step(trainer, sub_batch).detach()
+
+
+class _LearningRateLog:
+    """Log the learning rate (and the summed loss in the progress bar) after each batch."""
+
+    def __init__(self, optimizer: torch.optim.Optimizer) -> None:
+        self.optimizer = optimizer
+
+    def __call__(self, optim_steps: int, average_losses: TensorDictBase | None) -> dict:
+        out = {"lr": self.optimizer.param_groups[0]["lr"], "log_pbar": True}
+        if average_losses is not None:
+            losses = [v for k, v in average_losses.items() if k.startswith("loss_") and v.ndim == 0]
+            out["loss"] = float(sum(losses)) if losses else float("nan")
+        return out
+
+
+def make_offline_trainer(
+    loss_module: nn.Module,
+    buffer,
+    *,
+    num_batches: int,
+    frames_per_batch: int | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    lr: float = 3e-4,
+    weight_decay: float = 0.1,
+    betas=(0.9, 0.95),
+    warmup_steps: int = 100,
+    min_lr_ratio: float = 0.1,
+    clip_norm: float | None = 1.0,
+    optim_steps_per_batch: int = 1,
+    logger: Logger | None = None,
+    log_interval: int = 1,
+    progress_bar: bool = True,
+    seed: int = 0,
+    device: str | torch.device | None = None,
+    checkpoint_path: str | pathlib.Path | None = None,
+    checkpoint_interval: int = 0,
+    config: Mapping | None = None,
+    evaluate: Callable[[], Mapping[str, float]] | None = None,
+    eval_interval: int = 0,
+    eval_module: nn.Module | None = None,
+) -> Trainer:
+    """A :class:`torchrl.trainers.Trainer` that trains ``loss_module`` on ``num_batches`` buffer batches.
+
+    Each batch gets ``optim_steps_per_batch`` optimiser steps (2 for
+    ``TESTLoss(mode="alternating")``: an STM then a TEPO step, as Algorithm 1). The learning rate
+    follows :class:`WarmupCosine` over all optimiser steps. ``frames_per_batch`` (what the Trainer
+    counts per batch; default ``buffer.batch_size * buffer.context_length``) sets the progress bar
+    and ``log_interval`` (in batches). Resume with :func:`load_checkpoint` before ``train()``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_test.objectives import STMLoss
+        >>> from torchrl_test.trainers import ContextWindows
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> net = TensorDictModule(torch.nn.Linear(16, 5), in_keys=[("observation", "proprio")], out_keys=["skill_logits"])
+        >>> buffer = ContextWindows(synthetic_trajectories(2), context_length=4, batch_size=8)
+        >>> trainer = make_offline_trainer(STMLoss(net), buffer, num_batches=3, progress_bar=False, warmup_steps=1)
+        >>> trainer.train()
+        >>> trainer.collector.batches_done
+        3
+    """
+    if frames_per_batch is None:
+        try:
+            frames_per_batch = int(buffer.batch_size) * int(getattr(buffer, "context_length", 1))
+        except (AttributeError, TypeError) as err:
+            raise ValueError("pass frames_per_batch: it cannot be read from the buffer") from err
+    source = OfflineBatches(buffer, num_batches, seed=seed, device=device)
+    if optimizer is None:
+        optimizer = make_optimizer(loss_module, lr=lr, weight_decay=weight_decay, betas=betas)
+    trainer = Trainer(
+        collector=source,
+        total_frames=num_batches * frames_per_batch,
+        frame_skip=1,
+        optim_steps_per_batch=optim_steps_per_batch,
+        loss_module=loss_module,
+        optimizer=optimizer,
+        optimization_stepper=_DetachedStepper(),
+        logger=logger,
+        clip_grad_norm=True,
+        clip_norm=clip_norm,
+        progress_bar=progress_bar,
+        seed=seed,
+        log_interval=max(0, log_interval * frames_per_batch - 1),
+    )
+    schedule = WarmupCosine(warmup_steps, num_batches * optim_steps_per_batch, min_lr_ratio)
+    LRSchedulerHook(torch.optim.lr_scheduler.LambdaLR(optimizer, schedule), interval="optim").register(trainer)
+    trainer.register_op("post_optim_complete_log", _LearningRateLog(optimizer))
+    if evaluate is not None and eval_interval:
+        EvaluationHook(evaluate, eval_interval, module=eval_module).register(trainer)
+    if checkpoint_path is not None:
+        CheckpointHook(checkpoint_path, checkpoint_interval, config).register(trainer)
+    return trainer

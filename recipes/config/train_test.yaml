@@ -1,0 +1,70 @@
+# Offline training of TEST (STM + TEPO heads on the tactile skill transformer).
+#   python -m recipes.train_test                                  # synthetic data, defaults
+#   python -m recipes.train_test dataset=/path/to/dataset train.num_batches=20000
+#   python -m recipes.train_test resume=true                      # continue from checkpoint.path
+#   python -m recipes.train_test model.modalities=[proprio,vision]   # the w/o-TEPO ablation
+seed: 0
+device: auto                 # auto | cpu | cuda
+dataset: synthetic           # a dataset directory (torchrl_test.data.load_dataset) or "synthetic"
+synthetic:
+  num_episodes: 64
+run_dir: outputs/train_test  # logs and checkpoint go here
+
+data:
+  context_length: 10         # H steps per window
+  batch_size: 64             # windows per batch
+
+model:
+  modalities: [proprio, vision, tactile]   # one token each per step, in this order
+  embed_dim: 128
+  num_layers: 3
+  num_heads: 4
+  dropout: 0.1
+  max_timestep: 1024
+  rtg_scale: 0.01
+  modality_dropout: 0.1      # train-time probability of masking a modality for a window
+  drop_modalities: []        # always masked (e.g. a failed sensor)
+  ensemble_size: 5           # K TEPO heads
+  covariance: diag           # diag | full
+  distribution: normal       # normal | tanh_normal (diag only)
+
+loss:
+  mode: joint                # joint | alternating (Algorithm 1: an STM then a TEPO step per batch)
+  stm_coef: 1.0
+  lambda_init: 0.01          # entropy weight lambda
+  learn_lambda: false
+  target_entropy: auto       # auto = -action_dim
+  label_smoothing: 0.0
+  functional: true
+
+optim:
+  lr: 3.0e-4
+  weight_decay: 0.1
+  betas: [0.9, 0.95]
+  warmup_steps: 200
+  min_lr_ratio: 0.1
+  clip_norm: 1.0
+
+train:
+  num_batches: 2000
+  progress_bar: true
+  compile: false             # torch.compile the transformer backbone
+
+logger:
+  backend: csv               # csv | tensorboard | wandb | none
+  log_dir: ${run_dir}/logs
+  exp_name: train_test
+  log_interval: 10           # batches
+
+checkpoint:
+  path: ${run_dir}/checkpoint.pt
+  interval: 500              # batches (0: only at the end)
+resume: false
+
+eval_interval: 0             # batches between evaluations (the evaluation issue plugs in here)
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra
+  job:
+    chdir: false

@@ -1,0 +1,103 @@
+"""Train TEST offline: ``python -m recipes.train_test [hydra overrides]``.
+
+Reads a dataset (or builds synthetic trajectories), cuts it into context windows, builds the
+TEST model and its loss, and trains them on :class:`torchrl.trainers.Trainer`. Configuration:
+``recipes/config/train_test.yaml``; ``resume=true`` continues from the checkpoint.
+"""
+
+from __future__ import annotations
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.modules import TESTModel, resolve_device
+from torchrl_test.objectives import TESTLoss
+from torchrl_test.trainers import ContextWindows, load_checkpoint, make_logger, make_offline_trainer
+
+
+def load_steps(cfg: DictConfig):
+    """The flat [N] dataset of steps: the one place where the dataset is read."""
+    if cfg.dataset == "synthetic":
+        return synthetic_trajectories(cfg.synthetic.num_episodes, seed=cfg.seed)
+    from torchrl_test.data import load_dataset  # the dataset issue's loader
+
+    return load_dataset(cfg.dataset)[:]
+
+
+def train(cfg: DictConfig):
+    device = resolve_device(cfg.device)
+    windows = ContextWindows(load_steps(cfg), cfg.data.context_length, cfg.data.batch_size)
+
+    m = cfg.model
+    model = TESTModel.from_example(
+        windows[torch.arange(2)],
+        modalities=list(m.modalities),
+        embed_dim=m.embed_dim,
+        num_layers=m.num_layers,
+        num_heads=m.num_heads,
+        dropout=m.dropout,
+        context_length=cfg.data.context_length,
+        max_timestep=m.max_timestep,
+        rtg_scale=m.rtg_scale,
+        modality_dropout=m.modality_dropout,
+        drop_modalities=list(m.drop_modalities),
+        ensemble_size=m.ensemble_size,
+        covariance=m.covariance,
+        seed=cfg.seed,
+        device=device,
+    )
+    if cfg.train.compile:
+        model.encoder.backbone.compile()
+
+    target_entropy = cfg.loss.target_entropy
+    loss = TESTLoss(
+        model.make_actor(m.distribution, ensemble=True),
+        mode=cfg.loss.mode,
+        stm_coef=cfg.loss.stm_coef,
+        label_smoothing=cfg.loss.label_smoothing,
+        lambda_init=cfg.loss.lambda_init,
+        learn_lambda=cfg.loss.learn_lambda,
+        target_entropy=target_entropy if target_entropy == "auto" else float(target_entropy),
+        functional=cfg.loss.functional,
+    )
+
+    # What a checkpoint must agree with to be resumed (not the run length or the logging).
+    config = OmegaConf.to_container(OmegaConf.masked_copy(cfg, ["dataset", "data", "model", "loss", "optim"]))
+    trainer = make_offline_trainer(
+        loss,
+        windows,
+        num_batches=cfg.train.num_batches,
+        lr=cfg.optim.lr,
+        weight_decay=cfg.optim.weight_decay,
+        betas=tuple(cfg.optim.betas),
+        warmup_steps=cfg.optim.warmup_steps,
+        min_lr_ratio=cfg.optim.min_lr_ratio,
+        clip_norm=cfg.optim.clip_norm,
+        optim_steps_per_batch=2 if cfg.loss.mode == "alternating" else 1,
+        logger=make_logger(cfg.logger.backend, cfg.logger.log_dir, cfg.logger.exp_name),
+        log_interval=cfg.logger.log_interval,
+        progress_bar=cfg.train.progress_bar,
+        seed=cfg.seed,
+        device=device,
+        checkpoint_path=cfg.checkpoint.path,
+        checkpoint_interval=cfg.checkpoint.interval,
+        config=config,
+        evaluate=None,  # the evaluation issue provides the rollout metrics
+        eval_interval=cfg.eval_interval,
+    )
+    if cfg.resume:
+        load_checkpoint(trainer, cfg.checkpoint.path, config)
+
+    trainer.train()
+    return trainer
+
+
+@hydra.main(config_path="config", config_name="train_test", version_base=None)
+def main(cfg: DictConfig) -> None:
+    train(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,179 @@
+"""Offline training on torchrl's Trainer: logs, checkpoints, resume, evaluation hook, windows."""
+
+import pytest
+import torch
+
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.modules import TESTModel
+from torchrl_test.objectives import TESTLoss
+from torchrl_test.trainers import (
+    CheckpointError,
+    ContextWindows,
+    WarmupCosine,
+    load_checkpoint,
+    make_logger,
+    make_offline_trainer,
+    save_checkpoint,
+)
+
+H, B, BATCHES = 4, 8, 6
+CONFIG = {"model": "tiny"}
+
+
+@pytest.fixture(scope="module")
+def steps():
+    return synthetic_trajectories(3, seed=0)
+
+
+def build(steps, tmp_path, *, mode="joint", logger=True, evaluate=None, checkpoint_interval=0, config=CONFIG):
+    windows = ContextWindows(steps, H, B)
+    model = TESTModel.from_example(
+        windows[torch.arange(2)], embed_dim=16, num_layers=1, num_heads=2, context_length=H, ensemble_size=2, seed=0
+    )
+    loss = TESTLoss(model.make_actor(ensemble=True), mode=mode)
+    trainer = make_offline_trainer(
+        loss,
+        windows,
+        num_batches=BATCHES,
+        warmup_steps=2,
+        lr=1e-3,
+        optim_steps_per_batch=2 if mode == "alternating" else 1,
+        logger=make_logger("csv", tmp_path / "logs", "run") if logger else None,
+        progress_bar=False,
+        seed=0,
+        checkpoint_path=tmp_path / "ckpt.pt",
+        checkpoint_interval=checkpoint_interval,
+        config=config,
+        evaluate=evaluate,
+        eval_interval=2 if evaluate else 0,
+        eval_module=model,
+    )
+    return trainer, model
+
+
+def params(model):
+    return [p.detach().clone() for p in model.parameters()]
+
+
+def read_csv(path):
+    return [tuple(float(x) for x in line.split(",")) for line in path.read_text().splitlines()]
+
+
+def test_short_run_writes_logs_and_a_checkpoint(steps, tmp_path):
+    trainer, model = build(steps, tmp_path, mode="alternating")
+    before = params(model)
+    trainer.train()
+    assert trainer.collector.batches_done == BATCHES
+    scalars = tmp_path / "logs" / "run" / "scalars"
+    for name in ("loss_stm", "loss_nll", "skill_accuracy", "lr", "grad_norm", "optim_steps"):
+        assert len(read_csv(scalars / f"{name}.csv")) == BATCHES, name
+    assert read_csv(scalars / "optim_steps.csv")[-1][1] == 2 * BATCHES  # two steps per batch
+    payload = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    assert payload["format"] == "torchrl_test.trainer_checkpoint"
+    state = payload["trainer"]
+    assert {"loss_module", "optimizer", "collector", "lr_scheduler", "state"} <= set(state)
+    assert state["collector"]["batches_done"] == BATCHES
+    assert state["lr_scheduler"]["scheduler"]["last_epoch"] == 2 * BATCHES
+    assert not all(torch.equal(a, b) for a, b in zip(before, params(model), strict=True))
+
+
+def _stop_after(trainer, batches):
+    def stop():
+        if trainer.collector.batches_done >= batches:
+            trainer.request_stop("interrupted")
+
+    trainer.register_op("post_steps", stop)
+
+
+def test_resume_continues_the_uninterrupted_curve(steps, tmp_path):
+    full, full_model = build(steps, tmp_path / "full")
+    full.train()
+
+    first, _ = build(steps, tmp_path / "split")
+    _stop_after(first, 3)
+    first.train()  # stops after 3 batches; the shutdown hook saves the checkpoint
+    assert first.collector.batches_done == 3
+    resumed, resumed_model = build(steps, tmp_path / "split")
+    load_checkpoint(resumed, tmp_path / "split" / "ckpt.pt", CONFIG)
+    assert resumed.collector.batches_done == 3
+    resumed.train()
+    assert resumed.collector.batches_done == BATCHES
+    for a, b in zip(params(full_model), params(resumed_model), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    full_curve = read_csv(tmp_path / "full" / "logs" / "run" / "scalars" / "loss_nll.csv")
+    split_curve = read_csv(tmp_path / "split" / "logs" / "run" / "scalars" / "loss_nll.csv")
+    assert [v for _, v in split_curve] == pytest.approx([v for _, v in full_curve], abs=1e-6)
+
+
+def test_bad_checkpoints_are_refused(steps, tmp_path):
+    trainer, _ = build(steps, tmp_path, logger=False)
+    save_checkpoint(trainer, tmp_path / "ckpt.pt", CONFIG)
+    other, _ = build(steps, tmp_path / "other", logger=False, config={"model": "large"})
+    with pytest.raises(CheckpointError, match="another configuration"):
+        load_checkpoint(other, tmp_path / "ckpt.pt", {"model": "large"})
+    junk = tmp_path / "junk.pt"
+    junk.write_text("not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a torchrl_test checkpoint"):
+        load_checkpoint(trainer, junk, CONFIG)
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "plain.pt")
+    with pytest.raises(CheckpointError, match="header"):
+        load_checkpoint(trainer, tmp_path / "plain.pt", CONFIG)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(trainer, tmp_path / "missing.pt", CONFIG)
+
+
+def test_evaluation_hook_logs_without_changing_training(steps, tmp_path):
+    calls = []
+
+    def evaluate():
+        calls.append(torch.is_grad_enabled())
+        torch.rand(100)  # consumes randomness: must not shift the training curve
+        return {"success_rate": 0.5}
+
+    with_eval, model_a = build(steps, tmp_path / "a", evaluate=evaluate)
+    with_eval.train()
+    plain, model_b = build(steps, tmp_path / "b", logger=False)
+    plain.train()
+    assert calls == [False] * (BATCHES // 2)
+    assert len(read_csv(tmp_path / "a" / "logs" / "run" / "scalars" / "eval" / "success_rate.csv")) == BATCHES // 2
+    for a, b in zip(params(model_a), params(model_b), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+
+
+def test_loggers_and_schedule():
+    with pytest.raises(ValueError, match="unknown logger"):
+        make_logger("stdout", "logs", "run")
+    for backend, module in (("tensorboard", "tensorboard"), ("wandb", "wandb")):
+        try:
+            __import__(module)
+        except ImportError:
+            with pytest.raises(ImportError, match="pip install"):
+                make_logger(backend, "logs", "run")
+    schedule = WarmupCosine(warmup_steps=4, total_steps=10, min_ratio=0.2)
+    values = [schedule(s) for s in range(12)]
+    assert values[:4] == [0.25, 0.5, 0.75, 1.0] and values[-1] == pytest.approx(0.2)
+    assert all(a >= b for a, b in zip(values[3:], values[4:], strict=False))
+
+
+def test_context_windows(steps):
+    windows = ContextWindows(steps, H, B)
+    episode, timestep = steps["episode"], steps["timestep"]
+    starts = torch.nonzero(timestep == 0).squeeze(-1)
+    ends = torch.cat([starts, starts + 1, starts + H + 2])
+    batch = windows[ends]
+    assert batch.batch_size == (len(ends), H)
+    for row, end in zip(batch.unbind(0), ends.tolist(), strict=True):
+        valid = row["mask"]
+        n = int(valid.sum())
+        assert n == min(H, int(timestep[end]) + 1)
+        assert not valid[: H - n].any()  # left padding
+        assert (row["episode"][valid] == episode[end]).all()
+        assert (row["timestep"][valid] == torch.arange(int(timestep[end]) - n + 1, int(timestep[end]) + 1)).all()
+        assert (row["observation", "tactile"][~valid] == 0).all()
+    gen = torch.Generator().manual_seed(3)
+    windows.set_rng(gen)
+    a = windows.sample()
+    windows.set_rng(torch.Generator().manual_seed(3))
+    assert (windows.sample() == a).all()
+    with pytest.raises(ValueError, match="flat"):
+        ContextWindows(steps.reshape(-1, 1), H, B)

@@ -13,10 +13,16 @@ if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
     else:
         _os.environ["MUJOCO_GL"] = "disable"
 
-from torchrl_test.envs.furniture import FurnitureSpec, Hole, furniture_names, get_furniture, register_furniture  # noqa: E402
+from torchrl_test.envs.cell import AssemblyCell, CellConfig  # noqa: E402
+from torchrl_test.envs.furniture import (  # noqa: E402
+    FurnitureSpec,
+    Hole,
+    furniture_names,
+    get_furniture,
+    register_furniture,
+)
 from torchrl_test.envs.safety import SafetyRule  # noqa: E402
 from torchrl_test.envs.task import OneLegAssembly, TaskConfig  # noqa: E402
-from torchrl_test.envs.cell import AssemblyCell, CellConfig  # noqa: E402
 from torchrl_test.envs.torchrl_env import FurnitureEnv  # noqa: E402
 
 __all__ = [

@@ -32,10 +32,9 @@ from torchrl_test.envs.geometry import (
     quat_mul,
     quat_rotate,
     rotvec_of,
-    yaw_of_tool,
 )
 from torchrl_test.envs.safety import SafetyMonitor, SafetyRule
-from torchrl_test.envs.scene import CAMERA_POS, build_scene, hole_frame
+from torchrl_test.envs.scene import CAMERA_POS, build_scene, hole_pose_world
 from torchrl_test.envs.sensors import PoseCamera, TactilePads
 
 __all__ = ["AssemblyCell", "CellConfig", "MoveOutcome", "TOOL_DOWN"]
@@ -123,7 +122,6 @@ class AssemblyCell:
             noise_std=self.config.vision_noise, rotation_noise_std=self.config.vision_rotation_noise,
         )
         self.safety = SafetyMonitor(**self.config.safety)
-        self.hole_pos_local, self.hole_quat_local = hole_frame(self.spec.hole, self.spec.top_size[2])
         if embodiment == "floating":
             from torchrl_test.envs.embodiment import FloatingDriver
 
@@ -153,8 +151,7 @@ class AssemblyCell:
     @property
     def hole_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World position (on the top's face) and orientation (+z out of the hole) of the target hole."""
-        top = self.body_pose(self.top_body)
-        return top[:3] + quat_rotate(top[3:], self.hole_pos_local), quat_mul(top[3:], self.hole_quat_local)
+        return hole_pose_world(self.spec, self.body_pose(self.top_body))
 
     @property
     def thread_depth(self) -> float:
@@ -209,6 +206,9 @@ class AssemblyCell:
         leg[:3] = [rack_xy[0], rack_xy[1], 0.0021]
         leg[3:] = axis_angle_quat([0, 0, leg_yaw])
         self.driver.reset(np.asarray(tool_pos, float), TOOL_DOWN.copy())
+        for adr, act in zip(self.finger_qadr, self.finger_act, strict=True):
+            d.qpos[adr] = d.ctrl[act] = 0.035
+        self._set_grip(-1.0)
         mujoco.mj_forward(m, d)
         self.safety.reset()
         self.camera.rng = rng
@@ -241,15 +241,14 @@ class AssemblyCell:
         return pos, quat
 
     def _set_grip(self, grip: float) -> None:
+        """Finger servo target and force limit of gripper command ``grip`` (<= 0 opens; > 0
+        closes with ``grip * max_grip_force`` per finger, aiming past closure so the force limit,
+        not the servo error, sets the squeeze)."""
         cfg = self.config
+        force = cfg.open_force if grip <= 0 else grip * cfg.max_grip_force
         for act in self.finger_act:
-            if grip <= 0:
-                self.data.ctrl[act] = 0.035
-                self.model.actuator_forcerange[act] = [-cfg.open_force, cfg.open_force]
-            else:
-                force = grip * cfg.max_grip_force
-                self.data.ctrl[act] = 0.0
-                self.model.actuator_forcerange[act] = [-force, force]
+            self.data.ctrl[act] = 0.035 if grip <= 0 else -0.05
+            self.model.actuator_forcerange[act] = [-force, force]
 
     def _physics_tick(self) -> None:
         for _ in range(self._substeps):

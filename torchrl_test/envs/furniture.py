@@ -238,7 +238,7 @@ register_furniture(
         thread_radius=0.01,
         thread_length=0.026,
         thread_pitch=0.006,
-        thread_travel=0.0075,
+        thread_travel=0.0066,
         thread_start_angle=30.0,
         leg_rgba=(0.35, 0.38, 0.42, 1.0),
         top_rgba=(0.30, 0.33, 0.37, 1.0),

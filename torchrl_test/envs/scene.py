@@ -271,3 +271,24 @@ def build_scene(
     else:
         raise ValueError(f"unknown embodiment {embodiment!r}; known embodiments: ['floating', 'jaco']")
     return root, names
+
+
+def hole_pose_world(spec: FurnitureSpec, top_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World position and quaternion of the target hole for a top at ``top_pose`` (pos, quat)."""
+    from torchrl_test.envs.geometry import quat_mul, quat_rotate
+
+    local_pos, local_quat = hole_frame(spec.hole, spec.top_size[2])
+    top_pos, top_quat = np.asarray(top_pose[:3], float), np.asarray(top_pose[3:7], float)
+    return top_pos + quat_rotate(top_quat, local_pos), quat_mul(top_quat, local_quat)
+
+
+def grasp_candidates(spec: FurnitureSpec, leg_pose: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Grasp point of the leg at ``leg_pose`` and the four tool orientations that grasp it
+    (tool axis down the bar, closing across a pair of faces; one every 90 degrees of twist)."""
+    from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate
+
+    geo = leg_geometry(spec)
+    leg_pos, leg_quat = np.asarray(leg_pose[:3], float), np.asarray(leg_pose[3:7], float)
+    grasp = leg_pos + quat_rotate(leg_quat, geo["grasp_pos"])
+    base = quat_mul(quat_mul(leg_quat, geo["bar_quat"]), np.array([0.0, 1.0, 0.0, 0.0]))
+    return grasp, [quat_mul(base, axis_angle_quat([0, 0, k * math.pi / 2])) for k in range(4)]

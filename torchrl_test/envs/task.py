@@ -31,8 +31,15 @@ import torch
 
 from torchrl_test.envs.cell import AssemblyCell, CellConfig
 from torchrl_test.envs.furniture import FurnitureSpec
-from torchrl_test.envs.geometry import angle_between, axis_angle_quat, quat_conj, quat_mul, quat_rotate, rotvec_of
-from torchrl_test.envs.scene import leg_geometry
+from torchrl_test.envs.geometry import (
+    angle_between,
+    axis_angle_quat,
+    quat_conj,
+    quat_mul,
+    quat_rotate,
+    rotvec_of,
+)
+from torchrl_test.envs.scene import grasp_candidates
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM"]
@@ -88,7 +95,6 @@ class OneLegAssembly:
         self.spec = self.cell.spec
         self.pixels = pixels
         self.pixels_size = tuple(pixels_size)
-        self._geo = leg_geometry(self.spec)
         self._grasp_offset = None
         self.steps = 0
         self.skill = Skill.PICK
@@ -168,21 +174,9 @@ class OneLegAssembly:
         return quat_rotate(quat_conj(hole_quat), self.cell.data.xpos[self.cell.leg_body] - hole_pos)
 
     def grasp_tool_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """Tool pose that grasps the leg where it is now: tool axis down the bar, closing across
-        the bar face nearest the current wrist heading."""
-        cell = self.cell
-        leg_pos, leg_quat = cell.body_pose(cell.leg_body)[:3], cell.body_pose(cell.leg_body)[3:]
-        grasp = leg_pos + quat_rotate(leg_quat, self._geo["grasp_pos"])
-        bar_quat = quat_mul(leg_quat, self._geo["bar_quat"])
-        # Tool frame: z = -bar axis; y across a face. Candidate twists every 90 degrees about the bar.
-        base = quat_mul(bar_quat, np.array([0.0, 1.0, 0.0, 0.0]))
-        best, best_cost = base, math.inf
-        for k in range(4):
-            cand = quat_mul(base, axis_angle_quat([0, 0, k * math.pi / 2]))
-            cost = abs(cell.driver.twist_of(cand))
-            if cost < best_cost:
-                best, best_cost = cand, cost
-        return grasp, best
+        """Tool pose that grasps the leg where it is now, at the twist nearest the wrist's neutral."""
+        grasp, candidates = grasp_candidates(self.spec, self.cell.body_pose(self.cell.leg_body))
+        return grasp, min(candidates, key=lambda q: abs(self.cell.driver.twist_of(q)))
 
     def achieved(self) -> np.ndarray:
         """The achieved state in goal layout, in the top frame."""

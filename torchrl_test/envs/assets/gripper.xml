@@ -4,7 +4,8 @@ Frame: +z points from the palm towards the fingertips (the approach direction), 
 close along y. The site "tcp" (tool centre point) lies between the pad centres. Each pad body
 carries a primitive box that collides and a non-colliding plate mesh read by MuJoCo's native
 tactile sensor; the sensing face is the pad body's -z side, turned towards the grasp. The finger
-actuators are position servos whose force range the cell sets at run time (the grip force).
+actuators are position servos whose force range the cell sets at run time (the grip force); the
+joint damping bounds the finger speed (about 0.1 m/s), so closing on a part gives no impact spike.
 -->
 <mujoco model="gripper">
   <compiler angle="radian" autolimits="true"/>
@@ -30,7 +31,7 @@ actuators are position servos whose force range the cell sets at run time (the g
       <geom name="wrist" type="cylinder" size="0.02 0.02" pos="0 0 -0.03" rgba="0.18 0.19 0.2 1"/>
       <site name="tcp" pos="0 0 0.0545" size="0.004" rgba="1 0.2 0.2 1" group="4"/>
       <body name="finger_left" pos="0 0 0.012" gravcomp="1">
-        <joint name="finger_left" type="slide" axis="0 1 0" range="0 0.035" damping="4" armature="0.01"/>
+        <joint name="finger_left" type="slide" axis="0 1 0" range="0 0.035" damping="120" armature="0.01"/>
         <inertial pos="0 0.01 0.03" mass="0.04" diaginertia="1e-5 1e-5 1e-5"/>
         <geom name="finger_left" type="box" size="0.011 0.004 0.03" pos="0 0.008 0.03"/>
         <body name="pad_left" pos="0 0.002 0.0425" quat="0.70710678 -0.70710678 0 0" gravcomp="1">
@@ -39,7 +40,7 @@ actuators are position servos whose force range the cell sets at run time (the g
         </body>
       </body>
       <body name="finger_right" pos="0 0 0.012" gravcomp="1">
-        <joint name="finger_right" type="slide" axis="0 -1 0" range="0 0.035" damping="4" armature="0.01"/>
+        <joint name="finger_right" type="slide" axis="0 -1 0" range="0 0.035" damping="120" armature="0.01"/>
         <inertial pos="0 -0.01 0.03" mass="0.04" diaginertia="1e-5 1e-5 1e-5"/>
         <geom name="finger_right" type="box" size="0.011 0.004 0.03" pos="0 -0.008 0.03"/>
         <body name="pad_right" pos="0 -0.002 0.0425" quat="0.70710678 0.70710678 0 0" gravcomp="1">
@@ -55,8 +56,8 @@ actuators are position servos whose force range the cell sets at run time (the g
     <exclude body1="finger_left" body2="finger_right"/>
   </contact>
   <actuator>
-    <position name="finger_left" joint="finger_left" kp="400" kv="8" ctrlrange="0 0.035" forcerange="-15 15"/>
-    <position name="finger_right" joint="finger_right" kp="400" kv="8" ctrlrange="0 0.035" forcerange="-15 15"/>
+    <position name="finger_left" joint="finger_left" kp="1000" kv="10" ctrlrange="-0.05 0.035" forcerange="-15 15"/>
+    <position name="finger_right" joint="finger_right" kp="1000" kv="10" ctrlrange="-0.05 0.035" forcerange="-15 15"/>
   </actuator>
   <sensor>
     <tactile name="tactile_left" geom="tactile_left" mesh="pad_plate"/>

@@ -1,0 +1,304 @@
+"""Heuristic skill policies ``pi_0^(i)`` and the finite state machine that chains them.
+
+Each skill policy is a goal-reaching controller: from the pose the tool is in when the skill
+starts it plans waypoints to the skill's goal 6D tool pose, computed from the privileged pose
+estimate of the parts (the paper's AprilTags: the ``("state", ...)`` keys) and the furniture's
+CAD (its :class:`~torchrl_test.envs.furniture.FurnitureSpec`), and walks them in small bounded
+steps.
+
+What makes it conservative, as a careful real-robot script is:
+
+- steps of at most ``max_step`` (2 cm) and ``max_turn`` (25 degrees) where the action allows
+  6 cm and 90 degrees, so every skill takes several policy steps;
+- a hover above the leg and above the hole before every descent, and a descent along the hole
+  axis in short strokes;
+- a full release, back-rotation and regrasp for every half turn of the thread.
+
+What makes it imperfect (and the data diverse): Gaussian noise on the first target of every
+waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, as FurnitureBench's
+scripts do), random step sizes, and randomized sub-skill segments: detours, pauses, partial moves
+and retries. It fails the way such a script does: by running out of the 80-step budget after
+retries, or by a slip or a drop that the safety monitor reports.
+
+Examples:
+    >>> from torchrl_test.envs import FurnitureEnv
+    >>> from torchrl_test.data.heuristics import HeuristicPolicy
+    >>> env = FurnitureEnv("square_table", seed=0)
+    >>> policy = HeuristicPolicy("square_table", seed=0)
+    >>> td = env.rollout(5, policy, auto_reset=True)
+    >>> td["skill"].tolist()[:2]
+    [0, 0]
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_test.envs.cell import CellConfig
+from torchrl_test.envs.embodiment import NEUTRAL_YAW, wrap_angle
+from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
+from torchrl_test.envs.geometry import (
+    angle_between,
+    axis_angle_quat,
+    quat_conj,
+    quat_mul,
+    quat_rotate,
+    rotvec_of,
+    yaw_of_tool,
+)
+from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
+from torchrl_test.envs.task import TaskConfig
+from torchrl_test.skills import Skill
+
+__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy"]
+
+
+@dataclass
+class HeuristicConfig:
+    """Step bounds, noise and sub-skill randomization of the heuristic policies."""
+
+    max_step: float = 0.025
+    max_turn: float = math.radians(30)
+    max_turn_open: float = math.radians(90)
+    step_jitter: float = 0.3
+    target_noise: float = 0.003
+    angle_noise: float = math.radians(3)
+    insert_noise_prob: float = 0.5
+    insert_noise: float = 0.005
+    align_noise: float = 0.0007
+    detour_prob: float = 0.08
+    pause_prob: float = 0.04
+    partial_prob: float = 0.2
+    grip: float = 0.3
+    hover: float = 0.06
+
+
+@dataclass
+class _Waypoint:
+    pos: np.ndarray
+    quat: np.ndarray
+    grip: float
+    tolerance: float = 0.002
+    leg_frame: bool = False  # pos/quat are a target for the held leg's tip, servoed every step
+
+
+def _twist(quat: np.ndarray) -> float:
+    return wrap_angle(yaw_of_tool(quat) - NEUTRAL_YAW)
+
+
+class SkillFSM:
+    """Heuristic skill policies chained by a finite state machine, on numpy arrays.
+
+    ``act(obs)`` takes the tool pose, gripper width, the parts' pose estimates, the thread depth,
+    and whether the previous step finished the skill it executed; it returns the normalized
+    action and the skill it belongs to.
+    """
+
+    def __init__(self, furniture: str | FurnitureSpec, config: HeuristicConfig | None = None,
+                 task_config: TaskConfig | None = None, rng: np.random.Generator | None = None):
+        self.spec = get_furniture(furniture)
+        self.config = config or HeuristicConfig()
+        self.task_config = task_config or TaskConfig()
+        self.cell_config: CellConfig = self.task_config.cell
+        self.reset(rng or np.random.default_rng(0))
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.skill = Skill.PICK
+        self.plan: list[_Waypoint] = []
+        self.attempts = 0
+        self.last_grip = -1.0
+        self.step_scale = 1.0 - self.config.step_jitter * float(rng.random())
+
+    # -- FSM -----------------------------------------------------------------------------
+    def _transition(self, obs: dict) -> None:
+        held = obs["gripper_width"] > 0.5 * self.spec.leg_width and self._leg_near_tool(obs)
+        if obs["skill_done"]:
+            nxt = {Skill.PICK: Skill.REACH, Skill.REACH: Skill.INSERT, Skill.INSERT: Skill.SCREW,
+                   Skill.SCREW: Skill.ADJUST, Skill.ADJUST: Skill.SCREW}[self.skill]
+            self._switch(nxt)
+        elif self.skill in (Skill.REACH, Skill.INSERT) and not held and not self.plan:
+            self._switch(Skill.PICK)  # the leg was dropped: pick it up again
+        elif self.skill == Skill.INSERT and obs["safety"] and self.attempts < 4:
+            self.plan = []  # slipped while inserting: back off and retry
+
+    def _switch(self, skill: Skill) -> None:
+        self.skill, self.plan, self.attempts = skill, [], 0
+        self.step_scale = 1.0 - self.config.step_jitter * float(self.rng.random())
+
+    def _leg_near_tool(self, obs) -> bool:
+        grasp, _ = grasp_candidates(self.spec, obs["leg_pose"])
+        return float(np.linalg.norm(grasp - obs["tcp_pos"])) < 0.03
+
+    # -- planning ------------------------------------------------------------------------
+    def _noisy(self, pos, quat, scale=1.0):
+        c = self.config
+        pos = pos + self.rng.normal(0.0, c.target_noise * scale, 3)
+        quat = quat_mul(axis_angle_quat(self.rng.normal(0.0, c.angle_noise * scale, 3)), quat)
+        return pos, quat
+
+    def _tool_for_leg(self, obs, tip, leg_quat):
+        """Tool pose that puts the held leg's tip at ``tip`` with orientation ``leg_quat``."""
+        leg = obs["leg_pose"]
+        inv = quat_conj(leg[3:])
+        rel_pos = quat_rotate(inv, obs["tcp_pos"] - leg[:3])
+        rel_quat = quat_mul(inv, obs["tcp_quat"])
+        return tip + quat_rotate(leg_quat, rel_pos), quat_mul(leg_quat, rel_quat)
+
+    def _aligned_leg_quat(self, obs, axis):
+        leg_axis = quat_rotate(obs["leg_pose"][3:], [0, 0, 1.0])
+        cross = np.cross(leg_axis, axis)
+        norm = np.linalg.norm(cross)
+        if norm < 1e-9:
+            return obs["leg_pose"][3:].copy()
+        return quat_mul(axis_angle_quat(cross / norm * angle_between(leg_axis, axis)), obs["leg_pose"][3:])
+
+    def _plan(self, obs) -> list[_Waypoint]:
+        c, spec = self.config, self.spec
+        grip = c.grip
+        tcp_pos, tcp_quat = obs["tcp_pos"], obs["tcp_quat"]
+        hole_pos, hole_quat = hole_pose_world(spec, obs["top_pose"])
+        axis = quat_rotate(hole_quat, [0, 0, 1.0])
+        if self.skill == Skill.PICK:
+            grasp, candidates = grasp_candidates(spec, obs["leg_pose"])
+            # Grasp at the largest twist below +90 degrees: the most thread per grasp.
+            quat = max((q for q in candidates if _twist(q) <= math.pi / 2 + 1e-6), key=_twist)
+            up = np.array([0, 0, c.hover])
+            plan = []
+            if obs["gripper_width"] < 0.9 * 0.07:  # holding or closed: open and back off first
+                plan.append(_Waypoint(tcp_pos + [0, 0, 0.02], tcp_quat, -1.0))
+            plan += [_Waypoint(*self._noisy(grasp + up, quat), -1.0),
+                     _Waypoint(*self._noisy(grasp, quat, 0.3), -1.0),
+                     _Waypoint(grasp.copy(), quat, grip), _Waypoint(grasp + [0, 0, 0.05], quat, grip)]
+            return plan
+        if self.skill == Skill.REACH:
+            leg_quat = self._aligned_leg_quat(obs, axis)
+            extra = c.insert_noise if self.rng.random() < c.insert_noise_prob else 0.0
+            noise = (self.rng.normal(0, c.target_noise, 3) + self.rng.normal(0, extra, 3)) * [1, 1, 0.5]
+            above = hole_pos + axis * 0.05
+            hover = hole_pos + axis * 0.012 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
+            return [_Waypoint(above + noise, leg_quat, grip, 0.004, True),
+                    _Waypoint(above, leg_quat, grip, 0.003, True),
+                    _Waypoint(hover, leg_quat, grip, 0.0015, True)]
+        if self.skill == Skill.INSERT:
+            self.attempts += 1
+            leg_quat = self._aligned_leg_quat(obs, axis)
+            hover = hole_pos + axis * 0.006 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
+            mid = hole_pos - axis * (spec.entry_depth * 0.5)
+            down = hole_pos - axis * (spec.entry_depth + 0.001)
+            return [_Waypoint(hover, leg_quat, grip, 0.0015, True), _Waypoint(mid, leg_quat, grip, 0.002, True),
+                    _Waypoint(down, leg_quat, grip, 0.002, True)]
+        if self.skill == Skill.SCREW:
+            tip = obs["leg_pose"][:3]
+            room = _twist(tcp_quat) + self.cell_config.wrist_limit - math.radians(8)
+            plan, pos, quat, turned = [], tcp_pos.copy(), tcp_quat.copy(), 0.0
+            while turned < room - 1e-6:
+                step = min(c.max_turn * self.step_scale, room - turned)
+                rot = axis_angle_quat(-axis * step)
+                pos = tip + quat_rotate(rot, pos - tip) - axis * spec.thread_pitch * step / (2 * math.pi)
+                tip = tip - axis * spec.thread_pitch * step / (2 * math.pi)
+                quat = quat_mul(rot, quat)
+                turned += step
+                plan.append(_Waypoint(pos.copy(), quat.copy(), grip, 0.004))
+            return plan
+        # ADJUST: release, back off along the tool, turn the wrist back, come down, regrasp.
+        tool_axis = quat_rotate(tcp_quat, [0, 0, 1.0])
+        back = tcp_pos - tool_axis * 0.008
+        target_twist = self.cell_config.wrist_limit * (0.85 + 0.1 * self.rng.random())
+        turn = target_twist - _twist(tcp_quat)
+        # Turn in pieces under half a turn each (so no waypoint is reached the short way round).
+        pieces = max(2, math.ceil(abs(turn) / c.max_turn_open))
+        turns = [quat_mul(axis_angle_quat([0, 0, turn * k / pieces]), tcp_quat) for k in range(1, pieces + 1)]
+        ready = turns[-1]
+        return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
+                _Waypoint(tcp_pos.copy(), ready, -1.0), _Waypoint(tcp_pos.copy(), ready, grip)]
+
+    # -- acting --------------------------------------------------------------------------
+    def act(self, obs: dict) -> tuple[np.ndarray, int]:
+        self._transition(obs)
+        c = self.config
+        while self.plan:
+            wp = self.plan[0]
+            if wp.leg_frame:
+                current_pos, current_quat = obs["leg_pose"][:3], obs["leg_pose"][3:]
+            else:
+                current_pos, current_quat = obs["tcp_pos"], obs["tcp_quat"]
+            err = float(np.linalg.norm(wp.pos - current_pos))
+            ang = float(np.linalg.norm(rotvec_of(quat_mul(wp.quat, quat_conj(current_quat)))))
+            grip_ok = (wp.grip > 0) == obs["closing"]
+            if err > wp.tolerance or ang > math.radians(3) or not grip_ok:
+                break
+            self.plan.pop(0)
+        if not self.plan:
+            self.plan = self._plan(obs)
+        wp = self.plan[0]
+        target_pos, target_quat = (self._tool_for_leg(obs, wp.pos, wp.quat) if wp.leg_frame else (wp.pos, wp.quat))
+        if self.rng.random() < c.pause_prob:
+            return self._encode(obs, obs["tcp_pos"], obs["tcp_quat"], self.last_grip, 1.0), int(self.skill)
+        if self.rng.random() < c.detour_prob and wp.grip == -1.0 and self.skill == Skill.PICK:
+            detour = obs["tcp_pos"] + self.rng.normal(0, 0.01, 3) + [0, 0, 0.01]
+            self.plan.insert(0, _Waypoint(detour, obs["tcp_quat"], wp.grip, 0.004))
+            wp = self.plan[0]
+            target_pos, target_quat = wp.pos, wp.quat
+        fraction = self.rng.uniform(0.5, 1.0) if self.rng.random() < c.partial_prob else 1.0
+        self.last_grip = wp.grip
+        return self._encode(obs, target_pos, target_quat, wp.grip, fraction), int(self.skill)
+
+    def _encode(self, obs, pos, quat, grip, fraction):
+        c, t = self.config, self.task_config
+        delta = pos - obs["tcp_pos"]
+        rot = rotvec_of(quat_mul(quat, quat_conj(obs["tcp_quat"])))
+        turn = c.max_turn if grip > 0 else c.max_turn_open
+        limit = max(np.linalg.norm(delta) / (c.max_step * self.step_scale),
+                    np.linalg.norm(rot) / (turn * self.step_scale), 1.0)
+        delta, rot = delta * fraction / limit, rot * fraction / limit
+        action = np.concatenate([delta / t.max_translation, rot / t.max_rotation, [grip]])
+        return np.clip(action, -1.0, 1.0)
+
+
+class HeuristicPolicy(TensorDictModuleBase):
+    """The FSM of heuristic skill policies as a TorchRL policy (unbatched envs).
+
+    Reads ``("observation", "proprio")``, ``("state", "leg_pose" | "top_pose" | "thread_depth")``,
+    ``"skill_done"`` and ``"safety"``; writes ``"action"`` and ``"skill"``. A ``"done"`` or a
+    ``"timestep"`` of 0 in the input resets the state machine.
+    """
+
+    in_keys = [("observation", "proprio"), ("state", "leg_pose"), ("state", "top_pose"),
+               ("state", "thread_depth"), "skill_done", "safety", "timestep"]
+    out_keys = ["action", "skill"]
+
+    def __init__(self, furniture: str | FurnitureSpec, *, seed: int = 0, config: HeuristicConfig | None = None,
+                 task_config: TaskConfig | None = None):
+        super().__init__()
+        self.fsm = SkillFSM(furniture, config, task_config, np.random.default_rng(seed))
+        self._closing = False
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims:
+            raise ValueError(f"HeuristicPolicy drives one env; got batch size {tuple(tensordict.batch_size)}")
+        proprio = tensordict.get(("observation", "proprio")).double().numpy()
+        if int(tensordict.get("timestep", torch.tensor(1))) == 0:
+            self.fsm.reset(self.fsm.rng)
+            self._closing = False
+        obs = {
+            "tcp_pos": proprio[0:3], "tcp_quat": proprio[3:7] / np.linalg.norm(proprio[3:7]),
+            "gripper_width": float(proprio[13]),
+            "leg_pose": tensordict.get(("state", "leg_pose")).double().numpy(),
+            "top_pose": tensordict.get(("state", "top_pose")).double().numpy(),
+            "thread_depth": float(tensordict.get(("state", "thread_depth"))),
+            "skill_done": bool(tensordict.get("skill_done", torch.zeros(1, dtype=torch.bool)).any()),
+            "safety": int(tensordict.get("safety", torch.zeros(1, dtype=torch.long)).reshape(-1)[0]),
+            "closing": self._closing,
+        }
+        action, skill = self.fsm.act(obs)
+        self._closing = action[6] > 0
+        tensordict.set("action", torch.as_tensor(action, dtype=torch.float32))
+        tensordict.set("skill", torch.tensor(skill, dtype=torch.int64))
+        return tensordict

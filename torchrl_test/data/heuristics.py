@@ -123,8 +123,8 @@ class SkillFSM:
             nxt = {Skill.PICK: Skill.REACH, Skill.REACH: Skill.INSERT, Skill.INSERT: Skill.SCREW,
                    Skill.SCREW: Skill.ADJUST, Skill.ADJUST: Skill.SCREW}[self.skill]
             self._switch(nxt)
-        elif self.skill in (Skill.REACH, Skill.INSERT) and not held and not self.plan:
-            self._switch(Skill.PICK)  # the leg was dropped: pick it up again
+        elif self.skill in (Skill.REACH, Skill.INSERT) and not held:
+            self._switch(Skill.PICK)  # the leg was dropped or slipped out: pick it up again
         elif self.skill == Skill.INSERT and obs["safety"] and self.attempts < 4:
             self.plan = []  # slipped while inserting: back off and retry
 
@@ -192,8 +192,11 @@ class SkillFSM:
             hover = hole_pos + axis * 0.006 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
             mid = hole_pos - axis * (spec.entry_depth * 0.5)
             down = hole_pos - axis * (spec.entry_depth + 0.001)
-            return [_Waypoint(hover, leg_quat, grip, 0.0015, True), _Waypoint(mid, leg_quat, grip, 0.002, True),
+            plan = [_Waypoint(hover, leg_quat, grip, 0.0015, True), _Waypoint(mid, leg_quat, grip, 0.002, True),
                     _Waypoint(down, leg_quat, grip, 0.002, True)]
+            if self.attempts > 1:  # a retry: first back the tool off along the hole axis
+                plan.insert(0, _Waypoint(tcp_pos + axis * 0.008, tcp_quat, grip, 0.003))
+            return plan
         if self.skill == Skill.SCREW:
             tip = obs["leg_pose"][:3]
             room = _twist(tcp_quat) + self.cell_config.wrist_limit - math.radians(8)

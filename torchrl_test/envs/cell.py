@@ -293,7 +293,9 @@ class AssemblyCell:
         start_pos, start_quat = self.driver.command_pose()
         distance = float(np.linalg.norm(pos - start_pos))
         angle = float(np.linalg.norm(rotvec_of(quat_mul(quat, quat_conj(start_quat)))))
-        duration = max(distance / cfg.max_speed, angle / cfg.max_angular_speed)
+        speed = min(cfg.max_speed, self.driver.max_speed)
+        angular_speed = min(cfg.max_angular_speed, self.driver.max_angular_speed)
+        duration = max(distance / speed, angle / angular_speed)
         n_motion = max(1, math.ceil(duration / cfg.control_dt))
         if max_ticks is None:
             max_ticks = n_motion + 60

@@ -25,7 +25,10 @@ def wrap_angle(a: float) -> float:
 
 
 class Driver:
-    """Shared part of the drivers: the TCP offset and the wrist-twist measure."""
+    """Shared part of the drivers: the TCP offset, the wrist-twist measure, speed limits."""
+
+    max_speed = math.inf
+    max_angular_speed = math.inf
 
     def __init__(self, cell):
         self.cell = cell

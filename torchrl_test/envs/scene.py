@@ -41,13 +41,7 @@ WALL = 0.004
 class SceneNames:
     """Names, in the compiled model, of everything the cell reads or drives."""
 
-    tcp: str = "gripper/tcp"
-    palm: str = "gripper/palm"
-    pads: tuple[str, str] = ("gripper/pad_left", "gripper/pad_right")
-    finger_joints: tuple[str, str] = ("gripper/finger_left", "gripper/finger_right")
-    finger_actuators: tuple[str, str] = ("gripper/finger_left", "gripper/finger_right")
-    tactile_sensors: tuple[str, str] = ("gripper/tactile_left", "gripper/tactile_right")
-    tactile_geoms: tuple[str, str] = ("gripper/tactile_left", "gripper/tactile_right")
+    gripper: str = "gripper/"
     leg: str = "leg"
     top: str = "top"
     rack: str = "rack"
@@ -61,6 +55,30 @@ class SceneNames:
     camera: str = "front"
     leg_tag: str = "leg_tag"
     top_tag: str = "top_tag"
+
+    @property
+    def tcp(self) -> str:
+        return self.gripper + "tcp"
+
+    @property
+    def palm(self) -> str:
+        return self.gripper + "palm"
+
+    @property
+    def pads(self) -> tuple[str, str]:
+        return self.gripper + "pad_left", self.gripper + "pad_right"
+
+    @property
+    def finger_joints(self) -> tuple[str, str]:
+        return self.gripper + "finger_left", self.gripper + "finger_right"
+
+    finger_actuators = finger_joints
+
+    @property
+    def tactile_sensors(self) -> tuple[str, str]:
+        return self.gripper + "tactile_left", self.gripper + "tactile_right"
+
+    tactile_geoms = tactile_sensors
 
 
 def _quat_from_axis_angle(axis, angle: float) -> np.ndarray:
@@ -220,7 +238,7 @@ def build_scene(
     CPU); ``"pretty"`` keeps MuJoCo's defaults, for figures.
     """
     spec = get_furniture(furniture)
-    names = SceneNames()
+    names = SceneNames(gripper="jaco_arm/gripper/" if embodiment == "jaco" else "gripper/")
     root = mjcf.RootElement(model=f"one_leg_{spec.name}_{embodiment}")
     root.compiler.angle = "radian"
     root.compiler.autolimits = "true"

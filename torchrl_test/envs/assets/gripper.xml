@@ -54,6 +54,9 @@ joint damping bounds the finger speed (about 0.1 m/s), so closing on a part give
     <exclude body1="palm" body2="finger_left"/>
     <exclude body1="palm" body2="finger_right"/>
     <exclude body1="finger_left" body2="finger_right"/>
+    <exclude body1="pad_left" body2="pad_right"/>
+    <exclude body1="finger_left" body2="pad_right"/>
+    <exclude body1="finger_right" body2="pad_left"/>
   </contact>
   <actuator>
     <position name="finger_left" joint="finger_left" kp="1000" kv="10" ctrlrange="-0.05 0.035" forcerange="-15 15"/>

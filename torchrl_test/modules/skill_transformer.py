@@ -30,7 +30,6 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import (
     InteractionType,
-    TensorDictModule,
     TensorDictModuleBase,
     TensorDictSequential,
 )
@@ -47,7 +46,7 @@ from torchrl_test.modules.tokenizers import (
 from torchrl_test.modules.transformer import CausalTransformer
 from torchrl_test.skills import NUM_SKILLS
 
-__all__ = ["SkillTransformer", "TESTModel", "DEFAULT_MODALITIES", "DISTRIBUTIONS", "resolve_device"]
+__all__ = ["SkillTransformer", "TESTModel", "HeadModule", "DEFAULT_MODALITIES", "DISTRIBUTIONS", "resolve_device"]
 
 DEFAULT_MODALITIES = ("proprio", "vision", "tactile", "pixels")
 DISTRIBUTIONS = {"normal": IndependentNormal, "tanh_normal": TanhNormal}
@@ -239,16 +238,15 @@ class SkillTransformer(TensorDictModuleBase):
             drop_windows = torch.rand(len(self.modalities), flat[0], 1, 1, device=tokens[0].device)
             drop_windows = drop_windows < self.modality_dropout
         for i, name in enumerate(self.modalities):
-            missing = self.missing_tokens[name].expand(*flat, dim)
             if name in self._dropped:
-                tokens.append(missing)
+                tokens.append(self.missing_tokens[name].expand(*flat, dim))
                 continue
             key = self.modality_keys[name]
             x = self._get(tensordict, key, hint=f" (modality {name!r}; drop it with drop_modalities=[{name!r}])")
             self._check(x, key, lead, self.feature_shapes[name])
             token = self.tokenizers[name](x.reshape(*flat, *self.feature_shapes[name]))
             if drop_windows is not None:
-                token = torch.where(drop_windows[i], missing, token)
+                token = torch.where(drop_windows[i], self.missing_tokens[name], token)
             tokens.append(token)
 
         skill = self._get(tensordict, self.skill_key)
@@ -275,9 +273,45 @@ class SkillTransformer(TensorDictModuleBase):
                 mask = mask.squeeze(-1)
             self._check(mask, self.mask_key, lead, ())
             valid = mask.reshape(flat).bool().repeat_interleave(self.tokens_per_step, dim=-1)
-        hidden = self.backbone(sequence, valid)
-        hidden = hidden.reshape(*flat, self.tokens_per_step, dim)[:, :, self.skill_token]
+        rows = torch.arange(horizon, device=sequence.device) * self.tokens_per_step + self.skill_token
+        hidden = self.backbone(sequence, valid, rows)  # only the z_t tokens are read out
         tensordict.set(self.out_key, hidden.reshape(*lead, dim))
+        return tensordict
+
+
+class HeadModule(TensorDictModuleBase):
+    """A head reading ``in_keys`` and writing its outputs to ``out_keys`` with ``TensorDict.set``.
+
+    Behaves like :class:`~tensordict.nn.TensorDictModule` for a module returning tensors, minus
+    the generic output conversion that costs about 0.1 ms per key (it matters for the
+    single-step decision latency).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> head = HeadModule(torch.nn.Linear(3, 2), in_keys=["h"], out_keys=["y"])
+        >>> head(TensorDict(h=torch.zeros(4, 3), batch_size=[4]))["y"].shape
+        torch.Size([4, 2])
+    """
+
+    def __init__(self, module: nn.Module, in_keys: Sequence[NestedKey], out_keys: Sequence[NestedKey]) -> None:
+        super().__init__()
+        self.module = module
+        self.in_keys = list(in_keys)
+        self.out_keys = list(out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        inputs = []
+        for key in self.in_keys:
+            value = tensordict.get(key, None)
+            if value is None:
+                raise KeyError(f"{type(self.module).__name__}: the input has no entry {key!r}")
+            inputs.append(value)
+        outputs = self.module(*inputs)
+        if isinstance(outputs, torch.Tensor):
+            outputs = (outputs,)
+        for key, value in zip(self.out_keys, outputs, strict=True):
+            tensordict.set(key, value)
         return tensordict
 
 
@@ -323,8 +357,8 @@ class TESTModel(TensorDictSequential):
         if tepo_head.covariance == "full" and scale_key == "scale":
             scale_key = "scale_tril"
         ensemble_loc_key, ensemble_scale_key = (ensemble_key, "loc"), (ensemble_key, scale_name)
-        stm = TensorDictModule(stm_head, in_keys=[encoder.out_key], out_keys=[skill_logits_key])
-        tepo = TensorDictModule(
+        stm = HeadModule(stm_head, in_keys=[encoder.out_key], out_keys=[skill_logits_key])
+        tepo = HeadModule(
             tepo_head,
             in_keys=[encoder.out_key, encoder.skill_key],
             out_keys=[loc_key, scale_key, ensemble_loc_key, ensemble_scale_key, uncertainty_key],
@@ -342,12 +376,12 @@ class TESTModel(TensorDictSequential):
         return self.module[0]
 
     @property
-    def stm(self) -> TensorDictModule:
+    def stm(self) -> HeadModule:
         """The STM head as a TensorDictModule (reads the hidden state, writes skill logits)."""
         return self.module[1]
 
     @property
-    def tepo(self) -> TensorDictModule:
+    def tepo(self) -> HeadModule:
         """The TEPO ensemble head as a TensorDictModule."""
         return self.module[2]
 

@@ -81,18 +81,14 @@ class TactileTokenizer(nn.Module):
         torch.Size([5, 16])
     """
 
-    def __init__(self, in_shape: Sequence[int], embed_dim: int, *, hidden_channels: int = 16) -> None:
+    def __init__(self, in_shape: Sequence[int], embed_dim: int, *, hidden_channels: int = 32) -> None:
         super().__init__()
         if len(in_shape) != 4:
             raise ValueError(f"tactile in_shape must be (pads, channels, rows, cols), got {tuple(in_shape)}")
         self.in_shape = tuple(int(s) for s in in_shape)
         pads, channels, rows, cols = self.in_shape
-        self.conv = nn.Sequential(
-            nn.Conv2d(channels, hidden_channels, 3, padding=1),
-            nn.GELU(),
-            nn.Conv2d(hidden_channels, hidden_channels, 3, stride=2, padding=1),
-            nn.GELU(),
-        )
+        # One strided convolution: on 9 x 7 grids a second layer doubles the latency for little gain.
+        self.conv = nn.Sequential(nn.Conv2d(channels, hidden_channels, 3, stride=2, padding=1), nn.GELU())
         out_rows, out_cols = math.ceil(rows / 2), math.ceil(cols / 2)
         self.proj = nn.Linear(pads * hidden_channels * out_rows * out_cols, embed_dim)
 

@@ -60,9 +60,22 @@ class CausalSelfAttention(nn.Module):
         self.dropout = dropout
         self.resid_dropout = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, attn_mask: torch.Tensor | None = None, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Attend from every position, or only from positions ``rows`` (then ``[B, len(rows), D]``)."""
         batch, length, dim = x.shape
-        q, k, v = self.qkv(x).view(batch, length, 3, self.num_heads, dim // self.num_heads).unbind(2)
+        heads, head_dim = self.num_heads, dim // self.num_heads
+        if rows is None:
+            q, k, v = self.qkv(x).view(batch, length, 3, heads, head_dim).unbind(2)
+        else:
+            weight, bias = self.qkv.weight, self.qkv.bias
+            q = F.linear(x[:, rows], weight[:dim], bias[:dim]).view(batch, len(rows), heads, head_dim)
+            k, v = F.linear(x, weight[dim:], bias[dim:]).view(batch, length, 2, heads, head_dim).unbind(2)
+            if attn_mask is None:
+                attn_mask = torch.arange(length, device=x.device) <= rows[:, None]
+            else:
+                attn_mask = attn_mask[:, :, rows]
         q, k, v = (t.transpose(1, 2) for t in (q, k, v))
         out = F.scaled_dot_product_attention(
             q,
@@ -72,7 +85,7 @@ class CausalSelfAttention(nn.Module):
             dropout_p=self.dropout if self.training else 0.0,
             is_causal=attn_mask is None,
         )
-        out = out.transpose(1, 2).reshape(batch, length, dim)
+        out = out.transpose(1, 2).reshape(batch, q.shape[2], dim)
         return self.resid_dropout(self.proj(out))
 
 
@@ -92,13 +105,16 @@ class TransformerBlock(nn.Module):
         self.ln_2 = nn.LayerNorm(embed_dim)
         self.mlp = nn.Sequential(
             nn.Linear(embed_dim, mlp_ratio * embed_dim),
-            nn.GELU(approximate="tanh"),
+            nn.GELU(),  # exact GELU: faster than the tanh approximation on CPU
             nn.Linear(mlp_ratio * embed_dim, embed_dim),
             nn.Dropout(dropout),
         )
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.attn(self.ln_1(x), attn_mask)
+    def forward(
+        self, x: torch.Tensor, attn_mask: torch.Tensor | None = None, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        residual = x if rows is None else x[:, rows]
+        x = residual + self.attn(self.ln_1(x), attn_mask, rows)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -112,14 +128,20 @@ class CausalTransformer(nn.Module):
         dropout: dropout on embeddings, attention and residual branches.
         max_tokens: maximum sequence length (size of the learned position table).
 
-    ``forward(x, valid=None)`` takes tokens ``[B, L, D]`` and an optional validity mask ``[B, L]``
-    (True = real token); without a mask (or when it is all True) attention is plain causal.
+    ``forward(x, valid=None, rows=None)`` takes tokens ``[B, L, D]`` and an optional validity mask
+    ``[B, L]`` (True = real token); without a mask (or when it is all True) attention is plain
+    causal. With ``rows`` (positions), only those outputs are computed in the last block and
+    returned (``[B, len(rows), D]``), which saves most of that block when few tokens are read out.
 
     Examples:
         >>> import torch
-        >>> net = CausalTransformer(16, num_layers=1, num_heads=2, max_tokens=8)
-        >>> net(torch.randn(2, 8, 16), valid=torch.ones(2, 8, dtype=torch.bool)).shape
+        >>> net = CausalTransformer(16, num_layers=1, num_heads=2, max_tokens=8).eval()
+        >>> x = torch.randn(2, 8, 16)
+        >>> net(x, valid=torch.ones(2, 8, dtype=torch.bool)).shape
         torch.Size([2, 8, 16])
+        >>> rows = torch.tensor([2, 5])
+        >>> torch.allclose(net(x, rows=rows), net(x)[:, rows], atol=1e-6)
+        True
     """
 
     def __init__(
@@ -148,7 +170,9 @@ class CausalTransformer(nn.Module):
         elif isinstance(module, nn.Embedding):
             nn.init.normal_(module.weight, std=0.02)
 
-    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, valid: torch.Tensor | None = None, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
         length = x.shape[1]
         if length > self.max_tokens:
             raise ValueError(f"sequence of {length} tokens exceeds max_tokens={self.max_tokens}")
@@ -156,6 +180,7 @@ class CausalTransformer(nn.Module):
         attn_mask = None
         if valid is not None and not bool(valid.all()):
             attn_mask = causal_padding_mask(valid)
-        for block in self.blocks:
-            x = block(x, attn_mask)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            x = block(x, attn_mask, rows if i == last else None)
         return self.ln_f(x)

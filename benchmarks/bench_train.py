@@ -1,0 +1,136 @@
+"""Training throughput of TEST through our modules + loss + torchrl Trainer vs a plain PyTorch loop.
+
+``python -m benchmarks.bench_train`` prints one JSON line:
+
+- ``trainer_samples_per_s`` / ``plain_samples_per_s``: windows per second of a full training step
+  (forward, loss, backward, gradient clipping, AdamW, LR schedule) on the same model and the same
+  batch, at the default recipe configuration; ``slowdown`` is their ratio (goal: <= 1.05);
+- ``decision_latency_ms``: median time of one deterministic action from a single context of 10
+  steps (CPU, no grad) through the TorchRL actor (goal: <= 2 ms);
+- ``peak_rss_mib``: peak resident memory of the process after training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+from torchrl.modules import IndependentNormal
+
+from benchmarks.common import peak_rss_mib, report, time_call
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.modules import TESTModel
+from torchrl_test.objectives import TESTLoss
+from torchrl_test.trainers import ContextWindows, WarmupCosine, make_offline_trainer, make_optimizer
+
+# The recipe's defaults (recipes/config/train_test.yaml).
+MODEL = dict(embed_dim=128, num_layers=3, num_heads=4, dropout=0.1, modality_dropout=0.1, ensemble_size=5)
+CONTEXT, BATCH = 10, 64
+
+
+class _SameBatch:
+    """A buffer that always returns the same batch (both loops then train on identical data)."""
+
+    def __init__(self, batch):
+        self.batch = batch
+        self.batch_size, self.context_length = batch.batch_size
+
+    def sample(self):
+        return self.batch
+
+
+def _model(example):
+    return TESTModel.from_example(example, context_length=CONTEXT, seed=0, **MODEL)
+
+
+def trainer_run(batch, steps: int, functional: bool):
+    loss = TESTLoss(_model(batch).make_actor(ensemble=True), functional=functional)
+    trainer = make_offline_trainer(
+        loss, _SameBatch(batch), num_batches=steps, warmup_steps=200, progress_bar=False, seed=0
+    )
+    return trainer.train
+
+
+def plain_run(batch, steps: int):
+    model = _model(batch)
+    optimizer = make_optimizer(model, lr=3e-4, weight_decay=0.1, betas=(0.9, 0.95))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(200, steps, 0.1))
+    mask = batch["mask"]
+
+    def run():
+        for _ in range(steps):
+            out = model(batch.copy())
+            members = IndependentNormal(out["ensemble", "loc"], out["ensemble", "scale"])
+            nll = -members.log_prob(batch["action"].unsqueeze(-2)).mean(-1)
+            entropy = members.entropy().mean(-1)
+            ce = F.cross_entropy(out["skill_logits"][mask], batch["next_skill"][mask])
+            loss = nll[mask].mean() - 0.01 * entropy[mask].mean() + ce
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            optimizer.zero_grad()
+            scheduler.step()
+
+    return run
+
+
+def decision_latency(batch, repeat: int) -> dict:
+    model = _model(batch).eval()
+    actor = model.make_actor()
+    window = batch[:1].clone()
+    samples = []
+    with torch.inference_mode():
+        for _ in range(20):
+            actor(window.copy())
+        for _ in range(repeat):
+            start = time.perf_counter()
+            actor(window.copy())["action"][:, -1]
+            samples.append(time.perf_counter() - start)
+    return {"median_ms": 1e3 * statistics.median(samples), "p90_ms": 1e3 * sorted(samples)[int(0.9 * repeat)]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=10, help="training steps per timing")
+    parser.add_argument("--repeat", type=int, default=5, help="timings per variant (interleaved)")
+    args = parser.parse_args()
+
+    windows = ContextWindows(synthetic_trajectories(64, seed=0), CONTEXT, BATCH, generator=torch.Generator().manual_seed(0))
+    batch = windows.sample()
+
+    variants = {
+        "plain": lambda: plain_run(batch, args.steps),
+        "trainer": lambda: trainer_run(batch, args.steps, functional=True),
+        "trainer_nonfunctional": lambda: trainer_run(batch, args.steps, functional=False),
+    }
+    timings = {name: [] for name in variants}
+    for _ in range(args.repeat):  # interleave the variants so machine load hits all alike
+        for name, build in variants.items():
+            fn = build()
+            timings[name].append(time_call(fn, repeat=1, warmup=0)["median_s"] / args.steps)
+    per_step = {name: statistics.median(t) for name, t in timings.items()}
+    latency = decision_latency(batch, repeat=200)
+    report(
+        "bench_train",
+        batch_size=BATCH,
+        context_length=CONTEXT,
+        model=MODEL,
+        parameters=sum(p.numel() for p in _model(batch).parameters()),
+        threads=torch.get_num_threads(),
+        plain_samples_per_s=BATCH / per_step["plain"],
+        trainer_samples_per_s=BATCH / per_step["trainer"],
+        trainer_nonfunctional_samples_per_s=BATCH / per_step["trainer_nonfunctional"],
+        slowdown=per_step["trainer"] / per_step["plain"],
+        slowdown_nonfunctional=per_step["trainer_nonfunctional"] / per_step["plain"],
+        step_ms={name: 1e3 * t for name, t in per_step.items()},
+        decision_latency_ms=latency["median_ms"],
+        decision_latency_p90_ms=latency["p90_ms"],
+        peak_rss_mib=peak_rss_mib(),
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -223,3 +223,15 @@ def test_encoder_rejects_unknown_modalities():
         SkillTransformer({"proprio": (3,)}, 2, modalities=["proprio", "tactile"])
     with pytest.raises(ValueError, match="tokenizer"):
         SkillTransformer({"odd": (2, 3)}, 2)
+
+
+def test_reading_out_some_rows_equals_the_full_output():
+    torch.manual_seed(0)
+    net = CausalTransformer(16, num_layers=2, num_heads=2, dropout=0.0, max_tokens=12).eval()
+    x = torch.randn(3, 12, 16)
+    valid = torch.ones(3, 12, dtype=torch.bool)
+    valid[0, :5] = False
+    rows = torch.tensor([0, 4, 7, 11])
+    for mask in (None, valid):
+        full = net(x, mask)
+        torch.testing.assert_close(net(x, mask, rows), full[:, rows], rtol=1e-5, atol=1e-6)

@@ -1,3 +1,12 @@
 """Demonstrations, the offline dataset and its samplers."""
 
+from torchrl_test.data.collect import EpisodeRunner, collect_dataset, label_episode  # noqa: E402, F401
+from torchrl_test.data.dataset import (  # noqa: E402, F401
+    DatasetError,
+    DatasetWriter,
+    dataset_checksum,
+    furniture_id,
+    load_dataset,
+    read_manifest,
+)
 from torchrl_test.data.samplers import ContextWindowSampler, as_windows  # noqa: E402, F401

@@ -283,6 +283,11 @@ class HeuristicPolicy(TensorDictModuleBase):
         self.fsm = SkillFSM(furniture, config, task_config, np.random.default_rng(seed))
         self._closing = False
 
+    def reseed(self, seed: int) -> None:
+        """Restart the state machine with a fresh random generator seeded ``seed``."""
+        self.fsm.reset(np.random.default_rng(seed))
+        self._closing = False
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if tensordict.batch_dims:
             raise ValueError(f"HeuristicPolicy drives one env; got batch size {tuple(tensordict.batch_size)}")

@@ -1,0 +1,333 @@
+"""Heuristic demonstrations collected into the offline dataset.
+
+One episode is a rollout of :class:`~torchrl_test.data.heuristics.HeuristicPolicy` in
+:class:`~torchrl_test.envs.FurnitureEnv`, seeded by its own index only (:func:`episode_seed`), so
+an episode's content does not depend on which worker ran it, on how many workers there were, or
+on whether the collection was interrupted: the dataset is a pure function of its configuration.
+
+:func:`label_episode` turns a rollout into dataset rows: it cuts the episode into skill
+segments, sets each segment's goal ``g_t`` (its terminal achieved state, where ``beta_z = 1``)
+and recomputes the paper's reward and reward-to-go with that goal. :func:`collect_dataset` runs
+episodes in worker processes, writes them in episode order into the dataset's
+:class:`~torchrl.data.TensorDictReplayBuffer` and commits them to the manifest (see
+:mod:`torchrl_test.data.dataset`), and resumes where a killed run left off.
+
+Examples:
+    >>> import tempfile
+    >>> from torchrl_test.data.collect import collect_dataset
+    >>> path = tempfile.mkdtemp() + "/demo"
+    >>> rb = collect_dataset(path, num_episodes=1, seed=0, progress=False)
+    >>> int(rb[:]["episode"].max()), bool(rb[:]["next", "success"][-1])
+    (0, True)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
+
+from torchrl_test.data.dataset import DatasetWriter, furniture_id
+from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
+from torchrl_test.envs import FurnitureEnv
+from torchrl_test.envs.task import TaskConfig
+from torchrl_test.skills import goal_reward
+
+__all__ = ["episode_seed", "segment_ids", "label_episode", "EpisodeRunner", "collect_dataset"]
+
+# Flags the env also writes at the root (copies of the previous step's "next" flags): not stored.
+_ROOT_FLAGS = ("skill_done", "success", "diverged", "safety", "done", "terminated", "truncated")
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of episode ``episode`` of a collection seeded ``seed`` (env and policy derive theirs).
+
+    Examples:
+        >>> episode_seed(0, 3) == episode_seed(0, 3) != episode_seed(1, 3)
+        True
+    """
+    return int(np.random.SeedSequence([int(seed), int(episode)]).generate_state(1, np.uint32)[0])
+
+
+def segment_ids(skill: torch.Tensor, skill_done: torch.Tensor) -> torch.Tensor:
+    """Local segment index (0, 1, ...) of each step of one episode.
+
+    A segment is a maximal run of steps of one skill that does not run past a termination: a new
+    segment starts after a step whose ``skill_done`` (``beta_z`` of the next state) is set, and at
+    any change of skill (a recovery such as a re-pick after a drop switches skill without
+    terminating the previous one).
+
+    Examples:
+        >>> skill = torch.tensor([0, 0, 1, 1, 1, 0, 0])
+        >>> done = torch.tensor([0, 1, 0, 0, 0, 0, 1], dtype=torch.bool)
+        >>> segment_ids(skill, done).tolist()
+        [0, 0, 1, 1, 1, 2, 2]
+    """
+    skill, skill_done = skill.reshape(-1), skill_done.reshape(-1)
+    start = torch.zeros_like(skill_done)
+    start[1:] = skill_done[:-1] | (skill[1:] != skill[:-1])
+    return start.long().cumsum(0)
+
+
+def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int = 0, furniture: str | int = 0,
+                  r_penalty: float = 0.1, alpha: float = 5.0) -> TensorDict:
+    """Dataset rows of one episode rolled out by :meth:`torchrl.envs.EnvBase.rollout`.
+
+    Adds ``"segment"`` (global id: ``segment_offset`` + local index of :func:`segment_ids`),
+    ``"episode"``, ``"furniture"`` (int64 ids of :func:`~torchrl_test.data.dataset.furniture_id`),
+    ``"next_skill"`` (skill of the next segment; the last segment of an episode repeats its own),
+    ``"goal"`` (``g_t``: the achieved state ``("next", "state", "achieved")`` at the segment's last
+    step, where ``beta_z = 1``; a segment cut by the episode's end or by a recovery never
+    terminated, and its goal is its last state), ``("next", "reward")`` (the paper's
+    ``-r_penalty - d_z(s', g) + alpha * beta_z(s')`` with that goal) and ``"return_to_go"`` (sum of
+    the rewards from the step to the episode's end). The env's own goal and reward (the task's
+    goal for the current skill) are kept as ``"task_goal"`` and ``("next", "task_reward")``;
+    the root copies of the previous step's flags are dropped.
+
+    Examples:
+        >>> from torchrl_test.envs import FurnitureEnv
+        >>> from torchrl_test.data.heuristics import HeuristicPolicy
+        >>> env = FurnitureEnv("square_table", seed=0)
+        >>> rollout = env.rollout(20, HeuristicPolicy("square_table", seed=0))
+        >>> rows = label_episode(rollout, episode=0)
+        >>> last = rows["segment"] == rows["segment"][0]
+        >>> bool((rows["goal"][last] == rows["next", "state", "achieved"][last][-1]).all())
+        True
+    """
+    if rollout.batch_dims != 1:
+        raise ValueError(f"label_episode expects one episode of shape [T], got batch size {tuple(rollout.batch_size)}")
+    for key in ("skill", ("next", "skill_done"), ("next", "state", "achieved"), ("next", "reward")):
+        if key not in rollout.keys(True):
+            raise KeyError(f"label_episode: the rollout has no {key!r} entry")
+    td = rollout.exclude(*_ROOT_FLAGS).clone()
+    n = td.shape[0]
+    td.rename_key_("goal", "task_goal")
+    td.rename_key_(("next", "goal"), ("next", "task_goal"))
+    td.rename_key_(("next", "reward"), ("next", "task_reward"))
+    skill = td["skill"].long()
+    skill_done = td["next", "skill_done"].reshape(n)
+    local = segment_ids(skill, skill_done)
+    num_segments = int(local[-1]) + 1
+    last = torch.ones(n, dtype=torch.bool)
+    last[:-1] = local[1:] != local[:-1]
+    last_index = torch.nonzero(last).squeeze(-1)  # one per segment, in order
+    achieved_next = td["next", "state", "achieved"]
+    goal = achieved_next[last_index][local]
+    segment_skill = skill[last_index]
+    next_of_segment = torch.cat([segment_skill[1:], segment_skill[-1:]])
+    reward = goal_reward(achieved_next, goal, skill, r_penalty=r_penalty, alpha=alpha, reached=skill_done)
+    reward = reward.to(torch.float32).unsqueeze(-1)
+    fid = furniture if isinstance(furniture, int) else furniture_id(furniture)
+    td["goal"] = goal
+    td["next_skill"] = next_of_segment[local]
+    td["segment"] = local + int(segment_offset)
+    td["episode"] = torch.full((n,), int(episode), dtype=torch.int64)
+    td["furniture"] = torch.full((n,), fid, dtype=torch.int64)
+    td["next", "reward"] = reward
+    td["return_to_go"] = reward.flip(0).cumsum(0).flip(0)
+    if num_segments != len(last_index):  # pragma: no cover - guarded by construction
+        raise RuntimeError("segment bookkeeping mismatch")
+    return td
+
+
+class EpisodeRunner:
+    """An env and its heuristic policy that roll out episodes by index, reproducibly.
+
+    Args:
+        furniture: furniture name.
+        seed: collection seed; episode ``k`` uses :func:`episode_seed` ``(seed, k)``.
+        heuristic: :class:`~torchrl_test.data.heuristics.HeuristicConfig` (or a dict of its fields).
+        max_steps: episode cap (defaults to the task's 80 steps).
+        vision_noise: camera noise override (metres).
+
+    Examples:
+        >>> runner = EpisodeRunner("square_table", seed=0)
+        >>> rows = runner(0)
+        >>> rows["episode"].unique().tolist(), rows["segment"][0].item()
+        ([0], 0)
+    """
+
+    def __init__(self, furniture: str = "square_table", *, seed: int = 0,
+                 heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
+                 vision_noise: float | None = None):
+        if isinstance(heuristic, dict):
+            heuristic = HeuristicConfig(**heuristic)
+        self.furniture, self.seed = furniture, int(seed)
+        self.env = FurnitureEnv(furniture, max_steps=max_steps, vision_noise=vision_noise)
+        self.policy = HeuristicPolicy(furniture, seed=0, config=heuristic)
+        self.max_steps = self.env.task.config.max_steps
+        self.task_config: TaskConfig = self.env.task.config
+
+    def __call__(self, episode: int, segment_offset: int = 0) -> TensorDict:
+        s = episode_seed(self.seed, episode)
+        self.env.set_seed(s)
+        self.policy.reseed(s + 1)
+        with torch.no_grad():
+            rollout = self.env.rollout(self.max_steps, self.policy, break_when_any_done=True)
+        c = self.task_config
+        return label_episode(rollout, episode=episode, segment_offset=segment_offset, furniture=self.furniture,
+                             r_penalty=c.r_penalty, alpha=c.alpha)
+
+
+# -- worker processes ------------------------------------------------------------------------
+_RUNNER: EpisodeRunner | None = None
+
+
+def _init_worker(kwargs: dict) -> None:
+    global _RUNNER
+    torch.set_num_threads(1)
+    _RUNNER = EpisodeRunner(**kwargs)
+
+
+def _run_episode(episode: int) -> TensorDict:
+    return _RUNNER(episode)
+
+
+class _EpisodeStream:
+    """Episodes ``start, start + 1, ...`` in order, computed by ``num_workers`` processes."""
+
+    def __init__(self, runner_kwargs: dict, start: int, num_workers: int, start_method: str):
+        self.next_episode, self.num_workers = start, num_workers
+        self.pool = None
+        if num_workers > 1:
+            self.pool = ProcessPoolExecutor(num_workers, mp_context=mp.get_context(start_method),
+                                            initializer=_init_worker, initargs=(runner_kwargs,))
+            self.pending: dict[int, object] = {}
+            self.submitted = start
+        else:
+            self.runner = EpisodeRunner(**runner_kwargs)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> TensorDict:
+        episode = self.next_episode
+        self.next_episode += 1
+        if self.pool is None:
+            return self.runner(episode)
+        while self.submitted < episode + 2 * self.num_workers:  # keep every worker busy
+            self.pending[self.submitted] = self.pool.submit(_run_episode, self.submitted)
+            self.submitted += 1
+        return self.pending.pop(episode).result()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            for future in self.pending.values():
+                future.cancel()
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_segments: int | None = None,
+                    num_episodes: int | None = None, seed: int = 0, num_workers: int = 1,
+                    heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
+                    vision_noise: float | None = None, flush_every: int = 8, overwrite: bool = False,
+                    progress: bool = True, start_method: str = "spawn") -> TensorDictReplayBuffer:
+    """Collect heuristic demonstrations into a dataset directory and return its replay buffer.
+
+    Episodes run in index order until at least ``num_segments`` skill segments (or exactly
+    ``num_episodes`` episodes, if given instead) are stored. Every ``flush_every`` episodes the
+    finished episodes are written to the memmap storage and committed to the manifest atomically;
+    a rerun after an interrupt (even ``kill -9``) with the same configuration drops any rows past
+    the last commit and continues from the next episode, so the result equals an uninterrupted
+    run. A finished dataset with the same configuration is returned as is; any other existing
+    directory raises :class:`FileExistsError` unless ``overwrite=True``.
+
+    Args:
+        path: dataset directory (created).
+        furniture: furniture name.
+        num_segments: stop once this many skill segments are stored (default: the paper's 2,000).
+        num_episodes: stop after this many episodes instead.
+        seed: collection seed.
+        num_workers: worker processes rolling out episodes (1 runs in this process).
+        heuristic: heuristic policy configuration.
+        max_steps: episode cap; vision_noise: camera noise (see :class:`FurnitureEnv`).
+        flush_every: episodes per commit.
+        overwrite: replace an existing dataset or a collection with another configuration.
+        progress: show a progress bar (episodes/s and success so far).
+        start_method: multiprocessing start method of the workers.
+
+    Examples:
+        >>> import tempfile
+        >>> path = tempfile.mkdtemp() + "/demo"
+        >>> rb = collect_dataset(path, num_episodes=1, seed=0, progress=False)
+        >>> rb2 = collect_dataset(path, num_episodes=1, seed=0, progress=False)  # finished: reopened
+        >>> len(rb) == len(rb2)
+        True
+    """
+    if num_segments is not None and num_episodes is not None:
+        raise ValueError("give one of num_segments and num_episodes, not both")
+    if num_segments is None and num_episodes is None:
+        num_segments = 2000
+    target = num_segments if num_segments is not None else num_episodes
+    if int(target) < 1:
+        raise ValueError(f"the collection target must be >= 1, got {target}")
+    if num_workers < 1 or flush_every < 1:
+        raise ValueError(f"num_workers and flush_every must be >= 1, got {num_workers} and {flush_every}")
+    if isinstance(heuristic, dict):
+        heuristic = HeuristicConfig(**heuristic)
+    heuristic = heuristic or HeuristicConfig()
+    runner_kwargs = dict(furniture=furniture, seed=seed, heuristic=dataclasses.asdict(heuristic),
+                         max_steps=max_steps, vision_noise=vision_noise)
+    task_config = TaskConfig()
+    if max_steps is not None:
+        task_config.max_steps = max_steps
+    if vision_noise is not None:
+        task_config.cell.vision_noise = vision_noise
+    config = dict(furniture=furniture, seed=int(seed), num_segments=num_segments, num_episodes=num_episodes,
+                  heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task_config))
+    # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
+    capacity = int(target) * task_config.max_steps
+    writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite)
+    if writer.complete:
+        return writer.open()
+
+    counts = writer.counts
+    done = (lambda c: c["segments"] >= num_segments) if num_segments is not None else \
+        (lambda c: c["episodes"] >= num_episodes)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=int(target), initial=min(int(target), counts["segments" if num_segments else "episodes"]),
+                   unit="seg" if num_segments else "ep", desc=f"collect {furniture}", dynamic_ncols=True)
+    stream = _EpisodeStream(runner_kwargs, counts["episodes"], num_workers, start_method)
+    start_time, start_episodes = time.perf_counter(), counts["episodes"]
+    batch, pending = [], {"episodes": 0, "segments": 0}
+    try:
+        while not done(_counts_plus(counts, pending)):
+            rows = next(stream)
+            rows["segment"] += counts["segments"] + pending["segments"]
+            batch.append(rows)
+            pending["episodes"] += 1
+            pending["segments"] += int(rows["segment"][-1] - rows["segment"][0]) + 1
+            if len(batch) >= flush_every or done(_counts_plus(counts, pending)):
+                writer.append(torch.cat(batch))
+                counts = writer.counts
+                batch, pending = [], {"episodes": 0, "segments": 0}
+            if bar is not None:
+                c = _counts_plus(counts, pending)
+                bar.n = min(int(target), c["segments" if num_segments else "episodes"])
+                rate = (c["episodes"] - start_episodes) / max(1e-9, time.perf_counter() - start_time)
+                success = counts["successes"] + sum(bool(r["next", "success"][-1]) for r in batch)
+                bar.set_postfix(ep=c["episodes"], eps_per_s=f"{rate:.2f}",
+                                success=f"{success / max(1, c['episodes']):.2f}", refresh=False)
+                bar.refresh()
+    finally:
+        stream.close()
+        if bar is not None:
+            bar.close()
+    return writer.finalize()
+
+
+def _counts_plus(counts: dict, pending: dict) -> dict:
+    # Committed counts plus the episodes and segments waiting for the next flush.
+    return {"episodes": counts["episodes"] + pending["episodes"],
+            "segments": counts["segments"] + pending["segments"]}
+

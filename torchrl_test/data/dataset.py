@@ -1,0 +1,484 @@
+"""The offline dataset on disk: a memmap replay buffer and its manifest.
+
+A dataset directory holds::
+
+    manifest.json      format, schema version and schema (key -> per-step shape, dtype),
+                       counts, seeds and configuration, software versions, files, checksums
+    data/              the LazyMemmapStorage of the TensorDictReplayBuffer (one .memmap per key)
+    collecting/        only while a collection runs: the storage being written
+
+The manifest is the single source of truth: it is replaced atomically after each committed
+batch of episodes, so after any interruption the storage holds exactly the committed rows plus,
+possibly, rows of a partial batch that a resume overwrites. A finished collection copies the
+committed rows into ``data/`` at their exact size, records their checksums and only then marks
+the manifest ``"complete"``.
+
+Every step is one row. Keys (shapes are per step): ``("observation", "proprio" [16] | "vision"
+[16] | "tactile" [2, 4, 9, 7])`` and the same under ``"next"``; ``"action"`` [7];
+``("state", "leg_pose" [7] | "top_pose" [7] | "thread_depth" [1] | "achieved" [16])`` and under
+``"next"``; ``"skill"``, ``"next_skill"``, ``"segment"``, ``"episode"``, ``"timestep"``,
+``"furniture"`` (int64 []); ``"goal"`` [16] (the segment's goal ``g_t``); ``"task_goal"`` [16];
+``"return_to_go"`` [1]; under ``"next"``: ``"reward"``, ``"task_reward"`` [1], ``"skill_done"``,
+``"success"``, ``"done"``, ``"terminated"``, ``"truncated"``, ``"diverged"`` (bool [1]),
+``"safety"`` (int64 [1]), ``"timestep"``; and TorchRL's ``"index"``.
+
+Examples:
+    >>> import tempfile
+    >>> from torchrl_test.data import collect_dataset, load_dataset, read_manifest
+    >>> path = tempfile.mkdtemp() + "/demo"
+    >>> _ = collect_dataset(path, num_episodes=1, seed=0, progress=False)
+    >>> rb = load_dataset(path, furniture="square_table", batch_size=4)
+    >>> rb.sample()["goal"].shape
+    torch.Size([4, 16])
+    >>> read_manifest(path)["counts"]["episodes"]
+    1
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib.metadata
+import json
+import logging
+import math
+import os
+import platform
+import shutil
+import zlib
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+
+from torchrl_test.skills import SKILL_NAMES
+
+__all__ = ["DatasetError", "SCHEMA_VERSION", "REQUIRED_KEYS", "FURNITURE_IDS", "furniture_id",
+           "read_manifest", "load_dataset", "dataset_checksum", "DatasetWriter"]
+
+FORMAT = "torchrl_test.offline_dataset"
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+DATA_DIR = "data"
+COLLECT_DIR = "collecting"
+_CHUNK = 4096
+
+#: Keys every dataset has (the downstream stages read them), in the manifest's "a.b" notation.
+REQUIRED_KEYS: tuple[str, ...] = (
+    "observation.proprio", "observation.vision", "observation.tactile", "action",
+    "state.achieved", "skill", "next_skill", "segment", "episode", "timestep", "furniture", "goal",
+    "return_to_go", "next.state.achieved", "next.reward", "next.skill_done", "next.success", "next.done",
+    "next.terminated", "next.truncated",
+)
+
+#: Stable ids of the built-in furniture in the ``"furniture"`` key.
+FURNITURE_IDS = {"square_table": 0, "stool": 1}
+
+_MANIFEST_FIELDS = ("format", "schema_version", "status", "furniture", "config", "counts", "storage")
+
+
+class DatasetError(ValueError):
+    """A dataset directory that cannot be read or written as asked; the message names the file or key."""
+
+
+def furniture_id(name: str) -> int:
+    """The int64 id stored in ``"furniture"``: fixed for built-ins, a stable hash otherwise.
+
+    Examples:
+        >>> furniture_id("square_table"), furniture_id("stool")
+        (0, 1)
+    """
+    if name in FURNITURE_IDS:
+        return FURNITURE_IDS[name]
+    return 2 + zlib.crc32(name.encode()) % (2**31)
+
+
+def _key_name(key) -> str:
+    return key if isinstance(key, str) else ".".join(key)
+
+
+def _leaves(td: TensorDictBase):
+    return sorted(((_key_name(k), v) for k, v in td.items(include_nested=True, leaves_only=True)),
+                  key=lambda kv: kv[0])
+
+
+def _schema_of(td: TensorDictBase) -> dict:
+    return {name: {"shape": list(v.shape[1:]), "dtype": str(v.dtype).replace("torch.", "")}
+            for name, v in _leaves(td)}
+
+
+def dataset_checksum(td: TensorDictBase, rows: int | None = None) -> tuple[str, dict[str, str]]:
+    """SHA-256 of the first ``rows`` rows of every leaf (read in chunks), and of all of them.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"a": torch.arange(3)}, [3])
+        >>> total, per_key = dataset_checksum(td)
+        >>> total == dataset_checksum(td.clone())[0], sorted(per_key)
+        (True, ['a'])
+    """
+    rows = td.shape[0] if rows is None else rows
+    per_key = {}
+    for name, value in _leaves(td):
+        h = hashlib.sha256(f"{name}:{value.dtype}:{list(value.shape[1:])}".encode())
+        for start in range(0, rows, _CHUNK):
+            h.update(value[start:min(rows, start + _CHUNK)].contiguous().numpy().tobytes())
+        per_key[name] = h.hexdigest()
+    total = hashlib.sha256("".join(f"{k}={v};" for k, v in sorted(per_key.items())).encode()).hexdigest()
+    return total, per_key
+
+
+def software_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for package in ("torchrl_test", "torch", "torchrl", "tensordict", "mujoco", "dm-control", "numpy"):
+        try:
+            out[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            out[package] = "unknown"
+    return out
+
+
+@contextlib.contextmanager
+def _quiet_torchrl():
+    # LazyMemmapStorage logs an INFO line when it allocates; keep progress output clean.
+    logger = logging.getLogger("torchrl")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _write_json_atomic(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(path: str | Path) -> dict:
+    """The validated manifest of the dataset directory ``path``.
+
+    Raises :class:`FileNotFoundError` for a missing directory and :class:`DatasetError` for a
+    directory without a manifest, a corrupt one, or one of another schema version.
+
+    Examples:
+        >>> import tempfile
+        >>> try:
+        ...     read_manifest(tempfile.mkdtemp())
+        ... except DatasetError as e:
+        ...     print(str(e).split(":")[-1].strip())
+        no manifest.json (create one with recipes/collect.py)
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no dataset at {path}: the directory does not exist")
+    if not path.is_dir():
+        raise DatasetError(f"{path} is not a dataset directory: it is a file")
+    file = path / MANIFEST
+    if not file.exists():
+        raise DatasetError(f"{path} is not a dataset directory: no {MANIFEST} (create one with recipes/collect.py)")
+    try:
+        manifest = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"corrupt manifest {file}: {e}") from None
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"corrupt manifest {file}: expected a JSON object, got {type(manifest).__name__}")
+    if manifest.get("format") != FORMAT:
+        raise DatasetError(f"corrupt manifest {file}: 'format' is {manifest.get('format')!r}, expected {FORMAT!r}")
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DatasetError(
+            f"{file}: dataset schema version {version!r}, this torchrl_test reads version {SCHEMA_VERSION}; "
+            "collect it again with recipes/collect.py")
+    for name in _MANIFEST_FIELDS:
+        if name not in manifest:
+            raise DatasetError(f"corrupt manifest {file}: missing field {name!r}")
+    return manifest
+
+
+def _memmap_file(root: Path, name: str) -> Path:
+    return root.joinpath(*name.split(".")).with_suffix(".memmap")
+
+
+def _check_files(root: Path, schema: dict, rows: int) -> None:
+    for name, info in schema.items():
+        file = _memmap_file(root, name)
+        if not file.exists():
+            raise DatasetError(f"dataset file {file} of key {name!r} is missing")
+        itemsize = torch.empty((), dtype=getattr(torch, info["dtype"])).element_size()
+        expected = rows * math.prod(info["shape"]) * itemsize
+        size = file.stat().st_size
+        if size < expected:
+            raise DatasetError(f"dataset file {file} of key {name!r} is truncated: {size} bytes, expected {expected}")
+
+
+def _open_storage(root: Path, rows: int, capacity: int) -> LazyMemmapStorage:
+    _write_json_atomic(root / "storage_metadata.json", {"metadata": {}, "is_pytree": False, "len": rows})
+    storage = LazyMemmapStorage(capacity, scratch_dir=root, existsok=True)
+    try:
+        storage.loads(root)
+    except (OSError, RuntimeError, ValueError, KeyError, json.JSONDecodeError) as e:
+        raise DatasetError(f"cannot open the memmap storage in {root}: {type(e).__name__}: {e}") from e
+    return storage
+
+
+def load_dataset(path: str | Path, furniture: str | None = None, *, batch_size: int | None = None, sampler=None,
+                 transform=None, verify: bool = True) -> TensorDictReplayBuffer:
+    """The dataset at ``path`` as a :class:`~torchrl.data.TensorDictReplayBuffer` ready for sampling.
+
+    The buffer reads the dataset's memmap files in place (nothing is loaded into RAM); do not
+    ``extend`` it, which would overwrite them. ``rb[:]`` is the whole flat ``[N]`` dataset.
+
+    Args:
+        path: dataset directory written by :func:`~torchrl_test.data.collect.collect_dataset`.
+        furniture: if given, the furniture the dataset must hold.
+        batch_size, sampler, transform: passed to the replay buffer (default sampler:
+            :class:`~torchrl.data.replay_buffers.RandomSampler`; see
+            :class:`~torchrl_test.data.samplers.ContextWindowSampler` for windows).
+        verify: recompute the checksums recorded in the manifest.
+
+    Raises:
+        FileNotFoundError: no such directory. DatasetError: not a dataset, corrupt manifest,
+        unfinished collection, other schema version or furniture, missing or truncated files,
+        checksum mismatch.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_test.data import collect_dataset
+        >>> path = tempfile.mkdtemp() + "/demo"
+        >>> _ = collect_dataset(path, num_episodes=1, seed=0, progress=False)
+        >>> try:
+        ...     load_dataset(path, furniture="stool")
+        ... except DatasetError as e:
+        ...     print("holds 'square_table'" in str(e))
+        True
+    """
+    path = Path(path)
+    manifest = read_manifest(path)
+    file = path / MANIFEST
+    if manifest["status"] != "complete":
+        c = manifest["counts"]
+        raise DatasetError(f"{file}: the collection is unfinished ({c.get('episodes')} episodes committed); "
+                           "rerun recipes/collect.py with the same configuration to resume it")
+    if furniture is not None and manifest["furniture"] != furniture:
+        raise DatasetError(f"{file}: the dataset holds {manifest['furniture']!r}, not the requested {furniture!r}")
+    schema = manifest.get("schema") or {}
+    for key in REQUIRED_KEYS:
+        if key not in schema:
+            raise DatasetError(f"{file}: the schema has no key {key!r}")
+    storage_info = manifest["storage"]
+    root = path / storage_info.get("dir", DATA_DIR)
+    rows = int(storage_info.get("rows", -1))
+    if not root.is_dir():
+        raise DatasetError(f"dataset storage directory {root} is missing")
+    if rows < 1:
+        raise DatasetError(f"{file}: storage 'rows' is {rows}")
+    _check_files(root, schema, rows)
+    storage = _open_storage(root, rows, rows)
+    data = storage[:]
+    found = _schema_of(data)
+    for name, info in schema.items():
+        if found.get(name) != info:
+            raise DatasetError(f"{root}: key {name!r} is {found.get(name)} on disk, the manifest says {info}")
+    if verify:
+        _, per_key = dataset_checksum(data, rows)
+        expected = manifest.get("checksums", {}).get("keys", {})
+        for name, digest in per_key.items():
+            if expected.get(name) != digest:
+                raise DatasetError(f"{_memmap_file(root, name)}: checksum of key {name!r} does not match {file}")
+    return TensorDictReplayBuffer(storage=storage, sampler=sampler if sampler is not None else RandomSampler(),
+                                  batch_size=batch_size, transform=transform)
+
+
+def _empty_counts() -> dict:
+    return {"episodes": 0, "steps": 0, "segments": 0, "successes": 0,
+            "segments_terminated": 0, "segments_per_skill": dict.fromkeys(SKILL_NAMES, 0),
+            "steps_per_skill": dict.fromkeys(SKILL_NAMES, 0)}
+
+
+class DatasetWriter:
+    """Writes episodes into a dataset directory with atomic commits; resumes an unfinished one.
+
+    Opening a directory: a missing or empty one starts a collection; one whose manifest has the
+    same ``furniture`` and ``config`` resumes it (rows past the last commit are dropped) or, if
+    complete, is left as is (:attr:`complete`); anything else raises :class:`FileExistsError`
+    unless ``overwrite=True`` (which still never deletes a non-empty directory that has no
+    manifest).
+
+    Args:
+        path: dataset directory.
+        furniture: furniture name recorded in the manifest.
+        config: the collection's configuration (JSON-serializable); it identifies the dataset.
+        capacity: maximum number of rows the collection may write.
+        overwrite: replace an existing dataset.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> from torchrl_test.data.collect import label_episode
+        >>> path = tempfile.mkdtemp() + "/demo"
+        >>> writer = DatasetWriter(path, furniture="square_table", config={"seed": 0}, capacity=100)
+        >>> td = synthetic_trajectories(1, seed=0)
+        >>> td["furniture"] = td["episode"] * 0
+        >>> writer.append(td)
+        >>> writer.counts["episodes"], len(writer.finalize(verify=False))
+        (1, 23)
+    """
+
+    def __init__(self, path: str | Path, *, furniture: str, config: dict, capacity: int, overwrite: bool = False):
+        self.path = Path(path)
+        self.config = json.loads(json.dumps(config))  # as it reads back from JSON
+        self.furniture = furniture
+        self.capacity = int(capacity)
+        self.complete = False
+        self.rb: TensorDictReplayBuffer | None = None
+        manifest = self._existing(overwrite)
+        if manifest is None:
+            self.path.mkdir(parents=True, exist_ok=True)
+            shutil.rmtree(self.path / COLLECT_DIR, ignore_errors=True)
+            shutil.rmtree(self.path / DATA_DIR, ignore_errors=True)
+            self.manifest = {
+                "format": FORMAT, "schema_version": SCHEMA_VERSION, "status": "collecting",
+                "furniture": furniture, "furniture_ids": {furniture: furniture_id(furniture)},
+                "config": self.config, "seeds": {"seed": self.config.get("seed"),
+                                                 "episode_seed": "SeedSequence([seed, episode])"},
+                "counts": _empty_counts(), "schema": None,
+                "storage": {"dir": COLLECT_DIR, "rows": 0, "capacity": self.capacity},
+                "versions": software_versions(),
+            }
+            self._commit()
+            return
+        self.manifest = manifest
+        if manifest["status"] == "complete":
+            self.complete = True
+            return
+        shutil.rmtree(self.path / DATA_DIR, ignore_errors=True)  # a finalize that was interrupted
+        rows = int(manifest["counts"]["steps"])
+        root = self.path / COLLECT_DIR
+        if rows == 0:
+            shutil.rmtree(root, ignore_errors=True)
+            return
+        _check_files(root, manifest["schema"], rows)
+        storage = _open_storage(root, rows, self.capacity)
+        self.rb = TensorDictReplayBuffer(storage=storage)
+        self.rb.writer.load_state_dict({"_cursor": rows, "_write_count": rows})
+
+    def _existing(self, overwrite: bool) -> dict | None:
+        path = self.path
+        if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+            return None
+        if not path.is_dir():
+            raise FileExistsError(f"{path} exists and is a file, not a dataset directory")
+        if not (path / MANIFEST).exists():
+            raise FileExistsError(f"{path} is a non-empty directory without {MANIFEST}: refusing to write a "
+                                  "dataset there (choose an empty or new directory)")
+        try:
+            manifest = read_manifest(path)
+        except DatasetError:
+            if overwrite:
+                return self._wipe()
+            raise
+        same = manifest["furniture"] == self.furniture and manifest["config"] == self.config
+        if same and not overwrite:
+            return manifest
+        if overwrite:
+            return self._wipe()
+        differ = sorted(k for k in set(manifest["config"]) | set(self.config)
+                        if manifest["config"].get(k) != self.config.get(k))
+        if manifest["furniture"] != self.furniture:
+            differ.insert(0, "furniture")
+        raise FileExistsError(f"{path / MANIFEST} holds a dataset of another configuration (differs in {differ}); "
+                              "pass overwrite=True to replace it, or choose another directory")
+
+    def _wipe(self) -> None:
+        for name in (COLLECT_DIR, DATA_DIR):
+            shutil.rmtree(self.path / name, ignore_errors=True)
+        (self.path / MANIFEST).unlink()
+        return None
+
+    def _commit(self) -> None:
+        _write_json_atomic(self.path / MANIFEST, self.manifest)
+
+    @property
+    def counts(self) -> dict:
+        """The committed counts (episodes, steps, segments, successes, per skill)."""
+        return self.manifest["counts"]
+
+    def append(self, episodes: TensorDictBase) -> None:
+        """Write whole episodes (a flat ``[N]`` TensorDict) and commit them."""
+        if self.complete:
+            raise DatasetError(f"{self.path / MANIFEST}: the dataset is complete; it cannot be extended")
+        schema = _schema_of(episodes.exclude("index"))
+        if self.manifest["schema"] is None:
+            missing = [k for k in REQUIRED_KEYS if k not in schema]
+            if missing:
+                raise KeyError(f"DatasetWriter.append: the episodes have no {missing} entries")
+            self.manifest["schema"] = {**schema, "index": {"shape": [], "dtype": "int64"}}
+        elif {**schema, "index": self.manifest["schema"]["index"]} != self.manifest["schema"]:
+            raise DatasetError(f"DatasetWriter.append: the episodes' keys, shapes or dtypes differ from the "
+                               f"schema in {self.path / MANIFEST}")
+        c = self.manifest["counts"]
+        if c["steps"] + episodes.shape[0] > self.capacity:
+            raise DatasetError(f"{self.path}: {c['steps'] + episodes.shape[0]} rows exceed the capacity {self.capacity}")
+        if self.rb is None:
+            self.rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(self.capacity,
+                                                                       scratch_dir=self.path / COLLECT_DIR))
+        with _quiet_torchrl():
+            self.rb.extend(episodes)
+        episode, segment, skill = episodes["episode"], episodes["segment"], episodes["skill"]
+        ends = torch.ones_like(episode, dtype=torch.bool)
+        ends[:-1] = episode[1:] != episode[:-1]
+        seg_ends = torch.ones_like(ends)
+        seg_ends[:-1] = segment[1:] != segment[:-1]
+        c["episodes"] += int(ends.sum())
+        c["steps"] += episodes.shape[0]
+        c["segments"] += int(seg_ends.sum())
+        c["successes"] += int(episodes["next", "success"].reshape(-1)[ends].sum())
+        c["segments_terminated"] += int(episodes["next", "skill_done"].reshape(-1)[seg_ends].sum())
+        for z, name in enumerate(SKILL_NAMES):
+            c["segments_per_skill"][name] += int((skill[seg_ends] == z).sum())
+            c["steps_per_skill"][name] += int((skill == z).sum())
+        self.manifest["storage"]["rows"] = c["steps"]
+        self._commit()
+
+    def finalize(self, verify: bool = True) -> TensorDictReplayBuffer:
+        """Copy the committed rows to ``data/`` at their exact size, checksum them, mark complete."""
+        if self.complete:
+            return self.open(verify=verify)
+        rows = int(self.counts["steps"])
+        if rows == 0 or self.rb is None:
+            raise DatasetError(f"{self.path}: nothing was collected; cannot finalize an empty dataset")
+        source = self.rb.storage[:rows]
+        final = TensorDictReplayBuffer(storage=LazyMemmapStorage(rows, scratch_dir=self.path / DATA_DIR))
+        with _quiet_torchrl():
+            for start in range(0, rows, _CHUNK):
+                final.extend(source[start:min(rows, start + _CHUNK)].exclude("index"))
+        final.storage.dumps(self.path / DATA_DIR)
+        total, per_key = dataset_checksum(final.storage[:], rows)
+        root = self.path / DATA_DIR
+        c = self.counts
+        c["success_rate"] = c["successes"] / max(1, c["episodes"])
+        c["mean_steps"] = c["steps"] / max(1, c["episodes"])
+        self.manifest.update(status="complete", checksums={"sha256": total, "keys": per_key})
+        self.manifest["storage"] = {
+            "dir": DATA_DIR, "rows": rows, "capacity": rows,
+            "files": {name: {"file": str(_memmap_file(root, name).relative_to(self.path)),
+                             "bytes": _memmap_file(root, name).stat().st_size} for name in per_key},
+            "bytes": sum(_memmap_file(root, name).stat().st_size for name in per_key),
+        }
+        self._commit()
+        self.complete = True
+        self.rb = None
+        shutil.rmtree(self.path / COLLECT_DIR, ignore_errors=True)
+        return self.open(verify=False)
+
+    def open(self, verify: bool = False) -> TensorDictReplayBuffer:
+        """The finished dataset (see :func:`load_dataset`)."""
+        return load_dataset(self.path, verify=verify)

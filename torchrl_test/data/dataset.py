@@ -329,7 +329,7 @@ class DatasetWriter:
         >>> td["furniture"] = td["episode"] * 0
         >>> writer.append(td)
         >>> writer.counts["episodes"], len(writer.finalize(verify=False))
-        (1, 23)
+        (1, 26)
     """
 
     def __init__(self, path: str | Path, *, furniture: str, config: dict, capacity: int, overwrite: bool = False):

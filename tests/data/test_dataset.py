@@ -1,0 +1,176 @@
+"""The dataset on disk: schema, manifest, loading, and every bad input named by file or key."""
+
+import json
+import os
+
+import pytest
+import torch
+
+from torchrl_test.data import (
+    ContextWindowSampler,
+    DatasetError,
+    collect_dataset,
+    dataset_checksum,
+    load_dataset,
+    read_manifest,
+)
+from torchrl_test.data.dataset import REQUIRED_KEYS, SCHEMA_VERSION
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.skills import SKILL_NAMES
+
+
+def _key(name):
+    return tuple(name.split("."))
+
+
+def test_schema_matches_the_synthetic_schema(small_dataset):
+    td = load_dataset(small_dataset)[:]
+    synthetic = synthetic_trajectories(1, seed=0)
+    for key, value in synthetic.items(include_nested=True, leaves_only=True):
+        assert key in td.keys(True, True), key
+        assert td[key].dtype == value.dtype, key
+        assert td[key].shape[1:] == value.shape[1:], key
+    assert td["furniture"].dtype == torch.int64 and td["furniture"].shape == td["episode"].shape
+    assert td["next", "observation", "tactile"].shape[1:] == (2, 4, 9, 7)
+    assert td["action"].abs().max() <= 1.0
+    manifest = read_manifest(small_dataset)
+    assert manifest["schema_version"] == SCHEMA_VERSION
+    assert set(REQUIRED_KEYS) <= set(manifest["schema"])
+    for name, info in manifest["schema"].items():
+        assert list(td[_key(name)].shape[1:]) == info["shape"], name
+        assert str(td[_key(name)].dtype) == "torch." + info["dtype"], name
+
+
+def test_manifest_counts_checksums_and_versions(small_dataset):
+    manifest = read_manifest(small_dataset)
+    td = load_dataset(small_dataset)[:]
+    counts = manifest["counts"]
+    assert counts["episodes"] == 2 == len(td["episode"].unique())
+    assert counts["steps"] == td.shape[0] == manifest["storage"]["rows"]
+    assert counts["segments"] == len(td["segment"].unique())
+    assert sum(counts["segments_per_skill"].values()) == counts["segments"]
+    assert sum(counts["steps_per_skill"].values()) == counts["steps"]
+    for z, name in enumerate(SKILL_NAMES):
+        assert counts["steps_per_skill"][name] == int((td["skill"] == z).sum())
+    assert manifest["config"]["seed"] == 0 and manifest["furniture"] == "square_table"
+    assert {"torch", "torchrl", "tensordict", "mujoco", "torchrl_test"} <= set(manifest["versions"])
+    total, per_key = dataset_checksum(td)
+    assert manifest["checksums"] == {"sha256": total, "keys": per_key}
+    sizes = sum(os.path.getsize(small_dataset / f["file"]) for f in manifest["storage"]["files"].values())
+    assert sizes == manifest["storage"]["bytes"]
+
+
+def test_load_dataset_is_a_sampling_ready_replay_buffer(small_dataset):
+    rb = load_dataset(small_dataset, furniture="square_table", batch_size=8)
+    assert rb.sample().batch_size == (8,)
+    windows = load_dataset(small_dataset, batch_size=3 * 5, sampler=ContextWindowSampler(window=5))
+    batch = windows.sample()
+    assert batch.batch_size == (3, 5)
+    seg = batch["segment"]
+    assert bool(((seg == seg[:, -1:]) | ~batch["mask"]).all())
+
+
+def test_missing_and_non_dataset_directories(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_dataset(tmp_path / "nothing")
+    with pytest.raises(DatasetError, match="no manifest.json"):
+        load_dataset(tmp_path)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DatasetError, match="is a file"):
+        load_dataset(tmp_path / "file")
+
+
+def _edit_manifest(path, **changes):
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest.update(changes)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    return manifest
+
+
+def test_corrupt_manifest_is_named(dataset_copy):
+    (dataset_copy / "manifest.json").write_text('{"format": "torchrl_test.offline_dataset", ')
+    with pytest.raises(DatasetError, match=r"corrupt manifest .*manifest\.json"):
+        load_dataset(dataset_copy)
+
+
+def test_manifest_without_a_field_is_named(dataset_copy):
+    manifest = json.loads((dataset_copy / "manifest.json").read_text())
+    del manifest["counts"]
+    (dataset_copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="missing field 'counts'"):
+        load_dataset(dataset_copy)
+
+
+def test_older_schema_version_is_refused(dataset_copy):
+    _edit_manifest(dataset_copy, schema_version=SCHEMA_VERSION - 1)
+    with pytest.raises(DatasetError, match=f"schema version {SCHEMA_VERSION - 1}"):
+        load_dataset(dataset_copy)
+
+
+def test_schema_without_a_required_key_is_named(dataset_copy):
+    manifest = json.loads((dataset_copy / "manifest.json").read_text())
+    del manifest["schema"]["next_skill"]
+    (dataset_copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="no key 'next_skill'"):
+        load_dataset(dataset_copy)
+
+
+def test_furniture_mismatch(small_dataset):
+    with pytest.raises(DatasetError, match="holds 'square_table', not the requested 'stool'"):
+        load_dataset(small_dataset, furniture="stool")
+
+
+def test_truncated_memmap_file_is_named(dataset_copy):
+    file = dataset_copy / "data" / "observation" / "tactile.memmap"
+    size = file.stat().st_size
+    os.truncate(file, size // 2)
+    with pytest.raises(DatasetError, match=r"observation/tactile\.memmap of key 'observation.tactile' is truncated"):
+        load_dataset(dataset_copy)
+
+
+def test_missing_memmap_file_is_named(dataset_copy):
+    (dataset_copy / "data" / "next" / "reward.memmap").unlink()
+    with pytest.raises(DatasetError, match=r"reward\.memmap of key 'next.reward' is missing"):
+        load_dataset(dataset_copy)
+
+
+def test_changed_bytes_fail_the_checksum(dataset_copy):
+    file = dataset_copy / "data" / "action.memmap"
+    raw = bytearray(file.read_bytes())
+    raw[5] ^= 0xFF
+    file.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="checksum of key 'action'"):
+        load_dataset(dataset_copy)
+    assert len(load_dataset(dataset_copy, verify=False)) > 0
+
+
+def test_unfinished_collection_is_not_loaded(dataset_copy):
+    _edit_manifest(dataset_copy, status="collecting")
+    with pytest.raises(DatasetError, match="unfinished"):
+        load_dataset(dataset_copy)
+
+
+def test_an_existing_dataset_is_never_overwritten_unless_asked(dataset_copy, small_config):
+    SMALL = small_config
+    before = read_manifest(dataset_copy)
+    mtime = (dataset_copy / "manifest.json").stat().st_mtime_ns
+    rb = collect_dataset(dataset_copy, **SMALL)  # same configuration: reopened, untouched
+    assert len(rb) == before["counts"]["steps"]
+    assert (dataset_copy / "manifest.json").stat().st_mtime_ns == mtime
+    with pytest.raises(FileExistsError, match=r"another configuration \(differs in \['seed'\]\)"):
+        collect_dataset(dataset_copy, **{**SMALL, "seed": 1})
+    with pytest.raises(FileExistsError, match="furniture"):
+        collect_dataset(dataset_copy, **{**SMALL, "furniture": "stool"})
+    assert read_manifest(dataset_copy)["checksums"] == before["checksums"]
+    collect_dataset(dataset_copy, **{**SMALL, "seed": 1, "num_episodes": 1}, overwrite=True)
+    after = read_manifest(dataset_copy)
+    assert after["config"]["seed"] == 1 and after["counts"]["episodes"] == 1
+
+
+def test_a_foreign_directory_is_never_written(tmp_path, small_config):
+    SMALL = small_config
+    (tmp_path / "notes.txt").write_text("mine")
+    for overwrite in (False, True):
+        with pytest.raises(FileExistsError, match="without manifest.json"):
+            collect_dataset(tmp_path, **SMALL, overwrite=overwrite)
+    assert (tmp_path / "notes.txt").read_text() == "mine"

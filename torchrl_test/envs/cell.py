@@ -39,6 +39,9 @@ from torchrl_test.envs.sensors import PoseCamera, TactilePads
 
 __all__ = ["AssemblyCell", "CellConfig", "MoveOutcome", "TOOL_DOWN"]
 
+_DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                        mujoco.mjtWarning.mjWARN_BADQACC)
+
 #: Orientation of a tool pointing straight down (its +z along world -z), closing along world y.
 TOOL_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
 
@@ -132,7 +135,6 @@ class AssemblyCell:
             self.driver = JacoDriver(self)
         self.tactile_image, self.pad_force = self.tactile.read(self.data)
         self._tactile_period = 1.0 / self.config.tactile_hz
-        self.warnings: list[str] = []
 
     # -- state -------------------------------------------------------------------------
     @property
@@ -212,12 +214,12 @@ class AssemblyCell:
         mujoco.mj_forward(m, d)
         self.safety.reset()
         self.camera.rng = rng
-        self._next_tactile = 0.0
-        self.warnings = []
+        self.tactile_frames = 0
         for _ in range(20):
             self._physics_tick()
         self.camera.reset(d, rng)
         self.tactile_image, self.pad_force = self.tactile.read(d)
+        self._next_tactile = d.time + self._tactile_period
 
     # -- control -----------------------------------------------------------------------
     def clip_target(self, pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -306,12 +308,14 @@ class AssemblyCell:
             frac = min(1.0, tick / n_motion)
             self.driver.command(start_pos + frac * (pos - start_pos), quat_mul(axis_angle_quat(frac * rotvec), start_quat))
             self._physics_tick()
-            if not np.isfinite(self.data.qpos).all() or self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
-                return MoveOutcome("diverged", tick, message="physics diverged (NaN or bad acceleration)")
+            unstable = [w.name for w in _DIVERGENCE_WARNINGS if self.data.warning[w].number]
+            if unstable or not np.isfinite(self.data.qpos).all():
+                return MoveOutcome("diverged", tick, message=f"physics diverged ({', '.join(unstable) or 'NaN state'})")
             self.camera.update(self.data, self.data.time)
             if self.data.time + 1e-9 >= self._next_tactile:
                 self._next_tactile += self._tactile_period
                 self.tactile_image, self.pad_force = self.tactile.read(self.data)
+                self.tactile_frames += 1
                 rule = self.safety.check(self.tactile_image, self.pad_force, self)
                 if rule is not SafetyRule.NONE:
                     self.driver.hold()

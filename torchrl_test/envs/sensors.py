@@ -148,6 +148,7 @@ class PoseCamera:
         self.estimate[:, 3] = 1.0
         self.visible = np.zeros(n, dtype=bool)
         self.frame_time = -math.inf
+        self.frames_published = 0
         if data is not None:
             self.update(data, data.time)
 
@@ -181,5 +182,6 @@ class PoseCamera:
             self.estimate[visible] = poses[visible]
             self.visible = visible
             self.frame_time = t
+            self.frames_published += 1
             published = True
         return published

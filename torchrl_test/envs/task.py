@@ -15,8 +15,8 @@ Examples:
     >>> task = OneLegAssembly("square_table")
     >>> task.reset(np.random.default_rng(0))
     >>> result = task.step(np.zeros(7), skill=0)
-    >>> sorted(result)[:3]
-    ['diverged', 'reward', 'safety']
+    >>> result["safety"], result["success"]
+    (0, False)
 """
 
 from __future__ import annotations

@@ -1,0 +1,124 @@
+"""Physical behaviour of the cell through its public API."""
+
+import math
+
+import pytest
+import torch
+
+from tests.envs.conftest import grasp_leg, leg_above_hole, noise_free_heuristic
+from torchrl_test.data.heuristics import HeuristicPolicy
+from torchrl_test.envs import FurnitureEnv, SafetyRule
+from torchrl_test.envs.geometry import axis_angle_quat, quat_mul
+
+
+def engage(cell):
+    grasp_leg(cell)
+    cell.move(*leg_above_hole(cell, height=0.01), 0.3)
+    # Aim past the entry: the controller stops within its 2 mm tolerance.
+    pos, quat = leg_above_hole(cell, height=-(cell.spec.entry_depth + 0.0025))
+    cell.move(pos, quat, 0.3)
+    assert cell.engaged
+    return quat
+
+
+def twist(cell, degrees, grip=0.3):
+    pitch = cell.spec.thread_pitch
+    pos = cell.tcp_pos - [0, 0, pitch * abs(degrees) / 360]
+    return cell.move(pos, quat_mul(axis_angle_quat([0, 0, math.radians(degrees)]), cell.tcp_quat), grip)
+
+
+@pytest.mark.parametrize("embodiment", ["floating", "jaco"])
+@pytest.mark.parametrize("furniture", ["square_table", "stool"])
+def test_scripted_assembly_succeeds(furniture, embodiment):
+    env = FurnitureEnv(furniture, embodiment, seed=0)
+    policy = HeuristicPolicy(furniture, seed=0, config=noise_free_heuristic())
+    td = env.rollout(80, policy, break_when_any_done=True)
+    assert bool(td["next", "success"][-1]), f"{furniture}/{embodiment}: thread depth {float(td['next', 'state', 'thread_depth'][-1])}"
+    assert bool(td["next", "terminated"][-1])
+    depth = float(td["next", "state", "thread_depth"][-1])
+    assert depth == pytest.approx(env.furniture.thread_travel, abs=0.6e-3)
+
+
+def test_thread_drives_at_its_pitch_and_bottoms_out(table_cell):
+    cell = table_cell
+    engage(cell)
+    depths = []
+    for _ in range(6):  # 1.5 turns of wrist motion for a 1-turn thread
+        cell.move(cell.tcp_pos - [0, 0, 0.008], cell.tcp_quat, -1.0)
+        cell.move(cell.tcp_pos, quat_mul(axis_angle_quat([0, 0, math.radians(90 - math.degrees(cell.wrist_twist))]),
+                                         cell.tcp_quat), -1.0)
+        cell.move(cell.tcp_pos + [0, 0, 0.008], cell.tcp_quat, -1.0)
+        cell.move(cell.tcp_pos, cell.tcp_quat, 0.3)
+        start = cell.thread_depth
+        twist(cell, -90)
+        depths.append((start, cell.thread_depth))
+    advance = depths[0][1] - depths[0][0]
+    assert advance == pytest.approx(cell.spec.thread_pitch / 4, rel=0.35)
+    assert cell.thread_depth <= cell.spec.thread_travel + 0.4e-3
+    assert cell.thread_depth >= cell.spec.thread_travel - 0.5e-3
+
+
+def test_released_leg_does_not_unscrew(table_cell):
+    cell = table_cell
+    engage(cell)
+    twist(cell, -60)
+    twist(cell, -60)
+    cell.move(cell.tcp_pos, cell.tcp_quat, -1.0)
+    cell.move(cell.tcp_pos + [0, 0, 0.06], cell.tcp_quat, -1.0)  # hands off
+    settled = cell.thread_depth
+    assert settled > 0.002
+    for _ in range(200):  # 2 s with only the leg's weight on the thread
+        cell._physics_tick()
+    assert abs(cell.thread_depth - settled) < 5e-5
+
+
+def test_misaligned_insertion_does_not_engage(table_cell):
+    cell = table_cell
+    grasp_leg(cell)
+    cell.move(*leg_above_hole(cell, lateral=(0.005, 0.0), height=0.01), 0.3)
+    pos, quat = leg_above_hole(cell, lateral=(0.005, 0.0), height=-(cell.spec.entry_depth + 0.0025))
+    cell.move(pos, quat, 0.3)
+    assert not cell.engaged
+    assert cell.thread_depth == pytest.approx(0.0, abs=1e-6)
+
+
+def test_pressing_registers_depth_on_the_pressing_pad_only(table_cell):
+    cell = table_cell
+    leg = cell.data.xpos[cell.leg_body].copy()
+    grasp_height = cell.spec.thread_length + cell.spec.leg_length - 0.018
+    # The tool closes along world -y (pad 0 is on the -y side): put pad 0 against the leg's +y face.
+    half_open = 0.035
+    y = leg[1] + cell.spec.leg_width / 2 + half_open - 0.002
+    cell.move([leg[0], y, leg[2] + grasp_height + 0.06], cell.tcp_quat, -1.0)
+    cell.move([leg[0], y, leg[2] + grasp_height], cell.tcp_quat, -1.0)
+    cell.move([leg[0], y - 0.002, leg[2] + grasp_height], cell.tcp_quat, -1.0)
+    image = cell.tactile_image
+    assert image[0, 0].max() > 0.05, "the pressing pad reads no depth"
+    assert image[1, 0].max() == 0.0, "the free pad reads depth"
+    assert cell.pad_force[0] > 0.1 and cell.pad_force[1] == 0.0
+
+
+def test_pull_beyond_friction_raises_slip(table_cell):
+    cell = table_cell
+    engage(cell)
+    cell.move(cell.tcp_pos, cell.tcp_quat, 0.04)  # a light grip: about 1.6 N per finger
+    outcome = cell.move(cell.tcp_pos + [0, 0, 0.03], cell.tcp_quat, 0.04)
+    assert outcome.reason == "safety" and outcome.safety == SafetyRule.SLIP, outcome
+
+
+def test_excessive_squeeze_trips_the_safety_halt(table_cell):
+    cell = table_cell
+    grasp_leg(cell)
+    outcome = cell.move(cell.tcp_pos, cell.tcp_quat, 1.0)  # 40 N per finger
+    assert outcome.reason == "safety" and outcome.safety == SafetyRule.EXCESS_FORCE
+    assert "normal force" in outcome.message
+
+
+def test_divergence_truncates_with_a_flag():
+    env = FurnitureEnv("square_table", seed=0)
+    td = env.reset()
+    env.task.cell.data.qvel[:] = 1e12
+    td["action"] = torch.zeros(7)
+    td["skill"] = torch.tensor(0)
+    td = env.step(td)
+    assert bool(td["next", "truncated"]) and bool(td["next", "diverged"])

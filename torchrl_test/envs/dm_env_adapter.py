@@ -1,0 +1,87 @@
+"""dm_control interface: the task as a ``dm_env.Environment`` that exposes its dm_control ``physics``.
+
+``FurnitureDmEnv`` follows dm_control's ``control.Environment`` conventions (``physics``,
+``action_spec()``, ``observation_spec()``, ``TimeStep``s with float64 ordered observations), so
+dm_control tooling that reads ``env.physics`` (rendering, ``dm_control.viewer``) works on it.
+The skill index travels as the last action component, rounded to the nearest integer.
+
+Examples:
+    >>> from torchrl_test.envs.dm_env_adapter import FurnitureDmEnv
+    >>> env = FurnitureDmEnv("stool", seed=0)
+    >>> timestep = env.reset()
+    >>> timestep.observation["tactile"].shape
+    (2, 4, 9, 7)
+    >>> timestep = env.step(env.action_spec().generate_value())
+    >>> timestep.step_type.name
+    'MID'
+"""
+
+from __future__ import annotations
+
+import collections
+
+import dm_env
+import numpy as np
+from dm_env import specs
+
+from torchrl_test.envs.furniture import FurnitureSpec
+from torchrl_test.envs.task import ACTION_DIM, PROPRIO_DIM, VISION_DIM, OneLegAssembly, TaskConfig
+from torchrl_test.skills import NUM_SKILLS
+
+__all__ = ["FurnitureDmEnv"]
+
+
+class FurnitureDmEnv(dm_env.Environment):
+    """One-leg assembly as a dm_env environment (action: 7 normalized floats, then the skill index)."""
+
+    def __init__(self, furniture: str | FurnitureSpec = "square_table", embodiment: str = "floating", *,
+                 seed: int | None = None, task_config: TaskConfig | None = None):
+        self.task = OneLegAssembly(furniture, embodiment, task_config)
+        self._rng = np.random.default_rng(seed)
+        self._needs_reset = True
+
+    @property
+    def physics(self):
+        """The dm_control ``mjcf.Physics`` of the cell."""
+        return self.task.cell.physics
+
+    def action_spec(self):
+        low = np.concatenate([-np.ones(ACTION_DIM), [0.0]])
+        high = np.concatenate([np.ones(ACTION_DIM), [NUM_SKILLS - 1]])
+        return specs.BoundedArray((ACTION_DIM + 1,), np.float64, low, high, name="action_and_skill")
+
+    def observation_spec(self):
+        return collections.OrderedDict(
+            proprio=specs.Array((PROPRIO_DIM,), np.float64, "proprio"),
+            vision=specs.Array((VISION_DIM,), np.float64, "vision"),
+            tactile=specs.Array(self.task.tactile_shape, np.float64, "tactile"),
+            skill_done=specs.Array((1,), np.float64, "skill_done"),
+        )
+
+    def _observation(self, skill_done: bool):
+        obs = self.task.observation()
+        return collections.OrderedDict(
+            proprio=obs["proprio"].astype(np.float64), vision=obs["vision"].astype(np.float64),
+            tactile=obs["tactile"].astype(np.float64), skill_done=np.array([float(skill_done)]),
+        )
+
+    def reset(self) -> dm_env.TimeStep:
+        self.task.reset(self._rng)
+        self._needs_reset = False
+        return dm_env.restart(self._observation(False))
+
+    def step(self, action) -> dm_env.TimeStep:
+        if self._needs_reset:
+            return self.reset()
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM + 1,):
+            raise ValueError(f"action must have shape ({ACTION_DIM + 1},) (7 floats and the skill), got {action.shape}")
+        result = self.task.step(action[:ACTION_DIM], int(round(action[ACTION_DIM])))
+        obs = self._observation(result["skill_done"])
+        if result["terminated"]:
+            self._needs_reset = True
+            return dm_env.termination(result["reward"], obs)
+        if result["truncated"]:
+            self._needs_reset = True
+            return dm_env.truncation(result["reward"], obs)
+        return dm_env.transition(result["reward"], obs)

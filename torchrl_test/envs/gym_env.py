@@ -1,0 +1,92 @@
+"""Gymnasium interface of the one-leg assembly, registered as ``torchrl_test/OneLeg-<Furniture>-v0``.
+
+Registration happens when :mod:`torchrl_test.envs` is imported (or through gymnasium's
+``"module:id"`` form), after which ``gymnasium.make`` builds the task.
+
+Examples:
+    >>> import gymnasium
+    >>> import torchrl_test.envs
+    >>> env = gymnasium.make("torchrl_test/OneLeg-SquareTable-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> sorted(obs)
+    ['proprio', 'skill_done', 'tactile', 'vision']
+    >>> action = {"action": env.action_space["action"].sample(), "skill": 0}
+    >>> obs, reward, terminated, truncated, info = env.step(action)
+    >>> info["safety"]
+    0
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from torchrl_test.envs.furniture import FurnitureSpec
+from torchrl_test.envs.task import ACTION_DIM, PROPRIO_DIM, VISION_DIM, OneLegAssembly, TaskConfig
+from torchrl_test.skills import NUM_SKILLS
+
+__all__ = ["FurnitureGymEnv", "register_gymnasium_envs", "GYM_IDS"]
+
+GYM_IDS = {"square_table": "torchrl_test/OneLeg-SquareTable-v0", "stool": "torchrl_test/OneLeg-Stool-v0"}
+
+
+class FurnitureGymEnv(gymnasium.Env):
+    """The task as a ``gymnasium.Env`` with ``Dict`` observation and action spaces.
+
+    Actions are ``{"action": float32[7] in [-1, 1], "skill": int}``; the privileged state and
+    the skill goal are in ``info``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, furniture: str | FurnitureSpec = "square_table", embodiment: str = "floating", *,
+                 vision_noise: float | None = None, max_steps: int | None = None, render_mode: str | None = None,
+                 task_config: TaskConfig | None = None):
+        config = task_config or TaskConfig()
+        if vision_noise is not None:
+            config.cell.vision_noise = vision_noise
+        if max_steps is not None:
+            config.max_steps = max_steps
+        self.task = OneLegAssembly(furniture, embodiment, config)
+        self.render_mode = render_mode
+        self.observation_space = spaces.Dict({
+            "proprio": spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
+            "vision": spaces.Box(-np.inf, np.inf, (VISION_DIM,), np.float32),
+            "tactile": spaces.Box(-np.inf, np.inf, self.task.tactile_shape, np.float32),
+            "skill_done": spaces.MultiBinary(1),
+        })
+        self.action_space = spaces.Dict({
+            "action": spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32),
+            "skill": spaces.Discrete(NUM_SKILLS),
+        })
+        self._rng = np.random.default_rng()
+
+    def _obs(self, skill_done: bool) -> dict:
+        obs = self.task.observation()
+        obs["skill_done"] = np.array([skill_done], dtype=np.int8)
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self.task.reset(self._rng, (options or {}).get("initial_state"))
+        return self._obs(False), {"state": self.task.state(), "goal": self.task.goal(0)}
+
+    def step(self, action):
+        result = self.task.step(np.asarray(action["action"]), int(action["skill"]))
+        info = {k: result[k] for k in ("safety", "success", "diverged", "skill_done", "ticks")}
+        info.update(state=self.task.state(), goal=self.task.goal(int(action["skill"])))
+        return self._obs(result["skill_done"]), result["reward"], result["terminated"], result["truncated"], info
+
+    def render(self):
+        return self.task.cell.render()
+
+
+def register_gymnasium_envs() -> None:
+    """Register the built-in furniture with Gymnasium (idempotent)."""
+    for furniture, env_id in GYM_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(env_id, entry_point=FurnitureGymEnv, kwargs={"furniture": furniture},
+                               max_episode_steps=None)

@@ -1,0 +1,65 @@
+"""Multi-rate sensing: tactile at 30 Hz, vision at 15 Hz with latency and noise, occlusion by line of sight."""
+
+import numpy as np
+import pytest
+
+from torchrl_test.envs.cell import AssemblyCell, CellConfig
+
+
+def run_for(cell, seconds):
+    """Hold the tool still for ``seconds`` of simulated time, in one controlled move."""
+    ticks = int(round(seconds / cell.config.control_dt))
+    cell.move(cell.tcp_pos, cell.tcp_quat, -1.0, max_ticks=ticks)
+
+
+def test_tactile_and_vision_rates():
+    cell = AssemblyCell("square_table", config=CellConfig(reach_tolerance=0.0))  # never "reached": runs all ticks
+    cell.reset(np.random.default_rng(0))
+    start_time, vision0 = cell.data.time, cell.camera.frames_published
+    run_for(cell, 2.0)
+    elapsed = cell.data.time - start_time
+    assert cell.tactile_frames / elapsed == pytest.approx(30.0, abs=1.0)
+    assert (cell.camera.frames_published - vision0) / elapsed == pytest.approx(15.0, abs=1.0)
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.05, 0.12])
+def test_vision_latency(latency):
+    cell = AssemblyCell("square_table", config=CellConfig(vision_latency=latency, reach_tolerance=0.0))
+    cell.reset(np.random.default_rng(0))
+    ages = []
+    for _ in range(30):
+        cell.move(cell.tcp_pos, cell.tcp_quat, -1.0, max_ticks=3)
+        ages.append(cell.data.time - cell.camera.frame_time)
+    assert min(ages) >= latency - 1e-6
+    assert max(ages) <= latency + 1 / 15 + cell.config.control_dt + 1e-6
+
+
+def test_vision_noise_matches_configured_std():
+    std = 0.005
+    cell = AssemblyCell("square_table", config=CellConfig(vision_noise=std, reach_tolerance=0.0))
+    cell.reset(np.random.default_rng(1))
+    errors = []
+    for _ in range(150):
+        cell.move(cell.tcp_pos, cell.tcp_quat, -1.0, max_ticks=7)  # at least one new frame each time
+        errors.append(cell.camera.estimate[1, :3] - cell.body_pose(cell.top_body)[:3])
+    measured = np.asarray(errors).std(axis=0)
+    assert measured == pytest.approx(np.full(3, std), rel=0.2)
+
+
+def test_out_of_range_noise_is_rejected():
+    with pytest.raises(ValueError, match="noise_std"):
+        AssemblyCell("square_table", config=CellConfig(vision_noise=0.5))
+    with pytest.raises(ValueError, match="noise_std"):
+        AssemblyCell("square_table", config=CellConfig(vision_noise=float("nan")))
+
+
+def test_occlusion_follows_the_line_of_sight():
+    cell = AssemblyCell("square_table")
+    cell.reset(np.random.default_rng(0))
+    assert cell.camera.is_visible(cell.data, 0)  # the leg's tag, seen from the camera
+    # Put the palm (5.45 cm above the tool centre point, which lies between open fingers) between
+    # the camera and the leg's tag.
+    tag = cell.data.site_xpos[cell.camera._tags[0]]
+    between = tag + 0.25 * (cell.camera.camera_pos - tag)
+    cell.move(between - [0, 0, 0.0545], cell.tcp_quat, -1.0)
+    assert not cell.camera.is_visible(cell.data, 0)

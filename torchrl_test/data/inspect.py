@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_test.data.dataset import load_dataset, read_manifest
+from torchrl_test.data.dataset import DatasetError, load_dataset, read_manifest
 from torchrl_test.skills import SKILL_NAMES
 
 __all__ = ["summarize", "format_summary", "plot_dataset", "main"]
@@ -175,7 +175,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--episode", type=int, default=None, help="episode of the leg-trajectory plot")
     parser.add_argument("--no-verify", action="store_true", help="skip the checksum verification")
     args = parser.parse_args(argv)
-    summary = summarize(args.path, verify=not args.no_verify)
+    try:
+        summary = summarize(args.path, verify=not args.no_verify)
+    except (FileNotFoundError, DatasetError) as e:
+        parser.exit(2, f"error: {e}\n")
     print(format_summary(summary))
     files = plot_dataset(args.path, args.out or Path(args.path) / "plots", episode=args.episode)
     print("plots: " + ", ".join(str(f) for f in files))

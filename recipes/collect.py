@@ -1,0 +1,44 @@
+"""Collect heuristic demonstrations: ``python -m recipes.collect [hydra overrides]``.
+
+Runs the heuristic skill policies in the furniture cell, writes every step into the dataset's
+TensorDictReplayBuffer over LazyMemmapStorage, and prints the dataset's summary. Configuration:
+``recipes/config/collect.yaml``. Rerunning after an interrupt resumes the collection.
+"""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_test.data import collect_dataset
+from torchrl_test.data.inspect import format_summary, summarize
+
+
+def collect(cfg: DictConfig):
+    """Collect the dataset described by ``cfg``; returns its replay buffer."""
+    rb = collect_dataset(
+        cfg.path,
+        furniture=cfg.furniture,
+        num_segments=cfg.num_segments,
+        num_episodes=cfg.num_episodes,
+        seed=cfg.seed,
+        num_workers=cfg.num_workers,
+        heuristic=OmegaConf.to_container(cfg.heuristic),
+        max_steps=cfg.max_steps,
+        vision_noise=cfg.vision_noise,
+        flush_every=cfg.flush_every,
+        overwrite=cfg.overwrite,
+        progress=cfg.progress,
+    )
+    if cfg.summary:
+        print(format_summary(summarize(cfg.path, verify=False)))
+    return rb
+
+
+@hydra.main(config_path="config", config_name="collect", version_base=None)
+def main(cfg: DictConfig) -> None:
+    collect(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -112,6 +112,7 @@ def main() -> None:
             fn = build()
             timings[name].append(time_call(fn, repeat=1, warmup=0)["median_s"] / args.steps)
     per_step = {name: statistics.median(t) for name, t in timings.items()}
+    best = {name: min(t) for name, t in timings.items()}  # least disturbed by other load
     latency = decision_latency(batch, repeat=200)
     report(
         "bench_train",
@@ -125,7 +126,9 @@ def main() -> None:
         trainer_nonfunctional_samples_per_s=BATCH / per_step["trainer_nonfunctional"],
         slowdown=per_step["trainer"] / per_step["plain"],
         slowdown_nonfunctional=per_step["trainer_nonfunctional"] / per_step["plain"],
+        slowdown_best=best["trainer"] / best["plain"],
         step_ms={name: 1e3 * t for name, t in per_step.items()},
+        step_ms_all={name: [round(1e3 * x, 1) for x in t] for name, t in timings.items()},
         decision_latency_ms=latency["median_ms"],
         decision_latency_p90_ms=latency["p90_ms"],
         peak_rss_mib=peak_rss_mib(),

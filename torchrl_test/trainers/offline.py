@@ -188,7 +188,12 @@ def make_logger(backend: str | None, log_dir: str | pathlib.Path, exp_name: str)
 
 
 class CheckpointError(RuntimeError):
-    """A file that is not a torchrl_test checkpoint, or one written for another configuration."""
+    """A file that is not a torchrl_test checkpoint, or one written for another configuration.
+
+    Examples:
+        >>> issubclass(CheckpointError, RuntimeError)
+        True
+    """
 
 
 def _canonical(config: Mapping | None) -> str:

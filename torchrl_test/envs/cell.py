@@ -39,8 +39,14 @@ from torchrl_test.envs.sensors import PoseCamera, TactilePads
 
 __all__ = ["AssemblyCell", "CellConfig", "MoveOutcome", "TOOL_DOWN"]
 
+_BADQPOS, _BADQVEL, _BADQACC = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+                                int(mujoco.mjtWarning.mjWARN_BADQACC))
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                         mujoco.mjtWarning.mjWARN_BADQACC)
+
+
+def _norm(v) -> float:
+    return math.sqrt(float(np.dot(v, v)))
 
 #: Orientation of a tool pointing straight down (its +z along world -z), closing along world y.
 TOOL_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
@@ -117,7 +123,8 @@ class AssemblyCell:
         self.leg_qadr = int(m.jnt_qposadr[joint("leg_free")])
         self.finger_qadr = [int(m.jnt_qposadr[joint(j)]) for j in n.finger_joints]
         self.finger_act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in n.finger_actuators]
-        self.leg_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self.leg_body}
+        self._finger_dofs = np.array([m.jnt_dofadr[joint(j)] for j in n.finger_joints])
+        self._leg_geom_ids = np.flatnonzero(m.geom_bodyid == self.leg_body)
         self.tactile = TactilePads(m, n.tactile_sensors, n.pads, n.tactile_geoms)
         self.camera = PoseCamera(
             m, CAMERA_POS, {"leg": (n.leg, n.leg_tag), "top": (n.top, n.top_tag)},
@@ -175,13 +182,11 @@ class AssemblyCell:
 
     def leg_contacts(self) -> tuple[bool, bool]:
         """Whether each pad touches the leg."""
-        touching = [False, False]
-        for i in range(self.data.ncon):
-            c = self.data.contact[i]
-            for pad, g in enumerate(self.tactile.pad_geoms):
-                if (c.geom1 == g and c.geom2 in self.leg_geoms) or (c.geom2 == g and c.geom1 in self.leg_geoms):
-                    touching[pad] = True
-        return touching[0], touching[1]
+        g1, g2 = self.data.contact.geom1, self.data.contact.geom2
+        leg1, leg2 = np.isin(g1, self._leg_geom_ids), np.isin(g2, self._leg_geom_ids)
+        left, right = self.tactile.pad_geoms
+        return (bool(((g1 == left) & leg2).any() or ((g2 == left) & leg1).any()),
+                bool(((g1 == right) & leg2).any() or ((g2 == right) & leg1).any()))
 
     @property
     def grasped(self) -> bool:
@@ -212,6 +217,10 @@ class AssemblyCell:
             d.qpos[adr] = d.ctrl[act] = 0.035
         self._set_grip(-1.0)
         mujoco.mj_forward(m, d)
+        # The top is clamped for the whole episode: its hole frame is computed once.
+        hole_pos, hole_quat = self.hole_pose
+        self._hole_cache = (hole_pos, quat_conj(hole_quat))
+        self._hole_axis = quat_rotate(hole_quat, [0.0, 0.0, 1.0])
         self.safety.reset()
         self.camera.rng = rng
         self.tactile_frames = 0
@@ -258,17 +267,15 @@ class AssemblyCell:
         self._update_thread()
 
     def _update_thread(self) -> None:
-        if self.engaged:
+        if self.data.eq_active[self.weld_eq]:
             return
-        hole_pos, hole_quat = self.hole_pose
-        tip = self.data.xpos[self.leg_body]
-        rel = quat_rotate(quat_conj(hole_quat), tip - hole_pos)
-        hole_axis = quat_rotate(hole_quat, [0, 0, 1.0])
-        depth = -rel[2]
-        lateral = math.hypot(rel[0], rel[1])
+        hole_pos, hole_quat_inv = self._hole_cache
+        rel = quat_rotate(hole_quat_inv, self.data.xpos[self.leg_body] - hole_pos)
+        if -rel[2] < self.spec.entry_depth:
+            return
         cfg = self.config
-        if (depth >= self.spec.entry_depth and lateral <= cfg.engage_lateral_tolerance
-                and angle_between(self.leg_axis(), hole_axis) <= cfg.engage_angle_tolerance):
+        if (math.hypot(rel[0], rel[1]) <= cfg.engage_lateral_tolerance
+                and angle_between(self.leg_axis(), self._hole_axis) <= cfg.engage_angle_tolerance):
             self._engage()
 
     def _engage(self) -> None:
@@ -303,33 +310,39 @@ class AssemblyCell:
             max_ticks = n_motion + 60
         self.safety.start_move(grip, self)
         rotvec = rotvec_of(quat_mul(quat, quat_conj(start_quat)))
+        data, warnings = self.data, self.data.warning
         settled = 0
         for tick in range(1, max_ticks + 1):
             frac = min(1.0, tick / n_motion)
-            self.driver.command(start_pos + frac * (pos - start_pos), quat_mul(axis_angle_quat(frac * rotvec), start_quat))
+            if frac < 1.0:
+                self.driver.command(start_pos + frac * (pos - start_pos), quat_mul(axis_angle_quat(frac * rotvec), start_quat))
+            else:
+                self.driver.command(pos, quat)
             self._physics_tick()
-            unstable = [w.name for w in _DIVERGENCE_WARNINGS if self.data.warning[w].number]
-            if unstable or not np.isfinite(self.data.qpos).all():
+            if (warnings[_BADQPOS].number or warnings[_BADQVEL].number or warnings[_BADQACC].number
+                    or not math.isfinite(data.qpos.sum())):
+                unstable = [w.name for w in _DIVERGENCE_WARNINGS if warnings[w].number]
                 return MoveOutcome("diverged", tick, message=f"physics diverged ({', '.join(unstable) or 'NaN state'})")
-            self.camera.update(self.data, self.data.time)
-            if self.data.time + 1e-9 >= self._next_tactile:
+            self.camera.update(data, data.time)
+            if data.time + 1e-9 >= self._next_tactile:
                 self._next_tactile += self._tactile_period
-                self.tactile_image, self.pad_force = self.tactile.read(self.data)
+                self.tactile_image, self.pad_force = self.tactile.read(data, self.tactile_image)
                 self.tactile_frames += 1
                 rule = self.safety.check(self.tactile_image, self.pad_force, self)
                 if rule is not SafetyRule.NONE:
                     self.driver.hold()
                     return MoveOutcome("safety", tick, rule, self.safety.message)
             if frac >= 1.0:
-                err = float(np.linalg.norm(self.tcp_pos - pos))
-                ang = float(np.linalg.norm(rotvec_of(quat_mul(self.tcp_quat, quat_conj(quat)))))
                 settled = settled + 1 if self._fingers_still() else 0
-                if err < cfg.reach_tolerance and ang < cfg.reach_angle_tolerance and settled >= 3:
-                    return MoveOutcome("reached", tick)
+                if settled >= 3:
+                    err = _norm(data.site_xpos[self.tcp_site] - pos)
+                    ang = _norm(rotvec_of(quat_mul(self.tcp_quat, quat_conj(quat))))
+                    if err < cfg.reach_tolerance and ang < cfg.reach_angle_tolerance:
+                        return MoveOutcome("reached", tick)
         return MoveOutcome("timeout", max_ticks)
 
     def _fingers_still(self) -> bool:
-        return all(abs(self.data.qvel[self.model.jnt_dofadr[self.model.actuator_trnid[a, 0]]]) < 0.005 for a in self.finger_act)
+        return bool(np.abs(self.data.qvel[self._finger_dofs]).max() < 0.005)
 
     def render(self, width: int = 320, height: int = 240, camera: str | None = None) -> np.ndarray:
         """An RGB frame from the fixed camera (or ``camera``)."""

@@ -82,15 +82,14 @@ class TactilePads:
         return out, normal
 
     def _splat_shear(self, data, out, normal):
-        model = self.model
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            g1, g2 = int(contact.geom1), int(contact.geom2)
-            if g1 not in self._pad_set and g2 not in self._pad_set:
-                continue
+        contacts = data.contact
+        geom1, geom2 = contacts.geom1, contacts.geom2
+        on_pad = np.isin(geom1, self.pad_geoms) | np.isin(geom2, self.pad_geoms)
+        for i in np.flatnonzero(on_pad):
+            g1, g2 = int(geom1[i]), int(geom2[i])
             pad = self.pad_geoms.index(g1 if g1 in self._pad_set else g2)
-            mujoco.mj_contactForce(model, data, i, self._force)
-            frame = contact.frame.reshape(3, 3)
+            mujoco.mj_contactForce(self.model, data, int(i), self._force)
+            frame = contacts.frame[i].reshape(3, 3)
             # Force on geom2 from geom1 in world; flip so it is the force the pad feels from the part.
             world = frame.T @ self._force[:3]
             if g2 in self._pad_set:
@@ -99,12 +98,12 @@ class TactilePads:
             rot = data.xmat[body].reshape(3, 3)
             local = rot.T @ world
             normal[pad] += abs(local[2])
-            p = rot.T @ (contact.pos - data.xpos[body])
+            p = rot.T @ (contacts.pos[i] - data.xpos[body])
             d2 = ((self._taxel_xy - p[:2]) ** 2).sum(-1)
             weights = np.exp(-d2 / (2 * _SPLAT_SIGMA**2))
-            weights /= weights.sum() + 1e-9
-            out[pad, 1] += (SHEAR_COMPLIANCE_MM_PER_N * local[0]) * weights * weights.size / 4
-            out[pad, 2] += (SHEAR_COMPLIANCE_MM_PER_N * local[1]) * weights * weights.size / 4
+            weights *= weights.size / (4 * (weights.sum() + 1e-9))
+            out[pad, 1] += (SHEAR_COMPLIANCE_MM_PER_N * local[0]) * weights
+            out[pad, 2] += (SHEAR_COMPLIANCE_MM_PER_N * local[1]) * weights
 
 
 class PoseCamera:

@@ -77,7 +77,7 @@ class FurnitureGymEnv(gymnasium.Env):
     def step(self, action):
         result = self.task.step(np.asarray(action["action"]), int(action["skill"]))
         info = {k: result[k] for k in ("safety", "success", "diverged", "skill_done", "ticks")}
-        info.update(state=self.task.state(), goal=self.task.goal(int(action["skill"])))
+        info.update(state=self.task.state(), goal=result["goal"])
         return self._obs(result["skill_done"]), result["reward"], result["terminated"], result["truncated"], info
 
     def render(self):

@@ -36,7 +36,6 @@ class TactilePads:
     def __init__(self, model: mujoco.MjModel, sensor_names, pad_geom_names, surface_geom_names):
         self.model = model
         self._sensor_adr = []
-        self._grid_index = None
         self.pad_geoms = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in pad_geom_names]
         self._pad_set = set(self.pad_geoms)
         self.pad_bodies = [int(model.geom_bodyid[g]) for g in self.pad_geoms]
@@ -59,24 +58,24 @@ class TactilePads:
         if len(xs) * len(ys) != count:
             raise ValueError(f"tactile mesh of {count} vertices is not a regular grid")
         order = np.lexsort((np.round(verts[:, 0], 6), -np.round(verts[:, 1], 6)))
-        self._grid_index = order
         # Taxel positions in the pad frame, for splatting contact shear.
         self._taxel_xy = verts[order][:, :2].reshape(*self.shape, 2)
         self._force = np.zeros(6)
+        # Indices into sensordata of each pad's depth and two slip blocks, in grid order.
+        self._depth_index = np.stack([adr + order for adr, _ in self._sensor_adr])
+        self._slip_index = np.stack([np.stack([adr + n + order, adr + 2 * n + order]) for adr, n in self._sensor_adr], 1)
 
     def read(self, data: mujoco.MjData, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The ``[2, 4, rows, cols]`` tactile image and the normal force on each pad (N)."""
-        rows, cols = self.shape
         if out is None:
-            out = np.zeros((2, 4, rows, cols), dtype=np.float32)
+            out = np.zeros((2, 4, *self.shape), dtype=np.float32)
         else:
-            out[:] = 0.0
+            out[:, 1:3] = 0.0
+        sensordata = data.sensordata
+        grid = (2, *self.shape)
+        out[:, 0] = sensordata[self._depth_index].reshape(grid) * 1e3
+        out[:, 3] = np.hypot(sensordata[self._slip_index[0]], sensordata[self._slip_index[1]]).reshape(grid) * 1e3
         normal = np.zeros(2)
-        for pad, (adr, n) in enumerate(self._sensor_adr):
-            raw = data.sensordata[adr : adr + 3 * n]
-            out[pad, 0] = raw[:n][self._grid_index].reshape(rows, cols) * 1e3
-            slip = np.hypot(raw[n : 2 * n], raw[2 * n :])
-            out[pad, 3] = slip[self._grid_index].reshape(rows, cols) * 1e3
         if data.ncon:
             self._splat_shear(data, out, normal)
         return out, normal
@@ -84,7 +83,8 @@ class TactilePads:
     def _splat_shear(self, data, out, normal):
         contacts = data.contact
         geom1, geom2 = contacts.geom1, contacts.geom2
-        on_pad = np.isin(geom1, self.pad_geoms) | np.isin(geom2, self.pad_geoms)
+        left, right = self.pad_geoms
+        on_pad = (geom1 == left) | (geom1 == right) | (geom2 == left) | (geom2 == right)
         for i in np.flatnonzero(on_pad):
             g1, g2 = int(geom1[i]), int(geom2[i])
             pad = self.pad_geoms.index(g1 if g1 in self._pad_set else g2)

@@ -134,7 +134,7 @@ class OneLegAssembly:
         return np.clip(np.concatenate([delta, rot, [grip]]), -1.0, 1.0)
 
     def step(self, action: np.ndarray, skill: int) -> dict:
-        """Run one policy step; returns reward, skill_done, success, terminated, truncated, safety."""
+        """Run one policy step; returns reward, goal, skill_done, success, terminated, truncated, safety."""
         if not (isinstance(skill, (int, np.integer)) and 0 <= int(skill) < NUM_SKILLS):
             raise ValueError(f"unknown skill index {skill!r}; skills are {dict(enumerate(SKILL_NAMES))}")
         pos, quat, grip = self.decode_action(action)
@@ -147,9 +147,11 @@ class OneLegAssembly:
         self.assembled = self.is_success()
         skill_done = self.skill_done(self.skill)
         dropped = self.leg_dropped()
-        reward = self.reward(self.skill, skill_done)
+        goal = self.goal(self.skill)
+        reward = self.reward(self.skill, skill_done, goal)
         return {
             "reward": reward,
+            "goal": goal,
             "skill_done": skill_done,
             "success": self.assembled,
             "terminated": self.assembled or dropped,
@@ -267,8 +269,9 @@ class OneLegAssembly:
         pos = self.cell.data.xpos[self.cell.leg_body]
         return bool(pos[2] < -0.02 or np.abs(pos[:2]).max() > 0.4)
 
-    def reward(self, skill: int, skill_done: bool) -> float:
-        g = torch.as_tensor(self.goal(skill))
+    def reward(self, skill: int, skill_done: bool, goal: np.ndarray | None = None) -> float:
+        """The paper's reward of the current state for ``skill`` (its goal computed unless given)."""
+        g = torch.as_tensor(self.goal(skill) if goal is None else goal)
         s = torch.as_tensor(self.achieved())
         c = self.config
         return float(goal_reward(s, g, int(skill), r_penalty=c.r_penalty, alpha=c.alpha,

@@ -114,14 +114,14 @@ class FurnitureEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def _observe(self, skill: int, **flags) -> TensorDict:
+    def _observe(self, goal: np.ndarray, **flags) -> TensorDict:
         task = self.task
         obs = {k: torch.from_numpy(v) for k, v in task.observation().items()}
         state = {k: torch.from_numpy(v) for k, v in task.state().items()}
         out = {
             "observation": obs,
             "state": state,
-            "goal": torch.from_numpy(task.goal(skill).astype(np.float32)),
+            "goal": torch.from_numpy(goal.astype(np.float32)),
             "timestep": torch.tensor(task.steps),
         }
         for key, value in flags.items():
@@ -136,7 +136,7 @@ class FurnitureEnv(EnvBase):
             initial = self.initial_states[self._episode]
         self._episode += 1
         self.task.reset(self._rng, initial)
-        return self._observe(0, skill_done=False, success=False, diverged=False, safety=0,
+        return self._observe(self.task.goal(0), skill_done=False, success=False, diverged=False, safety=0,
                              done=False, terminated=False, truncated=False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -155,7 +155,7 @@ class FurnitureEnv(EnvBase):
             raise ValueError(f"unknown skill index {skill}; skills are {dict(enumerate(SKILL_NAMES))}")
         result = self.task.step(action.detach().cpu().numpy(), skill)
         out = self._observe(
-            skill, skill_done=result["skill_done"], success=result["success"], diverged=result["diverged"],
+            result["goal"], skill_done=result["skill_done"], success=result["success"], diverged=result["diverged"],
             safety=result["safety"], terminated=result["terminated"], truncated=result["truncated"],
             done=result["terminated"] or result["truncated"],
         )

@@ -285,3 +285,13 @@ def test_overfits_a_tiny_batch(batch):
         assert float(first[key] - last[key]) >= 0.9 * abs(float(first[key])), key
     assert float(last["skill_accuracy"]) == 1.0
     assert float(last["action_error"]) < 0.5 * float(first["action_error"])
+
+
+@pytest.mark.parametrize("distribution,covariance", [("tanh_normal", "diag"), ("normal", "full")])
+def test_other_distributions(batch, distribution, covariance):
+    model = TESTModel.from_example(batch, seed=0, covariance=covariance, **SMALL)
+    loss = TESTLoss(model.make_actor(distribution, ensemble=True), lambda_init=0.1)
+    out = loss(batch)
+    assert all(torch.isfinite(v).all() for v in out.values())
+    sum(losses(out).values()).backward()
+    assert all(p.grad is not None for p in model.tepo.parameters())

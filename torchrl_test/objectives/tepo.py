@@ -47,7 +47,9 @@ def action_terms(dist: D.Distribution, target: torch.Tensor, batch_dims: int, en
         raise ValueError(f"action target has shape {tuple(target.shape)}, expected {expected}")
     for _ in range(extra):
         target = target.unsqueeze(batch_dims)
-    log_prob = dist.log_prob(target.to(dist.mean.dtype) if event_dims else target)
+    if event_dims and not torch.is_floating_point(target):
+        target = target.to(torch.get_default_dtype())
+    log_prob = dist.log_prob(target)
     try:
         entropy = dist.entropy()
     except NotImplementedError:

@@ -169,18 +169,45 @@ def _committed(path):
         return 0
 
 
-def test_kill_9_mid_collection_then_resume_equals_an_uninterrupted_run(tmp_path):
+def _children(pid):
+    """Live child processes of ``pid`` (Linux /proc; empty elsewhere)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid):
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_kill_9_mid_collection_then_resume_equals_an_uninterrupted_run(tmp_path, workers):
     config = dict(furniture="square_table", num_episodes=6, seed=3, progress=False)
     path = tmp_path / "killed"
     code = (f"from torchrl_test.data import collect_dataset; "
-            f"collect_dataset({str(path)!r}, flush_every=1, **{config!r})")
+            f"collect_dataset({str(path)!r}, flush_every=1, num_workers={workers}, **{config!r})")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while _committed(path) < 2 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
+    children = _children(proc.pid)
+    assert workers == 1 or len(children) >= workers or not Path("/proc").exists()
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(c) for c in children):
+        assert time.monotonic() < deadline, f"workers {children} outlived the killed collection"
+        time.sleep(0.1)
     manifest = read_manifest(path)
     assert manifest["status"] == "collecting", "the run finished before it could be killed"
     assert 2 <= manifest["counts"]["episodes"] < 6
@@ -191,7 +218,6 @@ def test_kill_9_mid_collection_then_resume_equals_an_uninterrupted_run(tmp_path)
     assert not (path / "collecting").exists()
 
 
-@pytest.mark.slow
 def test_two_worker_processes_give_the_same_dataset(small_dataset, small_config, tmp_path):
     collect_dataset(tmp_path / "two", **small_config, num_workers=2)
     assert read_manifest(tmp_path / "two")["checksums"] == read_manifest(small_dataset)["checksums"]

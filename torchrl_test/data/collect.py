@@ -23,8 +23,12 @@ Examples:
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import multiprocessing as mp
+import os
+import signal
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -180,8 +184,25 @@ class EpisodeRunner:
 _RUNNER: EpisodeRunner | None = None
 
 
+def _exit_with_parent() -> None:
+    """End this worker when the collecting process dies (e.g. ``kill -9``): no orphans left."""
+    parent = os.getppid()
+    try:  # Linux: the kernel delivers SIGKILL when the parent goes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (AttributeError, OSError):
+        pass
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _init_worker(kwargs: dict) -> None:
     global _RUNNER
+    _exit_with_parent()
     torch.set_num_threads(1)
     _RUNNER = EpisodeRunner(**kwargs)
 
@@ -193,14 +214,17 @@ def _run_episode(episode: int) -> TensorDict:
 class _EpisodeStream:
     """Episodes ``start, start + 1, ...`` in order, computed by ``num_workers`` processes."""
 
-    def __init__(self, runner_kwargs: dict, start: int, num_workers: int, start_method: str):
+    def __init__(self, runner_kwargs: dict, start: int, num_workers: int, start_method: str | None):
         self.next_episode, self.num_workers = start, num_workers
         self.pool = None
         if num_workers > 1:
+            if start_method is None:
+                start_method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
             self.pool = ProcessPoolExecutor(num_workers, mp_context=mp.get_context(start_method),
                                             initializer=_init_worker, initargs=(runner_kwargs,))
             self.pending: dict[int, object] = {}
             self.submitted = start
+            self._fill(start)  # start the workers now
         else:
             self.runner = EpisodeRunner(**runner_kwargs)
 
@@ -212,10 +236,13 @@ class _EpisodeStream:
         self.next_episode += 1
         if self.pool is None:
             return self.runner(episode)
+        self._fill(episode)
+        return self.pending.pop(episode).result()
+
+    def _fill(self, episode: int) -> None:
         while self.submitted < episode + 2 * self.num_workers:  # keep every worker busy
             self.pending[self.submitted] = self.pool.submit(_run_episode, self.submitted)
             self.submitted += 1
-        return self.pending.pop(episode).result()
 
     def close(self) -> None:
         if self.pool is not None:
@@ -228,7 +255,7 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
                     num_episodes: int | None = None, seed: int = 0, num_workers: int = 1,
                     heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
                     vision_noise: float | None = None, flush_every: int = 8, overwrite: bool = False,
-                    progress: bool = True, start_method: str = "spawn") -> TensorDictReplayBuffer:
+                    progress: bool = True, start_method: str | None = None) -> TensorDictReplayBuffer:
     """Collect heuristic demonstrations into a dataset directory and return its replay buffer.
 
     Episodes run in index order until at least ``num_segments`` skill segments (or exactly
@@ -251,7 +278,10 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
         flush_every: episodes per commit.
         overwrite: replace an existing dataset or a collection with another configuration.
         progress: show a progress bar (episodes/s and success so far).
-        start_method: multiprocessing start method of the workers.
+        start_method: multiprocessing start method of the workers; default ``"fork"`` where the
+            platform has it (the workers then start in well under a second instead of importing
+            torch and MuJoCo again; they run single-threaded and the pool starts before this
+            process has run any parallel work), else ``"spawn"``.
 
     Examples:
         >>> import tempfile
@@ -291,23 +321,31 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
     counts = writer.counts
     done = (lambda c: c["segments"] >= num_segments) if num_segments is not None else \
         (lambda c: c["episodes"] >= num_episodes)
+    start_time, start_episodes = time.perf_counter(), counts["episodes"]
+    stream = _EpisodeStream(runner_kwargs, counts["episodes"], num_workers, start_method)
+    # How this run went (kept in the manifest: resumed collections list one session per run).
+    session = {"num_workers": num_workers, "start_episode": start_episodes, "episodes": 0, "seconds": 0.0,
+               "first_episode_seconds": None}
+    writer.manifest.setdefault("sessions", []).append(session)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=int(target), initial=min(int(target), counts["segments" if num_segments else "episodes"]),
                    unit="seg" if num_segments else "ep", desc=f"collect {furniture}", dynamic_ncols=True)
-    stream = _EpisodeStream(runner_kwargs, counts["episodes"], num_workers, start_method)
-    start_time, start_episodes = time.perf_counter(), counts["episodes"]
     batch, pending = [], {"episodes": 0, "segments": 0}
     try:
         while not done(_counts_plus(counts, pending)):
             rows = next(stream)
+            if session["first_episode_seconds"] is None:
+                session["first_episode_seconds"] = round(time.perf_counter() - start_time, 3)
             rows["segment"] += counts["segments"] + pending["segments"]
             batch.append(rows)
             pending["episodes"] += 1
             pending["segments"] += int(rows["segment"][-1] - rows["segment"][0]) + 1
             if len(batch) >= flush_every or done(_counts_plus(counts, pending)):
+                session["episodes"] += len(batch)
+                session["seconds"] = round(time.perf_counter() - start_time, 3)
                 writer.append(torch.cat(batch))
                 counts = writer.counts
                 batch, pending = [], {"episodes": 0, "segments": 0}

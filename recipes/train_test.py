@@ -61,7 +61,7 @@ def train(cfg: DictConfig):
         learn_lambda=cfg.loss.learn_lambda,
         target_entropy=target_entropy if target_entropy == "auto" else float(target_entropy),
         functional=cfg.loss.functional,
-    )
+    ).to(device)
 
     # What a checkpoint must agree with to be resumed (not the run length or the logging).
     config = OmegaConf.to_container(OmegaConf.masked_copy(cfg, ["dataset", "data", "model", "loss", "optim"]))

@@ -6,13 +6,17 @@
   (forward, loss, backward, gradient clipping, AdamW, LR schedule) on the same model and the same
   batch, at the default recipe configuration; ``slowdown`` is their ratio (goal: <= 1.05);
 - ``decision_latency_ms``: median time of one deterministic action from a single context of 10
-  steps (CPU, no grad) through the TorchRL actor (goal: <= 2 ms);
-- ``peak_rss_mib``: peak resident memory of the process after training.
+  steps (CPU, no grad) through the TorchRL actor (goal: <= 2 ms), with the default number of
+  threads and with one (``decision_latency_1thread_ms``);
+- ``peak_rss_mib``: peak resident memory of the process after training;
+- ``load_average``: the machine's 1-minute load when the run ended (timings on a shared machine
+  are only comparable at similar load).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -114,6 +118,10 @@ def main() -> None:
     per_step = {name: statistics.median(t) for name, t in timings.items()}
     best = {name: min(t) for name, t in timings.items()}  # least disturbed by other load
     latency = decision_latency(batch, repeat=200)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a single small forward pass: one thread avoids synchronisation
+    latency_1 = decision_latency(batch, repeat=200)
+    torch.set_num_threads(threads)
     report(
         "bench_train",
         batch_size=BATCH,
@@ -131,6 +139,8 @@ def main() -> None:
         step_ms_all={name: [round(1e3 * x, 1) for x in t] for name, t in timings.items()},
         decision_latency_ms=latency["median_ms"],
         decision_latency_p90_ms=latency["p90_ms"],
+        decision_latency_1thread_ms=latency_1["median_ms"],
+        load_average=os.getloadavg()[0],
         peak_rss_mib=peak_rss_mib(),
     )
 

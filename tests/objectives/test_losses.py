@@ -297,11 +297,14 @@ def test_other_distributions(batch, distribution, covariance):
     assert all(p.grad is not None for p in model.tepo.parameters())
 
 
-@pytest.mark.parametrize("kind", KINDS)
-@pytest.mark.parametrize("extra", [{}, {"learn_lambda": True, "lambda_init": 0.1}, {"mode": "alternating"}])
+LEARNED = {"learn_lambda": True, "lambda_init": 0.1}
+
+
+@pytest.mark.parametrize(
+    "kind,extra",
+    [("stm", {}), ("tepo", {}), ("tepo", LEARNED), ("test", {}), ("test", LEARNED), ("test", {"mode": "alternating"})],
+)
 def test_out_keys_describe_the_output(kind, batch, extra):
-    if (kind == "stm" and extra) or ("mode" in extra and kind != "test"):
-        pytest.skip("option of another loss")
     loss = make(kind, batch, **extra)
     assert set(loss(batch).keys()) == set(loss.out_keys)
     assert set(loss.in_keys) >= {loss.tensor_keys.mask}

@@ -1,6 +1,6 @@
 """Train TEST offline: ``python -m recipes.train_test [hydra overrides]``.
 
-Reads a dataset (or builds synthetic trajectories), cuts it into context windows, builds the
+Reads a dataset (or builds synthetic trajectories), samples it as context windows, builds the
 TEST model and its loss, and trains them on :class:`torchrl.trainers.Trainer`. Configuration:
 ``recipes/config/train_test.yaml``; ``resume=true`` continues from the checkpoint.
 """
@@ -8,31 +8,36 @@ TEST model and its loss, and trains them on :class:`torchrl.trainers.Trainer`. C
 from __future__ import annotations
 
 import hydra
-import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_test.data import ContextWindowSampler, load_dataset
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel, resolve_device
 from torchrl_test.objectives import TESTLoss
-from torchrl_test.trainers import ContextWindows, load_checkpoint, make_logger, make_offline_trainer
+from torchrl_test.trainers import load_checkpoint, make_logger, make_offline_trainer
 
 
-def load_steps(cfg: DictConfig):
-    """The flat [N] dataset of steps: the one place where the dataset is read."""
-    if cfg.dataset == "synthetic":
-        return synthetic_trajectories(cfg.synthetic.num_episodes, seed=cfg.seed)
-    from torchrl_test.data import load_dataset  # the dataset issue's loader
-
-    return load_dataset(cfg.dataset)[:]
+def load_windows(cfg: DictConfig) -> TensorDictReplayBuffer:
+    """The dataset as a buffer of [batch_size, context_length] windows: the one place it is read."""
+    window = cfg.data.context_length
+    sampler = ContextWindowSampler(window=window, traj_key=cfg.data.traj_key)
+    steps_per_batch = cfg.data.batch_size * window
+    if cfg.dataset != "synthetic":
+        return load_dataset(cfg.dataset, batch_size=steps_per_batch, sampler=sampler)
+    steps = synthetic_trajectories(cfg.synthetic.num_episodes, seed=cfg.seed)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler, batch_size=steps_per_batch)
+    buffer.extend(steps)
+    return buffer
 
 
 def train(cfg: DictConfig):
     device = resolve_device(cfg.device)
-    windows = ContextWindows(load_steps(cfg), cfg.data.context_length, cfg.data.batch_size)
+    windows = load_windows(cfg)
 
     m = cfg.model
     model = TESTModel.from_example(
-        windows[torch.arange(2)],
+        windows[:2],  # two flat steps: the feature sizes
         modalities=list(m.modalities),
         embed_dim=m.embed_dim,
         num_layers=m.num_layers,
@@ -69,6 +74,7 @@ def train(cfg: DictConfig):
         loss,
         windows,
         num_batches=cfg.train.num_batches,
+        frames_per_batch=cfg.data.batch_size * cfg.data.context_length,
         lr=cfg.optim.lr,
         weight_decay=cfg.optim.weight_decay,
         betas=tuple(cfg.optim.betas),

@@ -13,6 +13,7 @@ run_dir: outputs/train_test  # logs and checkpoint go here
 data:
   context_length: 10         # H steps per window
   batch_size: 64             # windows per batch
+  traj_key: episode          # windows stay within an episode ("segment": within one skill)
 
 model:
   modalities: [proprio, vision, tactile]   # one token each per step, in this order

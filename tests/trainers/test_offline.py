@@ -2,7 +2,9 @@
 
 import pytest
 import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_test.data import ContextWindowSampler
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import TESTLoss
@@ -25,10 +27,23 @@ def steps():
     return synthetic_trajectories(3, seed=0)
 
 
-def build(steps, tmp_path, *, mode="joint", logger=True, evaluate=None, checkpoint_interval=0, config=CONFIG):
-    windows = ContextWindows(steps, H, B)
+def replay_buffer(steps):
+    """The dataset's own window sampler over a TorchRL replay buffer."""
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(steps.shape[0]),
+        sampler=ContextWindowSampler(window=H, traj_key="episode"),
+        batch_size=B * H,
+    )
+    buffer.extend(steps)
+    return buffer
+
+
+def build(
+    steps, tmp_path, *, mode="joint", logger=True, evaluate=None, checkpoint_interval=0, config=CONFIG, buffer=None
+):
+    windows = ContextWindows(steps, H, B) if buffer is None else buffer
     model = TESTModel.from_example(
-        windows[torch.arange(2)], embed_dim=16, num_layers=1, num_heads=2, context_length=H, ensemble_size=2, seed=0
+        steps[:2], embed_dim=16, num_layers=1, num_heads=2, context_length=H, ensemble_size=2, seed=0
     )
     loss = TESTLoss(model.make_actor(ensemble=True), mode=mode)
     trainer = make_offline_trainer(
@@ -38,6 +53,7 @@ def build(steps, tmp_path, *, mode="joint", logger=True, evaluate=None, checkpoi
         warmup_steps=2,
         lr=1e-3,
         optim_steps_per_batch=2 if mode == "alternating" else 1,
+        frames_per_batch=B * H,
         logger=make_logger("csv", tmp_path / "logs", "run") if logger else None,
         progress_bar=False,
         seed=0,
@@ -85,15 +101,19 @@ def _stop_after(trainer, batches):
     trainer.register_op("post_steps", stop)
 
 
-def test_resume_continues_the_uninterrupted_curve(steps, tmp_path):
-    full, full_model = build(steps, tmp_path / "full")
+@pytest.mark.parametrize("source", ["context_windows", "replay_buffer"])
+def test_resume_continues_the_uninterrupted_curve(steps, tmp_path, source):
+    def buffer():
+        return replay_buffer(steps) if source == "replay_buffer" else None
+
+    full, full_model = build(steps, tmp_path / "full", buffer=buffer())
     full.train()
 
-    first, _ = build(steps, tmp_path / "split")
+    first, _ = build(steps, tmp_path / "split", buffer=buffer())
     _stop_after(first, 3)
     first.train()  # stops after 3 batches; the shutdown hook saves the checkpoint
     assert first.collector.batches_done == 3
-    resumed, resumed_model = build(steps, tmp_path / "split")
+    resumed, resumed_model = build(steps, tmp_path / "split", buffer=buffer())
     load_checkpoint(resumed, tmp_path / "split" / "ckpt.pt", CONFIG)
     assert resumed.collector.batches_done == 3
     resumed.train()

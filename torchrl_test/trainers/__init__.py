@@ -1,6 +1,6 @@
 """Offline training of TEST on :class:`torchrl.trainers.Trainer`.
 
-- :class:`ContextWindows`: left-padded ``[B, H]`` windows from a flat dataset;
+- :class:`ContextWindows`: left-padded ``[B, H]`` windows from an in-memory flat dataset;
 - :class:`OfflineBatches`: the iterable the Trainer reads in place of a collector;
 - :func:`make_offline_trainer`: AdamW + warmup, gradient clipping, logger, progress bar,
   evaluation hook point and checkpoints (:func:`save_checkpoint`, :func:`load_checkpoint`).

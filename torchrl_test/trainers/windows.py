@@ -1,9 +1,11 @@
 """Left-padded context windows ``[B, H]`` drawn from a flat ``[N]`` dataset of contiguous episodes.
 
-A minimal window sampler so training runs on the flat dataset schema; the dataset issue's
-sampler in :mod:`torchrl_test.data` is meant to replace it (anything with ``sample()`` returning
-``[B, H]`` windows and, optionally, ``set_rng(generator)`` plugs into
-:class:`~torchrl_test.trainers.OfflineBatches`).
+For an in-memory TensorDict (tests, benchmarks, notebooks): windows can be picked by their end
+step (``windows[ends]``) as well as sampled, and padding holds zeros. Over a replay buffer (the
+dataset on disk, :func:`torchrl_test.data.load_dataset`) use
+:class:`torchrl_test.data.ContextWindowSampler`, as ``recipes/train_test.py`` does; both plug
+into :class:`~torchrl_test.trainers.OfflineBatches` (anything with ``sample()`` returning
+``[B, H]`` windows and, optionally, ``set_rng(generator)``).
 
 Examples:
     >>> import torch

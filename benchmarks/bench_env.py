@@ -1,9 +1,11 @@
 """Cost of the full multimodal cell against raw ``mujoco.mj_step`` on the same compiled model.
 
-For each embodiment: a heuristic episode runs through the task (100 Hz controller, 30 Hz tactile
-with contact shear, 15 Hz vision with ray-cast occlusion, safety monitor) and through the TorchRL
-env; the same model is then stepped raw from the same states. Printed: control ticks/s, policy
-steps/s, the real-time factor, and the task/raw cost ratio per control tick.
+For each embodiment, heuristic episodes are recorded, then their actions are replayed through
+the TorchRL env (100 Hz controller, 30 Hz tactile with contact shear, 15 Hz vision with ray-cast
+occlusion, safety monitor, observations and rewards). Before each policy step the physics state
+is copied, and the same compiled model is stepped raw from it as many times as the step took,
+so the baseline meets the same contacts. Printed: control ticks/s, policy steps/s, the real-time
+factor, and the cost ratio of the task over raw physics.
 """
 
 from __future__ import annotations
@@ -31,27 +33,26 @@ def bench(embodiment: str, furniture: str = "square_table", episodes: int = 3) -
         env.set_seed(ep)
         recorded.append(env.rollout(80, HeuristicPolicy(furniture, seed=ep), break_when_any_done=True).select("action", "skill"))
     ticks = steps = 0
-    sim_time = wall = 0.0
-    snapshots = []
+    sim_time = wall = raw_wall = 0.0
+    raw_steps = 0
     for ep, actions in enumerate(recorded):
         env.set_seed(ep)
-        start = time.perf_counter()
         td = env.reset()
         for i in range(actions.shape[0]):
+            snapshot, t0 = copy.copy(cell.data), cell.data.time
+            start = time.perf_counter()
             td = step_mdp(env.step(td.update(actions[i])))
-        wall += time.perf_counter() - start
+            wall += time.perf_counter() - start
+            # Raw physics baseline: the same model stepped as many times from the same state.
+            n = int(round((cell.data.time - t0) / cell.model.opt.timestep))
+            start = time.perf_counter()
+            for _ in range(n):
+                mujoco.mj_step(cell.model, snapshot)
+            raw_wall += time.perf_counter() - start
+            raw_steps += n
         steps += actions.shape[0]
         sim_time += cell.data.time
         ticks += int(round(cell.data.time / cell.config.control_dt))
-        snapshots.append(copy.copy(cell.data))
-    # Raw physics: the same compiled model stepped from the episodes' final states.
-    raw_steps, raw_wall = 0, 0.0
-    for data in snapshots:
-        start = time.perf_counter()
-        for _ in range(2000):
-            mujoco.mj_step(cell.model, data)
-        raw_wall += time.perf_counter() - start
-        raw_steps += 2000
     raw_tick_s = raw_wall / raw_steps * cell._substeps
     task_tick_s = wall / ticks
     return {

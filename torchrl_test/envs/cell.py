@@ -124,7 +124,7 @@ class AssemblyCell:
         self.finger_qadr = [int(m.jnt_qposadr[joint(j)]) for j in n.finger_joints]
         self.finger_act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in n.finger_actuators]
         self._finger_dofs = np.array([m.jnt_dofadr[joint(j)] for j in n.finger_joints])
-        self._leg_geom_ids = np.flatnonzero(m.geom_bodyid == self.leg_body)
+        self._is_leg_geom = m.geom_bodyid == self.leg_body
         self.tactile = TactilePads(m, n.tactile_sensors, n.pads, n.tactile_geoms)
         self.camera = PoseCamera(
             m, CAMERA_POS, {"leg": (n.leg, n.leg_tag), "top": (n.top, n.top_tag)},
@@ -183,7 +183,7 @@ class AssemblyCell:
     def leg_contacts(self) -> tuple[bool, bool]:
         """Whether each pad touches the leg."""
         g1, g2 = self.data.contact.geom1, self.data.contact.geom2
-        leg1, leg2 = np.isin(g1, self._leg_geom_ids), np.isin(g2, self._leg_geom_ids)
+        leg1, leg2 = self._is_leg_geom[g1], self._is_leg_geom[g2]
         left, right = self.tactile.pad_geoms
         return (bool(((g1 == left) & leg2).any() or ((g2 == left) & leg1).any()),
                 bool(((g1 == right) & leg2).any() or ((g2 == right) & leg1).any()))

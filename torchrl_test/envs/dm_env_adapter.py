@@ -46,11 +46,13 @@ class FurnitureDmEnv(dm_env.Environment):
         return self.task.cell.physics
 
     def action_spec(self):
+        """Bounds of the 7 action values and the skill index."""
         low = np.concatenate([-np.ones(ACTION_DIM), [0.0]])
         high = np.concatenate([np.ones(ACTION_DIM), [NUM_SKILLS - 1]])
         return specs.BoundedArray((ACTION_DIM + 1,), np.float64, low, high, name="action_and_skill")
 
     def observation_spec(self):
+        """Shapes of the policy's observations."""
         return collections.OrderedDict(
             proprio=specs.Array((PROPRIO_DIM,), np.float64, "proprio"),
             vision=specs.Array((VISION_DIM,), np.float64, "vision"),
@@ -66,11 +68,13 @@ class FurnitureDmEnv(dm_env.Environment):
         )
 
     def reset(self) -> dm_env.TimeStep:
+        """Start an episode: a ``FIRST`` time step."""
         self.task.reset(self._rng)
         self._needs_reset = False
         return dm_env.restart(self._observation(False))
 
     def step(self, action) -> dm_env.TimeStep:
+        """One policy step: 7 normalized action values, then the skill index."""
         if self._needs_reset:
             return self.reset()
         action = np.asarray(action, dtype=np.float64)

@@ -68,6 +68,7 @@ class FurnitureGymEnv(gymnasium.Env):
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode (``options={"initial_state": ...}`` fixes the initial state)."""
         super().reset(seed=seed)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
@@ -75,12 +76,14 @@ class FurnitureGymEnv(gymnasium.Env):
         return self._obs(False), {"state": self.task.state(), "goal": self.task.goal(0)}
 
     def step(self, action):
+        """One policy step; ``info`` holds the safety rule, success, state and skill goal."""
         result = self.task.step(np.asarray(action["action"]), int(action["skill"]))
         info = {k: result[k] for k in ("safety", "success", "diverged", "skill_done", "ticks")}
         info.update(state=self.task.state(), goal=result["goal"])
         return self._obs(result["skill_done"]), result["reward"], result["terminated"], result["truncated"], info
 
     def render(self):
+        """An RGB frame from the fixed camera."""
         return self.task.cell.render()
 
 

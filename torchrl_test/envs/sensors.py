@@ -37,7 +37,6 @@ class TactilePads:
         self.model = model
         self._sensor_adr = []
         self.pad_geoms = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in pad_geom_names]
-        self._pad_set = set(self.pad_geoms)
         self.pad_bodies = [int(model.geom_bodyid[g]) for g in self.pad_geoms]
         for name in sensor_names:
             sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
@@ -84,26 +83,33 @@ class TactilePads:
         contacts = data.contact
         geom1, geom2 = contacts.geom1, contacts.geom2
         left, right = self.pad_geoms
-        on_pad = (geom1 == left) | (geom1 == right) | (geom2 == left) | (geom2 == right)
-        for i in np.flatnonzero(on_pad):
-            g1, g2 = int(geom1[i]), int(geom2[i])
-            pad = self.pad_geoms.index(g1 if g1 in self._pad_set else g2)
+        index = np.flatnonzero((geom1 == left) | (geom1 == right) | (geom2 == left) | (geom2 == right))
+        if not index.size:
+            return
+        forces = np.empty((index.size, 3))
+        for k, i in enumerate(index):
             mujoco.mj_contactForce(self.model, data, int(i), self._force)
-            frame = contacts.frame[i].reshape(3, 3)
-            # Force on geom2 from geom1 in world; flip so it is the force the pad feels from the part.
-            world = frame.T @ self._force[:3]
-            if g2 in self._pad_set:
-                world = -world
-            body = self.pad_bodies[pad]
-            rot = data.xmat[body].reshape(3, 3)
-            local = rot.T @ world
-            normal[pad] += abs(local[2])
-            p = rot.T @ (contacts.pos[i] - data.xpos[body])
-            d2 = ((self._taxel_xy - p[:2]) ** 2).sum(-1)
-            weights = np.exp(-d2 / (2 * _SPLAT_SIGMA**2))
-            weights *= weights.size / (4 * (weights.sum() + 1e-9))
-            out[pad, 1] += (SHEAR_COMPLIANCE_MM_PER_N * local[0]) * weights
-            out[pad, 2] += (SHEAR_COMPLIANCE_MM_PER_N * local[1]) * weights
+            forces[k] = self._force[:3]
+        # Contact-frame force on geom2 -> world; flipped where the pad is geom2, so it is the
+        # force the pad feels from the part.
+        world = np.einsum("kji,kj->ki", contacts.frame[index].reshape(-1, 3, 3), forces)
+        pad_is_geom2 = (geom2[index] == left) | (geom2[index] == right)
+        world[pad_is_geom2] *= -1.0
+        pad = np.where(pad_is_geom2, geom2[index], geom1[index]) == right
+        bodies = np.asarray(self.pad_bodies)[pad.astype(int)]
+        rot = data.xmat[bodies].reshape(-1, 3, 3)
+        local = np.einsum("kji,kj->ki", rot, world)
+        rel = np.einsum("kji,kj->ki", rot, contacts.pos[index] - data.xpos[bodies])
+        d2 = ((self._taxel_xy[None] - rel[:, None, None, :2]) ** 2).sum(-1)
+        weights = np.exp(-d2 / (2 * _SPLAT_SIGMA**2))
+        weights *= weights[0].size / (4 * (weights.sum((1, 2), keepdims=True) + 1e-9))
+        flat = weights.reshape(index.size, -1)
+        for p in (0, 1):
+            sel = pad == p
+            if sel.any():
+                normal[p] = np.abs(local[sel, 2]).sum()
+                shear = local[sel, :2].T @ flat[sel]  # [2, taxels]
+                out[p, 1:3] += SHEAR_COMPLIANCE_MM_PER_N * shear.reshape(2, *self.shape)
 
 
 class PoseCamera:

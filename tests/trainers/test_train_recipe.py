@@ -47,3 +47,13 @@ def test_recipe_trains_and_resumes(tmp_path):
 def test_recipe_ablation_without_tactile(tmp_path):
     trainer = train(config(tmp_path, "train.num_batches=1", "model.modalities=[proprio,vision]", "logger.backend=none"))
     assert "tactile" not in trainer.loss_module.actor_network.module[0].encoder.modalities
+
+
+def test_recipe_on_a_collected_dataset(tmp_path):
+    from torchrl_test.data import collect_dataset
+
+    collect_dataset(tmp_path / "dataset", num_episodes=1, seed=0, progress=False)
+    trainer = train(config(tmp_path / "run", f"dataset={tmp_path / 'dataset'}", "train.num_batches=2"))
+    assert trainer.collector.batches_done == 2
+    rows = (tmp_path / "run" / "logs" / "train_test" / "scalars" / "loss_nll.csv").read_text().splitlines()
+    assert len(rows) == 2

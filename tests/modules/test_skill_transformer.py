@@ -175,6 +175,10 @@ def test_wrong_shapes_name_the_key(model, batch):
     bad["action"] = torch.zeros(4, H, 6)
     with pytest.raises(ValueError, match="action"):
         model(bad)
+    bad = batch.clone()
+    bad["skill"][0, 0] = 5
+    with pytest.raises(ValueError, match="'skill' holds skills outside"):
+        model(bad)
 
 
 def test_same_seed_same_weights(batch):

@@ -251,6 +251,8 @@ class SkillTransformer(TensorDictModuleBase):
 
         skill = self._get(tensordict, self.skill_key)
         self._check(skill, self.skill_key, lead, ())
+        if bool(((skill < 0) | (skill >= self.num_skills)).any()):
+            raise ValueError(f"{type(self).__name__}: entry {self.skill_key!r} holds skills outside [0, {self.num_skills})")
         tokens.append(self.skill_tokenizer(skill.reshape(flat).long()))
         action = self._get(tensordict, self.action_key)
         self._check(action, self.action_key, lead, (self.action_dim,))

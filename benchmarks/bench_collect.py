@@ -5,8 +5,10 @@ worker processes, each run in a fresh child process so that its peak resident me
 collecting process and, separately, its largest worker) is its own; ``--segments 200 2000``
 adds the paper-sized dataset (about 3 minutes on 2 cores). Scaling efficiency is the 2-worker
 rate over twice the 1-worker rate, end to end (worker start-up included) and in the steady state
-(from the first finished episode on). Sampling is timed with one intra-op thread. Prints one JSON
-line.
+(from the first finished episode on). Peak memory is reported as the peak resident set
+(``ru_maxrss``, which includes the memmap pages the process touched) and as the peak anonymous
+resident memory (what the process owns in RAM). Sampling is timed with one intra-op thread.
+Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -17,10 +19,42 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 from benchmarks.common import report
+
+
+class _AnonPeak:
+    """Peak anonymous resident memory (Linux ``RssAnon``): RAM the process owns, not counting the
+    memmap's file pages, which the kernel can write back and drop."""
+
+    def __init__(self, interval: float = 0.02):
+        self.peak_kib, self._stop = 0, threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(interval,), daemon=True)
+
+    def _sample(self) -> None:
+        try:
+            for line in Path("/proc/self/status").read_text().splitlines():
+                if line.startswith("RssAnon:"):
+                    self.peak_kib = max(self.peak_kib, int(line.split()[1]))
+        except OSError:
+            pass
+
+    def _run(self, interval: float) -> None:
+        while not self._stop.wait(interval):
+            self._sample()
+
+    def __enter__(self):
+        self._sample()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self._sample()
 
 
 def _one_run(path: str, segments: int, workers: int) -> dict:
@@ -28,7 +62,8 @@ def _one_run(path: str, segments: int, workers: int) -> dict:
     from torchrl_test.data import collect_dataset, load_dataset, read_manifest
 
     start = time.perf_counter()
-    collect_dataset(path, num_segments=segments, num_workers=workers, seed=0, progress=False)
+    with _AnonPeak() as anon:
+        collect_dataset(path, num_segments=segments, num_workers=workers, seed=0, progress=False)
     seconds = time.perf_counter() - start
     manifest = read_manifest(path)
     session = manifest["sessions"][-1]
@@ -63,7 +98,8 @@ def _one_run(path: str, segments: int, workers: int) -> dict:
         "bytes_per_step": manifest["storage"]["bytes"] / counts["steps"],
         "dataset_mib": manifest["storage"]["bytes"] / 2**20,
         "load_s": loads[0], "load_verify_s": loads[1], "sample_256_ms": sample_ms,
-        "peak_rss_mib": rss_collect, "peak_rss_worker_mib": rss_workers if workers > 1 else None,
+        "peak_rss_mib": rss_collect, "peak_rss_anon_mib": anon.peak_kib / 1024.0,
+        "peak_rss_worker_mib": rss_workers if workers > 1 else None,
         "checksum": manifest["checksums"]["sha256"],
     }
 

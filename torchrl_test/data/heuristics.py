@@ -8,16 +8,19 @@ steps.
 
 What makes it conservative, as a careful real-robot script is:
 
-- steps of at most ``max_step`` (2 cm) and ``max_turn`` (25 degrees) where the action allows
-  6 cm and 90 degrees, so every skill takes several policy steps;
+- steps of at most ``max_step`` (2.5 cm) and ``max_turn`` (30 degrees while holding the leg, 90
+  with the gripper open), each shrunk by a per-skill random factor in [0.7, 1], where the action
+  allows 6 cm and 90 degrees, so every skill takes several policy steps;
 - a hover above the leg and above the hole before every descent, and a descent along the hole
   axis in short strokes;
 - a full release, back-rotation and regrasp for every half turn of the thread.
 
 What makes it imperfect (and the data diverse): Gaussian noise on the first target of every
 waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, as FurnitureBench's
-scripts do), random step sizes, and randomized sub-skill segments: detours, pauses, partial moves
-and retries. It fails the way such a script does: by running out of the 80-step budget after
+scripts do), random step sizes, and randomized sub-skill segments: detours (8% of the pick
+steps), pauses (4% of all steps), partial moves (20%: a random 50-100% of the step) and retries
+(an insertion that trips the safety monitor backs off and starts again, up to 4 times; a leg that
+is no longer held during reach or insert is picked up again). It fails the way such a script does: by running out of the 80-step budget after
 retries, or by a slip or a drop that the safety monitor reports.
 
 Examples:

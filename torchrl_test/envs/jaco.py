@@ -40,6 +40,8 @@ def attach_jaco(root: mjcf.RootElement, gripper: mjcf.RootElement) -> None:
     for geom in arm.mjcf_model.find_all("geom"):
         # Arm links collide with the world but not with each other.
         geom.contype, geom.conaffinity = 2, 1
+    for body in arm.mjcf_model.find_all("body"):
+        body.gravcomp = 1.0  # as the arm's own controller compensates gravity
     arm.wrist_site.attach(gripper)
     frame = root.worldbody.attach(arm.mjcf_model)
     frame.pos = ARM_BASE  # read at build time

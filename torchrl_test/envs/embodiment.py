@@ -36,6 +36,21 @@ class Driver:
         self.tcp_offset = m.site_pos[cell.tcp_site].copy()
         self._cmd_pos = np.zeros(3)
         self._cmd_quat = np.array([1.0, 0, 0, 0])
+        # dm_control names the attachment frame's free joint "gripper/gripper_free/".
+        joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "gripper/gripper_free/")
+        if joint < 0:
+            raise ValueError("the gripper needs its free joint 'gripper/gripper_free/'")
+        self._free_qadr = int(m.jnt_qposadr[joint])
+
+    def _palm_pose(self, pos, quat):
+        return pos - quat_rotate(quat, self.tcp_offset), quat
+
+    def place_gripper(self, pos: np.ndarray, quat: np.ndarray) -> None:
+        """Put the (free) gripper body so that its tool centre point is at ``(pos, quat)``."""
+        palm_pos, palm_quat = self._palm_pose(pos, quat)
+        qpos = self.cell.data.qpos
+        qpos[self._free_qadr : self._free_qadr + 3] = palm_pos
+        qpos[self._free_qadr + 3 : self._free_qadr + 7] = palm_quat
 
     def twist_of(self, quat: np.ndarray) -> float:
         return wrap_angle(yaw_of_tool(quat) - NEUTRAL_YAW)
@@ -59,19 +74,9 @@ class FloatingDriver(Driver):
         m = cell.model
         mocap_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, cell.names.mocap)
         self.mocap = int(m.body_mocapid[mocap_body])
-        # dm_control names the attachment frame's free joint "gripper/gripper_free/".
-        joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "gripper/gripper_free/")
-        if joint < 0:
-            raise ValueError("the floating embodiment needs the free joint 'gripper/gripper_free/'")
-        self.qadr = int(m.jnt_qposadr[joint])
-
-    def _palm_pose(self, pos, quat):
-        return pos - quat_rotate(quat, self.tcp_offset), quat
 
     def reset(self, pos: np.ndarray, quat: np.ndarray) -> None:
-        palm_pos, palm_quat = self._palm_pose(pos, quat)
-        self.cell.data.qpos[self.qadr : self.qadr + 3] = palm_pos
-        self.cell.data.qpos[self.qadr + 3 : self.qadr + 7] = palm_quat
+        self.place_gripper(pos, quat)
         self.command(pos, quat)
 
     def command(self, pos: np.ndarray, quat: np.ndarray) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 from dm_control import mjcf
 
 from torchrl_test.envs.embodiment import Driver
-from torchrl_test.envs.geometry import quat_conj, quat_mul, rotvec_of
+from torchrl_test.envs.geometry import quat_conj, quat_mul, quat_rotate, rotvec_of
 
 __all__ = ["attach_jaco", "JacoDriver", "ARM_BASE"]
 
@@ -31,7 +31,14 @@ READY_GUESS = (3.293, 3.931, 1.25, 3.277, 5.751, 1.858)
 
 
 def attach_jaco(root: mjcf.RootElement, gripper: mjcf.RootElement) -> None:
-    """Add the Jaco arm to ``root`` at :data:`ARM_BASE`, with ``gripper`` on its wrist."""
+    """Add the Jaco arm to ``root`` at :data:`ARM_BASE`, carrying ``gripper`` through a compliant
+    wrist coupling.
+
+    The gripper is a free body tied to the arm's flange by a soft weld: a remote-centre-compliance
+    wrist, as peg-in-hole cells use, so contact forces deflect the tool a little instead of
+    fighting a stiff arm. The IK drives the flange site ``jaco_arm/tool_target``, where the tool
+    centre point sits when the coupling is unloaded.
+    """
     from dm_control.entities.manipulators.kinova import JacoArm
 
     arm = JacoArm()
@@ -42,9 +49,25 @@ def attach_jaco(root: mjcf.RootElement, gripper: mjcf.RootElement) -> None:
         geom.contype, geom.conaffinity = 2, 1
     for body in arm.mjcf_model.find_all("body"):
         body.gravcomp = 1.0  # as the arm's own controller compensates gravity
-    arm.wrist_site.attach(gripper)
+    wrist = arm.wrist_site
+    flange = wrist.parent
+    wrist_quat = np.asarray(wrist.quat, float)
+    flange.add("geom", name="flange", type="cylinder", size=[0.03, 0.008], quat=wrist_quat, mass=0.2,
+               contype=0, conaffinity=0, rgba=[0.2, 0.2, 0.22, 1])
+    flange.add("site", name="tool_frame", quat=wrist_quat, size=[0.004], group=4)
+    tcp_offset = np.asarray(gripper.find("site", "tcp").pos, float)
+    flange.add("site", name="tool_target", pos=quat_rotate(wrist_quat, tcp_offset), quat=wrist_quat, size=[0.004],
+               group=4)
     frame = root.worldbody.attach(arm.mjcf_model)
-    frame.pos = ARM_BASE  # read at build time
+    frame.pos = ARM_BASE
+    tool = root.worldbody.attach(gripper)
+    tool.add("freejoint", name="gripper_free")
+    root.equality.add("weld", name="wrist_coupling", site1=flange.find("site", "tool_frame"),
+                      site2=gripper.find("site", "palm_frame"), solref=[0.01, 1], solimp=[0.95, 0.99, 0.001, 0.5, 2])
+    # The coupling's two sides overlap: the wrist links never collide with the gripper.
+    for link in (flange, flange.parent):
+        for part in gripper.find_all("body"):
+            root.contact.add("exclude", body1=link, body2=part)
 
 
 class JacoDriver(Driver):
@@ -65,17 +88,25 @@ class JacoDriver(Driver):
         self.qadr = np.array([m.jnt_qposadr[j] for j in ids])
         self.dofadr = np.array([m.jnt_dofadr[j] for j in ids])
         self.actuators = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, j) for j in JOINTS])
+        self.target_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "jaco_arm/tool_target")
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
         self._prev_pos = None
         self._ready = None
 
     def _jacobian(self) -> np.ndarray:
-        mujoco.mj_jacSite(self.cell.model, self.cell.data, self._jacp, self._jacr, self.cell.tcp_site)
+        mujoco.mj_jacSite(self.cell.model, self.cell.data, self._jacp, self._jacr, self.target_site)
         return np.vstack([self._jacp[:, self.dofadr], self._jacr[:, self.dofadr]])
 
+    def _target_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the flange holds the tool centre point (the unloaded compliant wrist)."""
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, self.cell.data.site_xmat[self.target_site])
+        return self.cell.data.site_xpos[self.target_site].copy(), quat
+
     def _twist_error(self, pos, quat) -> np.ndarray:
-        return np.concatenate([pos - self.cell.tcp_pos, rotvec_of(quat_mul(quat, quat_conj(self.cell.tcp_quat)))])
+        current_pos, current_quat = self._target_pose()
+        return np.concatenate([pos - current_pos, rotvec_of(quat_mul(quat, quat_conj(current_quat)))])
 
     def _dls(self, twist: np.ndarray) -> np.ndarray:
         jac = self._jacobian()
@@ -97,6 +128,7 @@ class JacoDriver(Driver):
             step = self._dls(err)
             d.qpos[self.qadr] += step * min(1.0, 0.2 / (np.linalg.norm(step) + 1e-12))
         self._ready = d.qpos[self.qadr].copy()
+        self.place_gripper(*self._target_pose())
         d.qvel[self.dofadr] = 0.0
         d.ctrl[self.actuators] = 0.0
         self._cmd_pos[:], self._cmd_quat[:] = pos, quat

@@ -238,7 +238,7 @@ def build_scene(
     CPU); ``"pretty"`` keeps MuJoCo's defaults, for figures.
     """
     spec = get_furniture(furniture)
-    names = SceneNames(gripper="jaco_arm/gripper/" if embodiment == "jaco" else "gripper/")
+    names = SceneNames()
     root = mjcf.RootElement(model=f"one_leg_{spec.name}_{embodiment}")
     root.compiler.angle = "radian"
     root.compiler.autolimits = "true"

@@ -30,6 +30,7 @@ joint damping bounds the finger speed (about 0.1 m/s), so closing on a part give
       <geom name="palm" type="box" size="0.028 0.048 0.012"/>
       <geom name="wrist" type="cylinder" size="0.02 0.02" pos="0 0 -0.03" rgba="0.18 0.19 0.2 1"/>
       <site name="tcp" pos="0 0 0.0545" size="0.004" rgba="1 0.2 0.2 1" group="4"/>
+      <site name="palm_frame" pos="0 0 0" size="0.003" group="4"/>
       <body name="finger_left" pos="0 0 0.012" gravcomp="1">
         <joint name="finger_left" type="slide" axis="0 1 0" range="0 0.035" damping="120" armature="0.01"/>
         <inertial pos="0 0.01 0.03" mass="0.04" diaginertia="1e-5 1e-5 1e-5"/>

@@ -12,6 +12,13 @@ episodes in worker processes, writes them in episode order into the dataset's
 :class:`~torchrl.data.TensorDictReplayBuffer` and commits them to the manifest (see
 :mod:`torchrl_test.data.dataset`), and resumes where a killed run left off.
 
+The workers are a process pool fed with episode indices rather than TorchRL's
+``MultiSyncCollector``/``MultiAsyncCollector``: those hand out fixed-size frame batches that cut
+episodes, and each worker's env continues its own random stream, so their data would depend on
+the worker count and a killed run could not be replayed episode by episode. Whole episodes by
+index keep the dataset reproducible and resumable; they scale the same way (one env per worker,
+results streamed back in order, rows never held in RAM beyond one commit batch).
+
 Examples:
     >>> import tempfile
     >>> from torchrl_test.data.collect import collect_dataset
@@ -112,13 +119,13 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
             raise KeyError(f"label_episode: the rollout has no {key!r} entry")
     td = rollout.exclude(*_ROOT_FLAGS).clone()
     n = td.shape[0]
-    td.rename_key_("goal", "task_goal")
-    td.rename_key_(("next", "goal"), ("next", "task_goal"))
-    td.rename_key_(("next", "reward"), ("next", "task_reward"))
+    for old, new in (("goal", "task_goal"), (("next", "goal"), ("next", "task_goal")),
+                     (("next", "reward"), ("next", "task_reward"))):
+        if old in td.keys(True):
+            td.rename_key_(old, new)
     skill = td["skill"].long()
     skill_done = td["next", "skill_done"].reshape(n)
     local = segment_ids(skill, skill_done)
-    num_segments = int(local[-1]) + 1
     last = torch.ones(n, dtype=torch.bool)
     last[:-1] = local[1:] != local[:-1]
     last_index = torch.nonzero(last).squeeze(-1)  # one per segment, in order
@@ -136,8 +143,6 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
     td["furniture"] = torch.full((n,), fid, dtype=torch.int64)
     td["next", "reward"] = reward
     td["return_to_go"] = reward.flip(0).cumsum(0).flip(0)
-    if num_segments != len(last_index):  # pragma: no cover - guarded by construction
-        raise RuntimeError("segment bookkeeping mismatch")
     return td
 
 
@@ -165,7 +170,7 @@ class EpisodeRunner:
             heuristic = HeuristicConfig(**heuristic)
         self.furniture, self.seed = furniture, int(seed)
         self.env = FurnitureEnv(furniture, max_steps=max_steps, vision_noise=vision_noise)
-        self.policy = HeuristicPolicy(furniture, seed=0, config=heuristic)
+        self.policy = HeuristicPolicy(furniture, seed=0, config=heuristic, task_config=self.env.task.config)
         self.max_steps = self.env.task.config.max_steps
         self.task_config: TaskConfig = self.env.task.config
 

@@ -159,8 +159,13 @@ class AssemblyCell:
 
     @property
     def hole_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """World position (on the top's face) and orientation (+z out of the hole) of the target hole."""
-        return hole_pose_world(self.spec, self.body_pose(self.top_body))
+        """World position (on the top's face) and orientation (+z out of the hole) of the target
+        hole; the top is clamped, so this is fixed from one reset to the next."""
+        return self._hole_pos, self._hole_quat
+
+    @property
+    def hole_axis(self) -> np.ndarray:
+        return self._hole_axis
 
     @property
     def thread_depth(self) -> float:
@@ -218,9 +223,9 @@ class AssemblyCell:
         self._set_grip(-1.0)
         mujoco.mj_forward(m, d)
         # The top is clamped for the whole episode: its hole frame is computed once.
-        hole_pos, hole_quat = self.hole_pose
-        self._hole_cache = (hole_pos, quat_conj(hole_quat))
-        self._hole_axis = quat_rotate(hole_quat, [0.0, 0.0, 1.0])
+        self._hole_pos, self._hole_quat = hole_pose_world(self.spec, self.body_pose(self.top_body))
+        self._hole_quat_inv = quat_conj(self._hole_quat)
+        self._hole_axis = quat_rotate(self._hole_quat, [0.0, 0.0, 1.0])
         self.safety.reset()
         self.camera.rng = rng
         self.tactile_frames = 0
@@ -262,15 +267,13 @@ class AssemblyCell:
             self.model.actuator_forcerange[act] = [-force, force]
 
     def _physics_tick(self) -> None:
-        for _ in range(self._substeps):
-            mujoco.mj_step(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, self._substeps)
         self._update_thread()
 
     def _update_thread(self) -> None:
         if self.data.eq_active[self.weld_eq]:
             return
-        hole_pos, hole_quat_inv = self._hole_cache
-        rel = quat_rotate(hole_quat_inv, self.data.xpos[self.leg_body] - hole_pos)
+        rel = quat_rotate(self._hole_quat_inv, self.data.xpos[self.leg_body] - self._hole_pos)
         if -rel[2] < self.spec.entry_depth:
             return
         cfg = self.config

@@ -7,7 +7,7 @@ import math
 import mujoco
 import numpy as np
 
-__all__ = ["quat_mul", "quat_conj", "quat_rotate", "axis_angle_quat", "rotvec_of", "quat_to_mat", "yaw_of_tool",
+__all__ = ["align_axis", "quat_mul", "quat_conj", "quat_rotate", "axis_angle_quat", "rotvec_of", "quat_to_mat", "yaw_of_tool",
            "angle_between", "normalize"]
 
 
@@ -66,3 +66,12 @@ def yaw_of_tool(q: np.ndarray) -> float:
     """Wrist twist of a downward-pointing tool: the heading of its closing (y) axis in the world plane."""
     y_axis = quat_to_mat(q)[:, 1]
     return math.atan2(y_axis[1], y_axis[0])
+
+
+def align_axis(quat: np.ndarray, axis: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``quat`` turned by the shortest rotation that carries unit vector ``axis`` onto ``target``."""
+    cross = np.cross(axis, target)
+    norm = float(np.linalg.norm(cross))
+    if norm < 1e-9:
+        return np.asarray(quat, float).copy()
+    return quat_mul(axis_angle_quat(cross / norm * angle_between(axis, target)), quat)

@@ -32,6 +32,7 @@ import torch
 from torchrl_test.envs.cell import AssemblyCell, CellConfig
 from torchrl_test.envs.furniture import FurnitureSpec
 from torchrl_test.envs.geometry import (
+    align_axis,
     angle_between,
     axis_angle_quat,
     quat_conj,
@@ -168,7 +169,7 @@ class OneLegAssembly:
         return pose[:3], pose[3:]
 
     def hole_axis(self) -> np.ndarray:
-        return quat_rotate(self.cell.hole_pose[1], [0.0, 0.0, 1.0])
+        return self.cell.hole_axis
 
     def tip_in_hole(self) -> np.ndarray:
         """Leg tip position in the hole frame (z < 0 below the top's face)."""
@@ -195,14 +196,12 @@ class OneLegAssembly:
         skill = Skill(int(skill))
         top_pos, top_quat = self.top_frame()
         g = self.achieved()
-        hole_pos, hole_quat = cell.hole_pose
-        axis = quat_rotate(hole_quat, [0, 0, 1.0])
+        hole_pos, axis = cell.hole_pose[0], cell.hole_axis
         leg = cell.body_pose(cell.leg_body)
-        aligned = quat_mul(axis_angle_quat(np.cross(self.cell.leg_axis(), axis) /
-                                           max(1e-9, np.linalg.norm(np.cross(self.cell.leg_axis(), axis)))
-                                           * angle_between(self.cell.leg_axis(), axis)), leg[3:])
 
-        def put_leg(tip_world, quat_world):
+        def put_leg(tip_world, quat_world=None):
+            if quat_world is None:  # the leg as it is, its axis turned onto the hole's
+                quat_world = align_axis(leg[3:], cell.leg_axis(), axis)
             p, q = _to_frame(top_pos, top_quat, tip_world, quat_world)
             g[7:10], g[10:14] = p, q
             # Keep the tool where a rigid grasp would carry it.
@@ -215,14 +214,14 @@ class OneLegAssembly:
             g[0:3], g[3:7] = _to_frame(top_pos, top_quat, pos + [0, 0, 0.04], quat)
             g[15] = spec.leg_width
         elif skill == Skill.REACH:
-            put_leg(hole_pos + axis * 0.012, aligned)
+            put_leg(hole_pos + axis * 0.012)
         elif skill == Skill.INSERT:
-            put_leg(hole_pos - axis * (spec.entry_depth + 0.0005), aligned)
+            put_leg(hole_pos - axis * (spec.entry_depth + 0.0005))
         elif skill == Skill.SCREW:
             room = max(0.0, cell.wrist_twist + cell.config.wrist_limit)
             depth = min(spec.thread_travel, cell.thread_depth + room * spec.thread_pitch / (2 * math.pi))
             g[14] = depth
-            put_leg(hole_pos - axis * (spec.entry_depth + depth), aligned)
+            put_leg(hole_pos - axis * (spec.entry_depth + depth))
         elif skill == Skill.ADJUST:
             ready = quat_mul(axis_angle_quat([0, 0, cell.config.wrist_limit * 0.9 - cell.wrist_twist]), cell.tcp_quat)
             g[3:7] = _to_frame(top_pos, top_quat, cell.tcp_pos, ready)[1]

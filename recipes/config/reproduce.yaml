@@ -1,0 +1,50 @@
+# The paper's tables and figures in simulation: every method trained on the same dataset, evaluated
+# on the square table (in distribution) and the stool (zero-shot), plus TEST's vision-noise sweep.
+#   python -m recipes.reproduce                                   # the full run (hours on 2 cores)
+#   python -m recipes.reproduce train.num_batches=1000 eval.episodes=20     # scaled down
+#   python -m recipes.reproduce report_only=true                  # rebuild tables from eval/*.json
+# Rerunning the same command after an interrupt resumes: every finished checkpoint, evaluation,
+# figure and video is kept; the tables are rebuilt from the evaluation files.
+results_dir: results/reproduce
+report_only: false
+dataset:
+  path: datasets/square_table    # reused when complete, else collected (or resumed)
+  num_segments: 2000
+  num_episodes: null
+  seed: 0
+  num_workers: 1
+methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]
+furniture: [square_table, stool]  # the stool is never in the training data (zero-shot)
+seeds: [0, 1, 2]                  # training seeds (the heuristic: policy seeds)
+train:
+  num_batches: 2000
+  batch_size: 32
+  context_length: 10
+  lr: 3.0e-4
+  warmup_steps: 100
+  target_quantile: 0.9            # target return R_0: this quantile of the dataset's episode returns
+models:
+  test: {embed_dim: 64, num_layers: 2, num_heads: 4}
+  test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4}
+  test_wo_stm: {embed_dim: 64, num_layers: 2, num_heads: 4}
+  lstm_gmm: {hidden_size: 128, num_layers: 2, num_modes: 5}
+  bc_gsa: {num_clusters: 5, hidden: 128}
+eval:
+  episodes: 50                    # fixed initial states per furniture, shared by every method and seed
+  state_seed: 1234
+  env_seed: 0
+noise:
+  method: test
+  levels_cm: [0.1, 0.2, 0.5, 1.0]
+figures:
+  tsne_episodes: 4                # TEST episodes per furniture embedded in the t-SNE
+  videos: true
+threads: 1                        # torch threads (leave the other cores to the simulation)
+progress: true
+
+hydra:
+  run:
+    dir: ${results_dir}/hydra
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,93 @@
+"""Evaluation runs: fixed, seeded initial-state lists so every method meets the same episodes.
+
+Examples:
+    >>> from torchrl_test.data.heuristics import HeuristicPolicy
+    >>> states = initial_state_list("square_table", 2, seed=0)
+    >>> states == initial_state_list("square_table", 2, seed=0)
+    True
+    >>> eps = evaluate_policy(HeuristicPolicy("square_table"), "square_table", states[:1], progress=False)
+    >>> sorted(eps[0])[:3], eps[0]["episode"]
+    (['episode', 'episode_steps', 'return'], 0)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics
+from torchrl_test.evaluation.policy import make_eval_env
+
+__all__ = ["FURNITURE", "check_furniture", "evaluate_policy", "initial_state_list"]
+
+#: Furniture of the tables: in distribution (the training data's) and zero-shot.
+FURNITURE = ("square_table", "stool")
+
+
+def check_furniture(name: str) -> str:
+    """``name`` if the cell knows that furniture, else a ``ValueError`` listing the known ones."""
+    from torchrl_test.envs.furniture import get_furniture
+
+    try:
+        get_furniture(name)
+    except (KeyError, ValueError) as err:
+        raise ValueError(f"unknown furniture {name!r}; the tables use {list(FURNITURE)} ({err})") from None
+    return name
+
+
+def initial_state_list(furniture: str, num_episodes: int, seed: int = 0) -> list[dict]:
+    """``num_episodes`` initial states of ``furniture`` drawn from ``numpy.random.default_rng(seed)``."""
+    check_furniture(furniture)
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    from torchrl_test.envs import FurnitureEnv
+
+    env = FurnitureEnv(furniture)
+    rng = np.random.default_rng(seed)
+    states = [env.task.sample_initial_state(rng) for _ in range(num_episodes)]
+    env.close()
+    return states
+
+
+def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states: Sequence[dict], *, seed: int = 0,
+                    vision_noise: float | None = None, max_steps: int = MAX_STEPS, progress: bool | str = True,
+                    on_episode: Callable[[int, object], None] | None = None, keep_keys: Sequence = ()) -> list[dict]:
+    """Roll ``policy`` out from each of ``initial_states`` and return per-episode metrics.
+
+    The env (sensor noise seeded ``seed``) replays the states in order; a policy with ``reseed``
+    (the heuristic) is reseeded ``seed + episode`` before each episode. ``on_episode(i, rollout)``
+    sees every rollout; ``keep_keys`` entries of each rollout are stored under ``"rollout"``.
+    """
+    check_furniture(furniture)
+    env = make_eval_env(furniture, initial_states=list(initial_states), vision_noise=vision_noise, seed=seed,
+                        max_steps=max_steps)
+    episodes = []
+    iterator = range(len(initial_states))
+    if progress:
+        from tqdm.auto import tqdm
+
+        desc = progress if isinstance(progress, str) else f"eval {furniture}"
+        iterator = tqdm(iterator, desc=desc, leave=False, mininterval=2.0)
+    success = 0
+    for i in iterator:
+        if hasattr(policy, "reseed"):
+            policy.reseed(seed + i)
+        if hasattr(policy, "reset"):
+            policy.reset()
+        with torch.no_grad():
+            rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+        record = {"episode": i, **episode_metrics(rollout, max_steps=max_steps)}
+        record["safety_events"] = float((rollout.get(("next", "safety")) > 0).sum())
+        if keep_keys:
+            record["rollout"] = rollout.select(*keep_keys).clone()
+        if on_episode is not None:
+            on_episode(i, rollout)
+        episodes.append(record)
+        success += record["success"]
+        if progress:
+            iterator.set_postfix(success=f"{success / (i + 1):.2f}")
+    env.close()
+    return episodes

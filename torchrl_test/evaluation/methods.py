@@ -1,0 +1,217 @@
+"""Every method of the paper's tables, trained on the same dataset and deployed as one policy type.
+
+:data:`METHODS` names them; :func:`train_method` trains one learned method on flat dataset steps
+(the TorchRL offline :class:`~torchrl.trainers.Trainer` of :mod:`torchrl_test.trainers`, context
+windows of :class:`~torchrl_test.trainers.ContextWindows`) and writes a checkpoint that
+:func:`load_policy` turns back into a :class:`~torchrl_test.evaluation.HierarchicalPolicy`
+(loaded with ``weights_only=True``; another observation layout than the env's is refused).
+
+- ``test``: TEST (STM + TEPO heads on the tactile skill transformer), STM switching;
+- ``test_wo_tepo``: the same without the tactile modality (skill structure kept);
+- ``test_wo_stm``: the same transformer trained with no skill information (constant skill token,
+  no STM loss): one goal-conditioned policy over the whole horizon;
+- ``lstm_gmm``: robomimic BC-RNN-GMM (2-layer LSTM, 5 modes, sequence length 10);
+- ``bc_gsa``: k-means state abstraction + per-abstract-state BC policies;
+- ``heuristic``: the data-collecting heuristic with privileged state and skill labels
+  (:class:`~torchrl_test.data.heuristics.HeuristicPolicy`, not trained).
+
+Examples:
+    >>> import tempfile
+    >>> from torchrl_test.data.synthetic import synthetic_trajectories
+    >>> steps = synthetic_trajectories(4, seed=0)
+    >>> path = tempfile.mkdtemp() + "/lstm.pt"
+    >>> _ = train_method("lstm_gmm", steps, path, num_batches=2, batch_size=4, model={"hidden_size": 16})
+    >>> type(load_policy(path)).__name__
+    'HierarchicalPolicy'
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_test.evaluation.policy import HierarchicalPolicy
+from torchrl_test.modules import TESTModel
+from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation_shapes
+from torchrl_test.objectives import TESTLoss
+from torchrl_test.objectives.behavior_cloning import BCLoss
+from torchrl_test.trainers import ContextWindows, make_offline_trainer
+
+__all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "check_method",
+           "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
+
+#: method -> label in the paper's tables, in the tables' row order.
+METHODS = {
+    "bc_gsa": "BC+GSA",
+    "lstm_gmm": "LSTM+GMM",
+    "test_wo_stm": "TEST w/o STM",
+    "test_wo_tepo": "TEST w/o TEPO",
+    "test": "TEST (Ours)",
+    "heuristic": "Heuristic Policy",
+}
+LEARNED_METHODS = tuple(m for m in METHODS if m != "heuristic")
+POLICY_CHECKPOINT_FORMAT = "torchrl_test.policy_checkpoint"
+_TEST_DEFAULTS = dict(embed_dim=64, num_layers=2, num_heads=4, dropout=0.1, ensemble_size=5, modality_dropout=0.1)
+
+
+class LayoutError(ValueError):
+    """A checkpoint's observation layout differs from the env's."""
+
+
+def check_method(method: str) -> str:
+    """``method`` if it is one of :data:`METHODS`, else a ``ValueError`` listing them."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; known methods: {list(METHODS)}")
+    return method
+
+
+def target_return_of(steps: TensorDictBase, quantile: float = 0.9) -> float:
+    """The ``quantile`` of the dataset's episode returns (reward-to-go at each episode's first step)."""
+    first = steps.get("timestep").reshape(-1) == 0
+    returns = steps.get("return_to_go").reshape(-1)[first]
+    if returns.numel() == 0:
+        raise ValueError("the steps hold no episode start (timestep 0)")
+    return float(torch.quantile(returns.float(), quantile))
+
+
+def _modalities(method: str, model: Mapping) -> list[str]:
+    modalities = list(model.get("modalities", ("proprio", "vision", "tactile")))
+    if method == "test_wo_tepo":
+        modalities = [m for m in modalities if m != "tactile"]
+    return modalities
+
+
+def _build(method: str, example: TensorDictBase, build: Mapping, context_length: int, seed: int):
+    """(network, actor for the loss, loss, policy keyword arguments) of a learned method."""
+    kwargs = dict(build)
+    modalities = kwargs.pop("modalities")
+    if method.startswith("test"):
+        kwargs = {**_TEST_DEFAULTS, **kwargs}
+        net = TESTModel.from_example(example, modalities=modalities, context_length=context_length, seed=seed, **kwargs)
+        no_stm = method == "test_wo_stm"
+        loss = TESTLoss(net.make_actor(ensemble=True), stm_coef=0.0 if no_stm else 1.0)
+        policy_kwargs = dict(skill_source="chain" if no_stm else "stm", condition_on_skill=not no_stm)
+        return net, net.make_actor(), loss, policy_kwargs
+    if method == "lstm_gmm":
+        net = LSTMGMMNet.from_example(example, modalities=modalities, seed=seed, **kwargs)
+    elif method == "bc_gsa":
+        net = GSAPolicyNet.from_example(example, modalities=modalities, seed=seed, **kwargs)
+    else:
+        raise ValueError(f"method {method!r} is not trained (learned methods: {list(LEARNED_METHODS)})")
+    actor = net.make_actor()
+    return net, actor, BCLoss(actor), dict(skill_source="chain", condition_on_skill=False)
+
+
+def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: int = 0, num_batches: int = 1000,
+                 batch_size: int = 32, context_length: int = 10, lr: float = 3e-4, warmup_steps: int = 50,
+                 model: Mapping | None = None, target_quantile: float = 0.9, progress: bool = False) -> Path:
+    """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
+
+    ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
+    LSTM+GMM: ``hidden_size``, ``num_layers``, ``num_modes``; BC+GSA: ``num_clusters``, ``hidden``)
+    and ``modalities``. Same ``seed``, same weights and batches. Returns ``path``.
+    """
+    check_method(method)
+    if steps.batch_dims != 1:
+        raise ValueError(f"train_method needs flat [N] steps, got batch size {tuple(steps.batch_size)}")
+    model = dict(model or {})
+    build = {**model, "modalities": _modalities(method, model)}
+    if method == "test_wo_stm":  # no skill information reaches the network or its loss
+        steps = steps.clone(False)
+        steps.set("skill", torch.zeros_like(steps.get("skill")))
+        steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
+    torch.manual_seed(seed)
+    net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed)
+    if isinstance(net, GSAPolicyNet):
+        net.fit_abstraction(steps, seed=seed)
+    windows = ContextWindows(steps, context_length, batch_size)
+    start = time.perf_counter()
+    trainer = make_offline_trainer(loss, windows, num_batches=num_batches, lr=lr, warmup_steps=warmup_steps,
+                                   progress_bar=progress, seed=seed, log_interval=max(1, num_batches))
+    trainer.train()
+    seconds = time.perf_counter() - start
+    net.eval()
+    with torch.no_grad():
+        probe = windows.sample(min(256, len(windows)))
+        final = {k: float(v) for k, v in loss(probe).items() if v.numel() == 1}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    checkpoint = {
+        "format": POLICY_CHECKPOINT_FORMAT,
+        "version": 1,
+        "method": method,
+        "seed": int(seed),
+        "layout": {m: list(s) for m, s in observation_shapes(steps[:2], build["modalities"]).items()},
+        "build": {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in build.items()},
+        "context_length": int(context_length),
+        "target_return": target_return_of(steps, target_quantile),
+        "policy": policy_kwargs,
+        "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "seconds": seconds, "final": final},
+        "state_dict": net.state_dict(),
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(checkpoint, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The policy checkpoint at ``path`` (``weights_only=True``), checked for format and method."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy checkpoint at {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != POLICY_CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a policy checkpoint of torchrl_test.evaluation (format {POLICY_CHECKPOINT_FORMAT!r})")
+    check_method(ckpt["method"])
+    return ckpt
+
+
+def env_layout(env) -> dict[str, list[int]]:
+    """Modality -> per-step shape of an env's ``("observation", ...)`` spec."""
+    spec = env.observation_spec["observation"]
+    return {k: list(spec[k].shape[env.batch_dims if hasattr(env, "batch_dims") else 0:]) for k in spec.keys()}
+
+
+def check_layout(checkpoint_layout: Mapping, layout: Mapping, source: str = "checkpoint") -> None:
+    """Raise :class:`LayoutError` unless every modality of the checkpoint has the same shape in ``layout``."""
+    for name, shape in checkpoint_layout.items():
+        if name not in layout:
+            raise LayoutError(f"the {source} was trained on modality {name!r}, which the env does not observe "
+                              f"(env observations: {dict(layout)})")
+        if list(layout[name]) != list(shape):
+            raise LayoutError(f"the {source} was trained on observation layout {dict(checkpoint_layout)}; the env "
+                              f"gives {name!r} with shape {list(layout[name])} instead of {list(shape)}")
+
+
+def load_policy(path: str | Path, *, env=None, target_return: float | None = None,
+                record_keys=()) -> HierarchicalPolicy:
+    """The :class:`HierarchicalPolicy` of a checkpoint written by :func:`train_method`.
+
+    With ``env`` given, its observation layout must match the checkpoint's (else
+    :class:`LayoutError`). ``target_return`` overrides the checkpoint's; ``record_keys`` are actor
+    outputs copied to the env's tensordict at each step (e.g. ``["hidden"]`` for the t-SNE).
+    """
+    ckpt = read_checkpoint(path)
+    if env is not None:
+        check_layout(ckpt["layout"], env_layout(env), source=f"checkpoint {path}")
+    example_fields = {("observation", m): torch.zeros(2, *s) for m, s in ckpt["layout"].items()}
+    from tensordict import TensorDict
+
+    from torchrl_test.envs.task import ACTION_DIM
+
+    example = TensorDict({**example_fields, "action": torch.zeros(2, ACTION_DIM)}, batch_size=[2])
+    net, actor, _, policy_kwargs = _build(ckpt["method"], example, ckpt["build"], ckpt["context_length"], ckpt["seed"])
+    net.load_state_dict(ckpt["state_dict"])
+    net.eval()
+    ret = ckpt["target_return"] if target_return is None else float(target_return)
+    if not math.isfinite(ret):
+        raise ValueError(f"target return {ret} is not finite")
+    keys = [("observation", m) for m in ckpt["layout"]]
+    return HierarchicalPolicy(actor, context_length=ckpt["context_length"], target_return=ret, observation_keys=keys,
+                              record_keys=record_keys, **ckpt["policy"])

@@ -1,0 +1,118 @@
+"""The paper's evaluation metrics, per episode and aggregated with 95% confidence intervals.
+
+Per episode (:func:`episode_metrics`, from an ``env.rollout`` of one episode):
+
+- ``success``: the leg is assembled at the last step (ASR is its mean);
+- ``steps``: policy steps, a failed episode counted at the step cap (80; AS is its mean);
+- ``return``: the sum of the cell's rewards;
+- ``steps_<skill>``: policy steps announced with each skill.
+
+AR normalizes returns by the heuristic's mean return ``R_h`` on the same initial states. The
+cell's returns are often negative (time penalty and goal distances outweigh the arrival
+bonuses), where the paper's ratio ``R / R_h`` would rank a worse method higher, so we use
+``AR = 1 + (R - R_h) / |R_h|`` (:func:`normalized_return`): it equals ``R / R_h`` whenever
+``R_h > 0``, is 1 for the heuristic, and higher is better for every sign.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> ep = TensorDict({"skill": torch.tensor([0, 0, 1]),
+    ...                  ("next", "reward"): torch.tensor([[-1.0], [4.0], [-0.5]]),
+    ...                  ("next", "success"): torch.tensor([[False], [False], [True]])}, batch_size=[3])
+    >>> m = episode_metrics(ep)
+    >>> m["success"], m["steps"], m["return"], m["steps_pick"], m["steps_reach"]
+    (1.0, 3.0, 2.5, 2.0, 1.0)
+    >>> normalized_return(2.5, reference=-5.0)
+    2.5
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+
+from torchrl_test.skills import SKILL_NAMES
+
+__all__ = ["MAX_STEPS", "aggregate", "episode_metrics", "mean_ci", "normalized_return"]
+
+MAX_STEPS = 80
+
+
+def episode_metrics(rollout: TensorDictBase, *, max_steps: int = MAX_STEPS, skill_key: NestedKey = "skill",
+                    reward_key: NestedKey = ("next", "reward"), success_key: NestedKey = ("next", "success")) -> dict:
+    """Success, steps (failures at ``max_steps``), return and steps per skill of one ``[T]`` episode."""
+    if rollout.batch_dims != 1 or rollout.shape[0] == 0:
+        raise ValueError(f"episode_metrics expects one non-empty episode [T], got batch size {tuple(rollout.batch_size)}")
+    for key in (skill_key, reward_key, success_key):
+        if rollout.get(key, None) is None:
+            raise KeyError(f"episode_metrics: the rollout has no entry {key!r}")
+    success = bool(rollout.get(success_key).reshape(rollout.shape[0], -1)[-1].any())
+    steps = rollout.shape[0]
+    out = {
+        "success": float(success),
+        "steps": float(steps if success else max_steps),
+        "episode_steps": float(steps),
+        "return": float(rollout.get(reward_key).sum()),
+    }
+    skill = rollout.get(skill_key).reshape(-1).long()
+    counts = torch.bincount(skill, minlength=len(SKILL_NAMES))
+    for i, name in enumerate(SKILL_NAMES):
+        out[f"steps_{name}"] = float(counts[i])
+    return out
+
+
+def normalized_return(value, reference: float):
+    """``1 + (value - reference) / |reference|`` (``value / reference`` when ``reference > 0``)."""
+    if reference == 0 or not math.isfinite(reference):
+        raise ValueError(f"cannot normalize by a reference return of {reference}")
+    return 1.0 + (value - reference) / abs(reference)
+
+
+def mean_ci(values: Sequence[float], confidence: float = 0.95) -> tuple[float, float]:
+    """Mean and half-width of its Student-t confidence interval (0 for fewer than 2 values).
+
+    Examples:
+        >>> m, h = mean_ci([1.0, 2.0, 3.0])
+        >>> m, round(h, 3)
+        (2.0, 2.484)
+    """
+    values = [float(v) for v in values]
+    if not values:
+        raise ValueError("mean_ci of no values")
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, 0.0
+    from scipy.stats import t
+
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    return mean, float(t.ppf(0.5 + confidence / 2, n - 1) * math.sqrt(var / n))
+
+
+def aggregate(episodes: Iterable[Mapping[str, float]], *, reference_return: float | None = None) -> dict:
+    """Mean and 95% CI of every metric over ``episodes`` (pooled over training seeds).
+
+    Adds ``AR`` (per-episode :func:`normalized_return` against ``reference_return``), ``ASR`` and
+    ``AS`` as aliases of ``success`` and ``steps``. Returns ``{name: (mean, half_width)}`` and
+    ``"episodes"``.
+
+    Examples:
+        >>> eps = [{"success": 1.0, "steps": 20.0, "return": -4.0}, {"success": 0.0, "steps": 80.0, "return": -12.0}]
+        >>> agg = aggregate(eps, reference_return=-8.0)
+        >>> agg["ASR"][0], agg["AS"][0], agg["AR"][0], agg["episodes"]
+        (0.5, 50.0, 1.0, 2)
+    """
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("aggregate of no episodes")
+    names = sorted({k for e in episodes for k, v in e.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
+    out: dict = {"episodes": len(episodes)}
+    for name in names:
+        out[name] = mean_ci([e[name] for e in episodes if name in e])
+    out["ASR"], out["AS"] = out["success"], out["steps"]
+    if reference_return is not None:
+        out["AR"] = mean_ci([normalized_return(e["return"], reference_return) for e in episodes])
+    return out

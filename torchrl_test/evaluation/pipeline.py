@@ -1,0 +1,323 @@
+"""The reproduction pipeline shared by ``recipes/reproduce.py`` and ``recipes/demo.py``.
+
+Stages, each skipped when its output exists (so an interrupted run resumes where it stopped):
+
+1. ``dataset``: reuse the dataset directory or collect it (:func:`~torchrl_test.data.collect_dataset`
+   resumes an interrupted collection);
+2. ``train``: every learned method x training seed -> ``checkpoints/<method>_seed<s>.pt``;
+3. ``eval``: every method x furniture x seed on the fixed initial states ->
+   ``eval/<method>__<furniture>__seed<s>.json``; the noise sweep of TEST on the square table ->
+   ``eval/<method>__square_table__noise<cm>__seed<s>.json``;
+4. ``report``: ``table1.md|csv``, ``table2.md|csv``, ``barplot_steps_per_skill.png`` (rebuilt from
+   the evaluation files, cheap), ``tsne_skills.png`` and ``videos/`` (skipped when present),
+   ``summary.json``.
+
+Examples:
+    >>> cfg = default_config(results_dir="/tmp/none")
+    >>> cfg["seeds"], cfg["eval"]["episodes"]
+    ([0, 1, 2], 50)
+    >>> try:
+    ...     write_report(cfg)
+    ... except FileNotFoundError as e:
+    ...     print("no results folder" in str(e))
+    True
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_test.evaluation.harness import (
+    FURNITURE,
+    check_furniture,
+    evaluate_policy,
+    initial_state_list,
+)
+from torchrl_test.evaluation.methods import (
+    LEARNED_METHODS,
+    METHODS,
+    check_method,
+    load_policy,
+    train_method,
+)
+from torchrl_test.evaluation.report import (
+    barplot_steps_per_skill,
+    markdown_table1,
+    markdown_table2,
+    plot_tsne,
+    table1_rows,
+    table2_rows,
+    tsne_embedding,
+    write_csv,
+)
+
+__all__ = ["default_config", "run_pipeline", "write_report", "load_evaluations"]
+
+_DEFAULTS = {
+    "results_dir": "results/reproduce",
+    "dataset": {"path": "datasets/square_table", "num_segments": 2000, "num_episodes": None, "seed": 0,
+                "num_workers": 1},
+    "methods": list(METHODS),
+    "furniture": list(FURNITURE),
+    "seeds": [0, 1, 2],
+    "train": {"num_batches": 2000, "batch_size": 32, "context_length": 10, "lr": 3e-4, "warmup_steps": 100,
+              "target_quantile": 0.9},
+    "models": {
+        "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
+        "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
+        "test_wo_stm": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
+        "lstm_gmm": {"hidden_size": 128, "num_layers": 2, "num_modes": 5},
+        "bc_gsa": {"num_clusters": 5, "hidden": 128},
+    },
+    "eval": {"episodes": 50, "state_seed": 1234, "env_seed": 0},
+    "noise": {"method": "test", "levels_cm": [0.1, 0.2, 0.5, 1.0]},
+    "figures": {"tsne_episodes": 4, "videos": True},
+    "threads": 1,
+    "progress": True,
+}
+
+
+def _merge(base: dict, override: Mapping) -> dict:
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value
+    return base
+
+
+def default_config(**overrides) -> dict:
+    """The reproduction's configuration (``recipes/config/reproduce.yaml`` mirrors it), overridden."""
+    return _merge(copy.deepcopy(_DEFAULTS), overrides)
+
+
+def _log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float))
+    tmp.replace(path)
+
+
+def _check(cfg: Mapping) -> None:
+    for m in cfg["methods"]:
+        check_method(m)
+    for f in cfg["furniture"]:
+        check_furniture(f)
+    if "heuristic" not in cfg["methods"]:
+        raise ValueError("the methods must include 'heuristic': AR is normalized by its return")
+    if not cfg["seeds"]:
+        raise ValueError("give at least one training seed")
+
+
+def _dataset_steps(cfg: Mapping):
+    from torchrl_test.data import collect_dataset, load_dataset
+
+    d = cfg["dataset"]
+    path = Path(d["path"])
+    if (path / "manifest.json").exists():
+        try:
+            return load_dataset(path, verify=False)[:]
+        except Exception as err:  # unfinished: collect_dataset resumes it
+            _log(f"dataset {path}: {err}; collecting")
+    _log(f"collecting the dataset into {path}")
+    kwargs = {"num_segments": d.get("num_segments")} if d.get("num_episodes") is None else {"num_episodes": d["num_episodes"]}
+    rb = collect_dataset(path, seed=d["seed"], num_workers=d["num_workers"], progress=cfg["progress"], **kwargs)
+    return rb[:]
+
+
+def _eval_path(root: Path, method: str, furniture: str, seed: int, noise_cm: float = 0.0) -> Path:
+    noise = f"__noise{noise_cm:g}" if noise_cm else ""
+    return root / "eval" / f"{method}__{furniture}{noise}__seed{seed}.json"
+
+
+def _policy(method: str, root: Path, seed: int, furniture: str):
+    if method == "heuristic":
+        from torchrl_test.data.heuristics import HeuristicPolicy
+
+        return HeuristicPolicy(furniture, seed=seed)
+    return load_policy(root / "checkpoints" / f"{method}_seed{seed}.pt")
+
+
+def _evaluate(cfg, root, method, furniture, seed, states, noise_cm=0.0) -> None:
+    path = _eval_path(root, method, furniture, seed, noise_cm)
+    if path.exists():
+        return
+    start = time.perf_counter()
+    # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
+    env_seed = cfg["eval"]["env_seed"] + (1000 * seed if method == "heuristic" else 0)
+    episodes = evaluate_policy(_policy(method, root, seed, furniture), furniture, states, seed=env_seed,
+                               vision_noise=noise_cm / 100.0 if noise_cm else None,
+                               progress=f"{method} {furniture} s{seed}" + (f" noise {noise_cm}cm" if noise_cm else "")
+                               if cfg["progress"] else False)
+    seconds = time.perf_counter() - start
+    _write_json(path, {"method": method, "furniture": furniture, "seed": seed, "noise_cm": noise_cm,
+                       "seconds": seconds, "episodes": episodes})
+    asr = np.mean([e["success"] for e in episodes])
+    steps = np.mean([e["steps"] for e in episodes])
+    _log(f"eval {method} {furniture} seed {seed} noise {noise_cm}cm: ASR {asr:.2f} AS {steps:.1f} ({seconds:.0f} s)")
+
+
+def load_evaluations(results_dir: str | Path) -> list[dict]:
+    """Every evaluation file of a results folder."""
+    root = Path(results_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"no results folder {root}: run recipes/reproduce.py first")
+    files = sorted((root / "eval").glob("*.json"))
+    if not files:
+        raise FileNotFoundError(f"results folder {root} holds no evaluation (eval/*.json): run recipes/reproduce.py")
+    return [json.loads(f.read_text()) for f in files]
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def write_report(cfg: Mapping) -> dict:
+    """Tables (Markdown + CSV) and the bar plot from the evaluation files of ``cfg["results_dir"]``."""
+    root = Path(cfg["results_dir"])
+    if not root.is_dir():
+        raise FileNotFoundError(f"no results folder {root}: run recipes/reproduce.py first")
+    records = load_evaluations(root)
+    table1: dict = {}
+    noise: dict = {}
+    for r in records:
+        if r["method"] not in cfg["methods"] or r["furniture"] not in cfg["furniture"]:
+            continue
+        if r["noise_cm"]:
+            if r["method"] == cfg["noise"]["method"] and r["furniture"] == "square_table":
+                noise.setdefault(float(r["noise_cm"]), []).extend(r["episodes"])
+        else:
+            table1.setdefault((r["method"], r["furniture"]), []).extend(r["episodes"])
+    references = {}
+    for f in cfg["furniture"]:
+        eps = table1.get(("heuristic", f))
+        if not eps:
+            raise FileNotFoundError(f"{root}: no heuristic evaluation on {f!r}, which AR is normalized by")
+        references[f] = float(np.mean([e["return"] for e in eps]))
+    rows = table1_rows(table1, references, cfg["furniture"])
+    (root / "table1.md").write_text(markdown_table1(rows, cfg["furniture"]))
+    write_csv(rows, root / "table1.csv")
+    out = {"table1": rows, "references": references}
+    if "square_table" in cfg["furniture"] and (cfg["noise"]["method"], "square_table") in table1:
+        noise[0.0] = table1[(cfg["noise"]["method"], "square_table")]
+        if len(noise) > 1:
+            rows2 = table2_rows(noise, references["square_table"])
+            (root / "table2.md").write_text(markdown_table2(rows2))
+            write_csv(rows2, root / "table2.csv")
+            out["table2"] = rows2
+    plotted = [r for r in rows if r["key"] in ("lstm_gmm", "test_wo_stm", "test_wo_tepo", "test", "heuristic")
+               or r["key"] == "bc_gsa"]
+    if "square_table" in cfg["furniture"]:
+        barplot_steps_per_skill(plotted, root / "barplot_steps_per_skill.png", "square_table")
+    return out
+
+
+def _tsne(cfg, root: Path, states: Mapping[str, list]) -> None:
+    path = root / "tsne_skills.png"
+    n = int(cfg["figures"]["tsne_episodes"])
+    if path.exists() or n <= 0 or "test" not in cfg["methods"]:
+        return
+    embeddings, skills, furniture = [], [], []
+    for f in cfg["furniture"]:
+        policy = load_policy(root / "checkpoints" / f"test_seed{cfg['seeds'][0]}.pt", record_keys=["hidden"])
+        for e in evaluate_policy(policy, f, states[f][:n], seed=cfg["eval"]["env_seed"], progress=False,
+                                 keep_keys=["hidden", "skill"]):
+            embeddings.append(e["rollout"]["hidden"].numpy())
+            skills.append(e["rollout"]["skill"].numpy())
+            furniture += [f] * e["rollout"].shape[0]
+    embeddings, skills = np.concatenate(embeddings), np.concatenate(skills)
+    np.savez(root / "tsne_skills.npz", embeddings=embeddings, skills=skills, furniture=np.asarray(furniture))
+    plot_tsne(tsne_embedding(embeddings, seed=0), skills, furniture, path)
+    _log(f"wrote {path}")
+
+
+def _videos(cfg, root: Path, states: Mapping[str, list]) -> None:
+    if not cfg["figures"]["videos"]:
+        return
+    from torchrl_test.envs.rendering import record_episode
+    from torchrl_test.evaluation.policy import make_eval_env
+
+    for method in ("test", "heuristic"):
+        if method not in cfg["methods"]:
+            continue
+        for f in cfg["furniture"]:
+            target = root / "videos" / f"{method}_{f}"
+            if list(target.parent.glob(target.name + ".*")):
+                continue
+            env = make_eval_env(f, initial_states=states[f][:1], seed=cfg["eval"]["env_seed"])
+            written, _ = record_episode(env, _policy(method, root, cfg["seeds"][0], f), target.with_suffix(".mp4"))
+            env.close()
+            _log(f"wrote {written}")
+
+
+def run_pipeline(cfg: Mapping) -> dict:
+    """Run every stage of ``cfg`` (see :func:`default_config`), skipping finished ones; returns the report."""
+    cfg = default_config(**dict(cfg))
+    _check(cfg)
+    torch.set_num_threads(int(cfg["threads"]))
+    root = Path(cfg["results_dir"])
+    root.mkdir(parents=True, exist_ok=True)
+    timings: dict = {}
+    t0 = time.perf_counter()
+
+    learned = [m for m in cfg["methods"] if m in LEARNED_METHODS]
+    pending = [(m, s) for m in learned for s in cfg["seeds"] if not (root / "checkpoints" / f"{m}_seed{s}.pt").exists()]
+    if pending or cfg["noise"]["method"] not in (*learned, "heuristic"):
+        steps = _dataset_steps(cfg)
+        timings["dataset_s"] = time.perf_counter() - t0
+        t = cfg["train"]
+        for i, (m, s) in enumerate(pending):
+            start = time.perf_counter()
+            _log(f"train {m} seed {s} ({i + 1}/{len(pending)}, {t['num_batches']} batches)")
+            train_method(m, steps, root / "checkpoints" / f"{m}_seed{s}.pt", seed=s, num_batches=t["num_batches"],
+                         batch_size=t["batch_size"], context_length=t["context_length"], lr=t["lr"],
+                         warmup_steps=t["warmup_steps"], model=cfg["models"].get(m, {}),
+                         target_quantile=t["target_quantile"], progress=cfg["progress"])
+            _log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
+    timings["train_s"] = time.perf_counter() - t0 - timings.get("dataset_s", 0.0)
+
+    t1 = time.perf_counter()
+    e = cfg["eval"]
+    states = {f: initial_state_list(f, e["episodes"], e["state_seed"]) for f in cfg["furniture"]}
+    for m in cfg["methods"]:
+        for f in cfg["furniture"]:
+            for s in cfg["seeds"]:
+                _evaluate(cfg, root, m, f, s, states[f])
+    nm = cfg["noise"]["method"]
+    if "square_table" in cfg["furniture"] and nm in cfg["methods"]:
+        for level in cfg["noise"]["levels_cm"]:
+            for s in cfg["seeds"]:
+                _evaluate(cfg, root, nm, "square_table", s, states["square_table"], noise_cm=float(level))
+    timings["eval_s"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    report = write_report(cfg)
+    _tsne(cfg, root, states)
+    _videos(cfg, root, states)
+    timings["figures_s"] = time.perf_counter() - t2
+    timings["total_s"] = time.perf_counter() - t0
+    summary_path = root / "summary.json"
+    previous = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    runs = previous.get("runs", []) + [{"commit": _git_commit(), "timings": timings, "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
+    _write_json(summary_path, {"config": cfg, "runs": runs, "references": report["references"]})
+    print((root / "table1.md").read_text())
+    if (root / "table2.md").exists():
+        print((root / "table2.md").read_text())
+    _log(f"done in {timings['total_s']:.0f} s; results in {root}")
+    return report

@@ -1,0 +1,239 @@
+"""TEST's hierarchical inference (Algorithm 1, second half) as a TorchRL policy.
+
+:class:`HierarchicalPolicy` keeps, for every env of a batch, the context window
+``c_i = {R, o, z, a}`` of the last ``H`` steps, updates the reward-to-go as
+``R_i = max(R_{i-1} - r_i, 0)`` from a target return, acts with the mode of the wrapped actor
+(the TEPO ensemble's Gaussian for TEST), and when the env reports ``skill_done`` switches skill
+to the argmax of the STM logits ``p(z' | z, c_i)``. It reads only the observation modalities,
+``skill_done``, the timestep and the running episode reward (``"episode_reward"``, written by
+:class:`torchrl.envs.transforms.RewardSum`, see :func:`make_eval_env`); never the privileged
+``("state", ...)`` entries, nor any dataset skill label.
+
+The same class drives the baselines: ``skill_source="chain"`` advances the announced skill along
+the canonical chain at each ``skill_done`` (policies without a skill model: the announced skill
+only tells the cell which goal it scores, it never reaches their network), and
+``condition_on_skill=False`` feeds the network a constant skill token (TEST w/o STM).
+
+Examples:
+    >>> import torch
+    >>> from torchrl_test.data.synthetic import synthetic_trajectories
+    >>> from torchrl_test.modules import TESTModel
+    >>> from torchrl_test.evaluation import HierarchicalPolicy, make_eval_env
+    >>> model = TESTModel.from_example(synthetic_trajectories(1, seed=0)[:4], embed_dim=16,
+    ...                                num_layers=1, num_heads=2, context_length=4, seed=0)
+    >>> policy = HierarchicalPolicy(model.make_actor(), context_length=4, target_return=10.0)
+    >>> env = make_eval_env("square_table", seed=0)
+    >>> td = env.rollout(3, policy)
+    >>> td["action"].shape, td["skill"].dtype
+    (torch.Size([3, 7]), torch.int64)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import RewardSum
+
+from torchrl_test.skills import NUM_SKILLS, Skill
+
+__all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES", "make_eval_env"]
+
+#: The canonical skill order of the one-leg assembly (screw and adjust alternate until threaded).
+SKILL_CHAIN = {Skill.PICK: Skill.REACH, Skill.REACH: Skill.INSERT, Skill.INSERT: Skill.SCREW,
+               Skill.SCREW: Skill.ADJUST, Skill.ADJUST: Skill.SCREW}
+SKILL_SOURCES = ("stm", "chain")
+
+
+def make_eval_env(furniture: str = "square_table", *, reward_sum_key: NestedKey = "episode_reward", **kwargs):
+    """A :class:`~torchrl_test.envs.FurnitureEnv` with a :class:`~torchrl.envs.transforms.RewardSum`.
+
+    The running episode reward lets a policy read ``r_i`` without the privileged state. Keyword
+    arguments go to :class:`~torchrl_test.envs.FurnitureEnv` (``initial_states``, ``vision_noise``,
+    ``seed``, ...).
+    """
+    from torchrl_test.envs import FurnitureEnv
+
+    return TransformedEnv(FurnitureEnv(furniture, **kwargs), RewardSum(in_keys=["reward"], out_keys=[reward_sum_key]))
+
+
+class HierarchicalPolicy(TensorDictModuleBase):
+    """Hierarchical inference over a context-window actor, batched over parallel envs.
+
+    Args:
+        actor: a module reading a ``[B, H]`` window in the dataset schema and writing
+            ``action_key`` (its deterministic action: TorchRL's default interaction of
+            :meth:`TESTModel.make_actor <torchrl_test.modules.TESTModel.make_actor>` is the
+            mode) and, for ``skill_source="stm"``, ``skill_logits_key``.
+
+    Keyword Args:
+        context_length: ``H``.
+        target_return: ``R_0``, the reward-to-go the first step is conditioned on.
+        observation_keys: the observation entries copied into the window (default: the actor's
+            modality keys if it wraps a TEST model, else proprio, vision and tactile).
+        skill_source: ``"stm"`` (argmax of the STM logits at ``skill_done``) or ``"chain"``
+            (:data:`SKILL_CHAIN`).
+        condition_on_skill: write the current skill into the window's skill token; False writes
+            ``initial_skill`` at every step (a policy trained without skills).
+        initial_skill: ``z_0``.
+        action_key, skill_key, skill_logits_key, return_to_go_key, timestep_key, mask_key: keys
+            of the window and of the env (``skill_key`` is written to the env).
+        skill_done_key, reward_sum_key: env entries read.
+        record_keys: actor outputs whose last window position is copied to the output at each
+            step (e.g. ``"hidden"``, the embedding of the current skill token, for the t-SNE).
+
+    Reset: a row whose ``timestep`` is 0 starts a new episode (its window is cleared). The
+    policy keeps one window per row; a batch of another size restarts every row.
+    """
+
+    def __init__(self, actor: TensorDictModuleBase, *, context_length: int, target_return: float,
+                 observation_keys: Sequence[NestedKey] | None = None, skill_source: str = "stm",
+                 condition_on_skill: bool = True, initial_skill: int = int(Skill.PICK),
+                 action_key: NestedKey = "action", skill_key: NestedKey = "skill",
+                 skill_logits_key: NestedKey = "skill_logits", return_to_go_key: NestedKey = "return_to_go",
+                 timestep_key: NestedKey = "timestep", mask_key: NestedKey = "mask",
+                 skill_done_key: NestedKey = "skill_done", reward_sum_key: NestedKey = "episode_reward",
+                 record_keys: Sequence[NestedKey] = ()) -> None:
+        super().__init__()
+        if skill_source not in SKILL_SOURCES:
+            raise ValueError(f"skill_source must be one of {SKILL_SOURCES}, got {skill_source!r}")
+        if context_length < 1:
+            raise ValueError(f"context_length must be >= 1, got {context_length}")
+        if not 0 <= int(initial_skill) < NUM_SKILLS:
+            raise ValueError(f"initial_skill must lie in [0, {NUM_SKILLS}), got {initial_skill}")
+        self.actor = actor
+        if observation_keys is None:
+            observation_keys = [k for k in actor.in_keys if isinstance(k, tuple) and k[0] == "observation"]
+            if not observation_keys:
+                raise ValueError("pass observation_keys: the actor reads no ('observation', ...) entry")
+        self.observation_keys = [k if isinstance(k, tuple) else (k,) for k in observation_keys]
+        self.context_length = int(context_length)
+        self.target_return = float(target_return)
+        self.skill_source = skill_source
+        self.condition_on_skill = bool(condition_on_skill)
+        self.initial_skill = int(initial_skill)
+        self.action_key, self.skill_key, self.skill_logits_key = action_key, skill_key, skill_logits_key
+        self.return_to_go_key, self.timestep_key, self.mask_key = return_to_go_key, timestep_key, mask_key
+        self.skill_done_key, self.reward_sum_key = skill_done_key, reward_sum_key
+        self.in_keys = [*self.observation_keys, timestep_key, skill_done_key, reward_sum_key]
+        self.record_keys = list(record_keys)
+        self.out_keys = [action_key, skill_key, return_to_go_key, *self.record_keys]
+        chain = torch.arange(NUM_SKILLS)
+        for z, nxt in SKILL_CHAIN.items():
+            chain[int(z)] = int(nxt)
+        self.register_buffer("_chain", chain, persistent=False)
+        self.reset()
+
+    # -- state ---------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget every window (the next call starts fresh episodes)."""
+        self._window: TensorDictBase | None = None
+        self._skill: torch.Tensor | None = None
+        self._rtg: torch.Tensor | None = None
+        self._reward_sum: torch.Tensor | None = None
+
+    @property
+    def current_skill(self) -> torch.Tensor | None:
+        """The skill each row executes now (``[B]``), None before the first call."""
+        return self._skill
+
+    @property
+    def return_to_go(self) -> torch.Tensor | None:
+        """The current reward-to-go ``R_i`` of each row (``[B]``)."""
+        return self._rtg
+
+    def _read(self, td: TensorDictBase, key: NestedKey, default=None) -> torch.Tensor:
+        value = td.get(key, default)
+        if value is None:
+            hint = " (wrap the env with make_eval_env / RewardSum)" if key == self.reward_sum_key else ""
+            raise KeyError(f"HierarchicalPolicy: the input has no entry {key!r}{hint}")
+        return value
+
+    def _init_window(self, td: TensorDictBase, batch: int) -> None:
+        h = self.context_length
+        fields = {key: torch.zeros(batch, h, *self._read(td, key).shape[1:], dtype=self._read(td, key).dtype)
+                  for key in self.observation_keys}
+        window = TensorDict(fields, batch_size=[batch, h])
+        window.set(self.return_to_go_key, torch.zeros(batch, h, 1))
+        window.set(self.skill_key, torch.zeros(batch, h, dtype=torch.long))
+        window.set(self.action_key, torch.zeros(batch, h, self._action_dim(td)))
+        window.set(self.timestep_key, torch.zeros(batch, h, dtype=torch.long))
+        window.set(self.mask_key, torch.zeros(batch, h, dtype=torch.bool))
+        self._window = window
+        self._skill = torch.full((batch,), self.initial_skill, dtype=torch.long)
+        self._rtg = torch.full((batch,), self.target_return)
+        self._reward_sum = torch.zeros(batch)
+
+    def _action_dim(self, td: TensorDictBase) -> int:
+        action = td.get(self.action_key, None)
+        if action is not None:
+            return action.shape[-1]
+        from torchrl_test.envs.task import ACTION_DIM
+
+        return ACTION_DIM
+
+    # -- acting --------------------------------------------------------------------------
+    def _act(self, window: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad():
+            return self.actor(window.copy())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        unbatched = tensordict.batch_dims == 0
+        td = tensordict.unsqueeze(0) if unbatched else tensordict
+        if td.batch_dims != 1:
+            raise ValueError(f"HierarchicalPolicy expects an unbatched or [B] input, got {tuple(tensordict.batch_size)}")
+        batch = td.shape[0]
+        timestep = self._read(td, self.timestep_key).reshape(batch).long()
+        skill_done = self._read(td, self.skill_done_key).reshape(batch).bool()
+        reward_sum = self._read(td, self.reward_sum_key).reshape(batch).float()
+        if self._window is None or self._window.shape[0] != batch:
+            self._init_window(td, batch)
+        fresh = timestep == 0
+        window = self._window
+        # R_i = max(R_{i-1} - r_i, 0), r_i the reward of the step that led here.
+        reward = reward_sum - self._reward_sum
+        rtg = torch.where(fresh, torch.full_like(self._rtg, self.target_return), (self._rtg - reward).clamp_min(0.0))
+        self._reward_sum = torch.where(fresh, torch.zeros_like(reward_sum), reward_sum)
+        self._rtg = rtg
+        skill = torch.where(fresh, torch.full_like(self._skill, self.initial_skill), self._skill)
+        # Slide the window by one step (fresh rows: cleared), write step i at the end.
+        window = window.apply(lambda x: torch.roll(x, -1, dims=1))
+        window.set(self.mask_key, window.get(self.mask_key) & ~fresh[:, None])
+        for key in self.observation_keys:
+            window.get(key)[:, -1] = self._read(td, key)
+        window.get(self.return_to_go_key)[:, -1, 0] = rtg
+        window.get(self.action_key)[:, -1] = 0.0  # a_i is not known yet (the z_i token never sees it)
+        window.get(self.timestep_key)[:, -1] = timestep
+        window.get(self.mask_key)[:, -1] = True
+        token = skill if self.condition_on_skill else torch.full_like(skill, self.initial_skill)
+        window.get(self.skill_key)[:, -1] = token
+        out = self._act(window)
+        switch = skill_done & ~fresh
+        if switch.any():
+            if self.skill_source == "stm":
+                logits = out.get(self.skill_logits_key, None)
+                if logits is None:
+                    raise KeyError(f"HierarchicalPolicy(skill_source='stm'): the actor wrote no {self.skill_logits_key!r}")
+                proposed = logits[:, -1].argmax(-1)
+            else:
+                proposed = self._chain[skill]
+            skill = torch.where(switch, proposed, skill)
+            if self.condition_on_skill:
+                window.get(self.skill_key)[:, -1] = skill
+                again = self._act(window)
+                out = out.clone()
+                out.get(self.action_key)[switch] = again.get(self.action_key)[switch]
+        action = out.get(self.action_key)[:, -1].clamp(-1.0, 1.0)
+        window.get(self.action_key)[:, -1] = action
+        self._window, self._skill = window, skill
+        result = TensorDict({self.action_key: action, self.skill_key: skill.clone(),
+                             self.return_to_go_key: rtg.unsqueeze(-1).clone()}, batch_size=[batch])
+        for key in self.record_keys:
+            result.set(key, out.get(key)[:, -1].clone())
+        if unbatched:
+            result = result.squeeze(0)
+        tensordict.update(result)
+        return tensordict

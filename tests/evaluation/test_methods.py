@@ -1,0 +1,121 @@
+"""Every learned method trains and acts on a tiny dataset; checkpoints; bad input."""
+
+import pytest
+import torch
+
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.evaluation import (
+    LEARNED_METHODS,
+    LayoutError,
+    evaluate_policy,
+    initial_state_list,
+    load_policy,
+    make_eval_env,
+    read_checkpoint,
+    train_method,
+)
+from torchrl_test.modules.baselines import GMM, GSAPolicyNet, LSTMGMMNet
+from torchrl_test.objectives.behavior_cloning import BCLoss
+from torchrl_test.trainers import ContextWindows
+
+TINY = {
+    "test": {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2},
+    "test_wo_tepo": {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2},
+    "test_wo_stm": {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2},
+    "lstm_gmm": {"hidden_size": 16},
+    "bc_gsa": {"hidden": 16},
+}
+
+
+@pytest.fixture(scope="module")
+def steps():
+    return synthetic_trajectories(6, seed=0)
+
+
+@pytest.mark.parametrize("method", LEARNED_METHODS)
+def test_method_trains_and_acts_in_the_cell(method, steps, tmp_path):
+    path = train_method(method, steps, tmp_path / f"{method}.pt", num_batches=3, batch_size=4, context_length=5,
+                        model=TINY[method], seed=0)
+    ckpt = read_checkpoint(path)
+    assert ckpt["method"] == method and ckpt["train"]["num_batches"] == 3
+    assert ("tactile" in ckpt["layout"]) == (method != "test_wo_tepo")
+    env = make_eval_env("square_table", seed=0)
+    policy = load_policy(path, env=env)
+    rollout = env.rollout(4, policy)
+    assert rollout["action"].abs().max() <= 1.0 and rollout.shape[0] == 4
+    states = initial_state_list("square_table", 1, seed=0)
+    eps = evaluate_policy(policy, "square_table", states, max_steps=3, progress=False)
+    assert eps[0]["episode_steps"] <= 3
+
+
+def test_same_seed_same_checkpoint(steps, tmp_path):
+    a = read_checkpoint(train_method("lstm_gmm", steps, tmp_path / "a.pt", num_batches=2, batch_size=4,
+                                     model=TINY["lstm_gmm"], seed=1))
+    b = read_checkpoint(train_method("lstm_gmm", steps, tmp_path / "b.pt", num_batches=2, batch_size=4,
+                                     model=TINY["lstm_gmm"], seed=1))
+    for k, v in a["state_dict"].items():
+        assert torch.equal(v, b["state_dict"][k]), k
+
+
+@pytest.mark.parametrize("net_cls", [LSTMGMMNet, GSAPolicyNet])
+def test_bc_loss_decreases(net_cls, steps):
+    torch.manual_seed(0)
+    kwargs = {"hidden_size": 32} if net_cls is LSTMGMMNet else {"hidden": 32}
+    net = net_cls.from_example(steps, seed=0, **kwargs)
+    if net_cls is GSAPolicyNet:
+        net.fit_abstraction(steps, seed=0)
+    loss = BCLoss(net.make_actor())
+    windows = ContextWindows(steps, 5, 32, generator=torch.Generator().manual_seed(0))
+    batch = windows.sample()
+    opt = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    first = float(loss(batch)["loss_bc"].detach())
+    for _ in range(60):
+        opt.zero_grad()
+        loss(batch)["loss_bc"].backward()
+        opt.step()
+    assert float(loss(batch)["loss_bc"].detach()) < first - 1.0
+
+
+def test_gsa_abstract_state_is_the_nearest_centre(steps):
+    net = GSAPolicyNet.from_example(steps, hidden=8, seed=0)
+    with pytest.raises(RuntimeError, match="fit_abstraction"):
+        net(steps[:2].copy())
+    net.fit_abstraction(steps, seed=0)
+    out = net(steps[:10].copy())
+    c = (net._cluster_features(steps[:10]) - net.cluster_mean) / net.cluster_std
+    nearest = torch.cdist(c, net.centers).argmin(-1)
+    assert torch.equal(out["abstract_state"], nearest)
+    assert len(out["abstract_state"].unique()) >= 1 and int(out["abstract_state"].max()) < net.num_clusters
+
+
+def test_gmm_mode_and_log_prob():
+    d = GMM(torch.tensor([[0.0, 3.0]]), torch.tensor([[[1.0, 1.0], [-2.0, 0.5]]]), torch.ones(1, 2, 2))
+    assert d.deterministic_sample.tolist() == [[-2.0, 0.5]]
+    lp = d.log_prob(torch.zeros(1, 2))
+    w = torch.softmax(torch.tensor([0.0, 3.0]), 0)
+    normal = torch.distributions.Normal(torch.tensor([[1.0, 1.0], [-2.0, 0.5]]), 1.0)
+    expected = torch.logsumexp(w.log() + normal.log_prob(torch.zeros(2)).sum(-1), 0)
+    assert float(lp) == pytest.approx(float(expected), abs=1e-5)
+
+
+def test_checkpoint_of_another_observation_layout(steps, tmp_path):
+    other = steps.clone()
+    other.set(("observation", "proprio"), other["observation", "proprio"][:, :8].clone())
+    path = train_method("lstm_gmm", other, tmp_path / "small.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"])
+    env = make_eval_env("square_table", seed=0)
+    with pytest.raises(LayoutError, match="proprio"):
+        load_policy(path, env=env)
+
+
+def test_bad_inputs(steps, tmp_path):
+    with pytest.raises(ValueError, match="unknown method"):
+        train_method("dreamer", steps, tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="not trained"):
+        train_method("heuristic", steps, tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="unknown furniture"):
+        initial_state_list("bookshelf", 2)
+    with pytest.raises(FileNotFoundError):
+        load_policy(tmp_path / "missing.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a policy checkpoint"):
+        load_policy(tmp_path / "other.pt")

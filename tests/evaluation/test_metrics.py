@@ -1,0 +1,84 @@
+"""Metrics on hand-made episodes equal hand-computed values; table writers."""
+
+import csv
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_test.evaluation import aggregate, episode_metrics, mean_ci, normalized_return
+from torchrl_test.evaluation.report import (
+    markdown_table1,
+    markdown_table2,
+    table1_rows,
+    table2_rows,
+    write_csv,
+)
+
+
+def _episode(skills, rewards, success_last):
+    n = len(skills)
+    success = torch.zeros(n, 1, dtype=torch.bool)
+    success[-1] = success_last
+    return TensorDict({"skill": torch.tensor(skills), ("next", "reward"): torch.tensor(rewards).reshape(n, 1),
+                       ("next", "success"): success}, batch_size=[n])
+
+
+def test_successful_episode():
+    m = episode_metrics(_episode([0, 0, 0, 1, 2, 3, 4, 3], [-1.0, -0.5, 4.0, 4.5, 4.0, -0.2, 4.9, 5.0], True))
+    assert m["success"] == 1.0 and m["steps"] == 8.0 and m["episode_steps"] == 8.0
+    assert m["return"] == pytest.approx(20.7)
+    assert [m[f"steps_{s}"] for s in ("pick", "reach", "insert", "screw", "adjust")] == [3, 1, 1, 2, 1]
+
+
+def test_failure_counts_at_the_cap():
+    m = episode_metrics(_episode([0] * 5, [-1.0] * 5, False))  # e.g. the leg dropped after 5 steps
+    assert m["success"] == 0.0 and m["steps"] == 80.0 and m["episode_steps"] == 5.0 and m["return"] == -5.0
+    assert episode_metrics(_episode([0] * 5, [-1.0] * 5, False), max_steps=10)["steps"] == 10.0
+
+
+def test_normalized_return():
+    assert normalized_return(6.0, 4.0) == pytest.approx(1.5)  # the paper's ratio for positive returns
+    assert normalized_return(-4.0, -8.0) == pytest.approx(1.5)  # half the loss: better than the heuristic
+    assert normalized_return(-16.0, -8.0) == pytest.approx(0.0)
+    assert normalized_return(-8.0, -8.0) == 1.0
+    with pytest.raises(ValueError):
+        normalized_return(1.0, 0.0)
+
+
+def test_mean_ci_by_hand():
+    values = [0.0, 1.0, 1.0, 0.0, 1.0]
+    mean, half = mean_ci(values)
+    sd = math.sqrt(sum((v - 0.6) ** 2 for v in values) / 4)
+    assert mean == pytest.approx(0.6)
+    assert half == pytest.approx(2.7764451 * sd / math.sqrt(5), rel=1e-6)  # t_{0.975, 4}
+    assert mean_ci([3.0]) == (3.0, 0.0)
+    with pytest.raises(ValueError):
+        mean_ci([])
+
+
+def test_aggregate_by_hand():
+    eps = [{"success": 1.0, "steps": 20.0, "return": -2.0}, {"success": 1.0, "steps": 30.0, "return": -6.0},
+           {"success": 0.0, "steps": 80.0, "return": -10.0}]
+    agg = aggregate(eps, reference_return=-4.0)
+    assert agg["ASR"][0] == pytest.approx(2 / 3) and agg["AS"][0] == pytest.approx(130 / 3)
+    # AR per episode: 1 + (R + 4) / 4 = 1.5, 0.5, -0.5
+    assert agg["AR"][0] == pytest.approx(0.5)
+    assert agg["episodes"] == 3
+
+
+def test_tables(tmp_path):
+    eps = {("test", "square_table"): [{"success": 1.0, "steps": 10.0, "return": 2.0, "steps_pick": 4.0}] * 2,
+           ("heuristic", "square_table"): [{"success": 1.0, "steps": 60.0, "return": 1.0, "steps_pick": 20.0}] * 2}
+    rows = table1_rows(eps, {"square_table": 1.0}, furniture=("square_table",))
+    assert [r["method"] for r in rows] == ["TEST (Ours)", "Heuristic Policy"]
+    assert rows[0]["AR_square_table"] == pytest.approx(2.0)
+    md = markdown_table1(rows, furniture=("square_table",))
+    assert "| TEST (Ours) | 2.00 ± 0.00 | 1.00 ± 0.00 | 10.0 ± 0.0 |" in md
+    path = write_csv(rows, tmp_path / "t1.csv")
+    read = list(csv.DictReader(open(path)))
+    assert read[1]["method"] == "Heuristic Policy" and float(read[1]["AS_square_table"]) == 60.0
+    rows2 = table2_rows({0.0: eps[("test", "square_table")], 0.5: eps[("heuristic", "square_table")]}, 1.0)
+    assert [r["noise_cm"] for r in rows2] == [0.5, 0.0]
+    assert markdown_table2(rows2).splitlines()[2].startswith("| 0.5 | 1.00 ± 0.00")

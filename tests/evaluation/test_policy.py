@@ -1,0 +1,174 @@
+"""HierarchicalPolicy: skill switching exactly at skill_done, reward-to-go, windows, batching, the cell."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_test.evaluation import SKILL_CHAIN, HierarchicalPolicy, make_eval_env
+from torchrl_test.skills import Skill
+
+OBS = [("observation", "proprio")]
+
+
+class ScriptedActor(TensorDictModuleBase):
+    """Writes action = skill token / 10 + timestep / 100 at every position and STM logits favouring ``next_skill``."""
+
+    def __init__(self, next_skill=3):
+        super().__init__()
+        self.in_keys = [*OBS, "return_to_go", "skill", "action", "timestep", "mask"]
+        self.out_keys = ["action", "skill_logits"]
+        self.next_skill = next_skill
+        self.seen = []
+
+    def forward(self, td):
+        self.seen.append(td.clone())
+        b, h = td.batch_size
+        value = td["skill"].float() / 10 + td["timestep"].float() / 100
+        td.set("action", value.unsqueeze(-1).expand(b, h, 7).clone())
+        logits = torch.zeros(b, h, 5)
+        logits[..., self.next_skill] = 1.0
+        td.set("skill_logits", logits)
+        return td
+
+
+def _step(t, done=False, reward_sum=0.0, batch=None, proprio=None):
+    shape = [] if batch is None else [batch]
+    done = torch.as_tensor(done).reshape(*shape, 1) if batch else torch.tensor([done])
+    return TensorDict({
+        ("observation", "proprio"): proprio if proprio is not None else torch.full((*shape, 16), float(t)),
+        "timestep": torch.full(shape, t, dtype=torch.long),
+        "skill_done": done.bool(),
+        "episode_reward": torch.as_tensor(reward_sum, dtype=torch.float32).reshape(*shape, 1),
+    }, batch_size=shape)
+
+
+def test_switches_exactly_at_skill_done():
+    actor = ScriptedActor(next_skill=3)
+    policy = HierarchicalPolicy(actor, context_length=4, target_return=10.0, observation_keys=OBS)
+    done_at = {3, 7}
+    skills, actions = [], []
+    for t in range(10):
+        out = policy(_step(t, done=t in done_at))
+        skills.append(int(out["skill"]))
+        actions.append(float(out["action"][0]))
+    # PICK until the first skill_done, then the STM's argmax (3), at exactly those steps.
+    assert skills == [0, 0, 0, 3, 3, 3, 3, 3, 3, 3]
+    # the action of the switching step is conditioned on the new skill (second pass)
+    assert actions[3] == pytest.approx(0.33) and actions[2] == pytest.approx(0.02)
+
+
+def test_skill_done_at_reset_does_not_switch():
+    policy = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS)
+    assert int(policy(_step(0, done=True))["skill"]) == int(Skill.PICK)
+
+
+def test_chain_source_follows_the_canonical_order():
+    policy = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS,
+                                skill_source="chain", condition_on_skill=False)
+    skills = []
+    for t in range(7):
+        out = policy(_step(t, done=t in (1, 2, 3, 4, 5)))
+        skills.append(int(out["skill"]))
+    z = Skill.PICK
+    expected = [int(z)]
+    for t in range(1, 7):
+        if t in (1, 2, 3, 4, 5):
+            z = SKILL_CHAIN[z]
+        expected.append(int(z))
+    assert skills == expected
+    # condition_on_skill=False: the network only ever saw the constant skill token
+    assert all(bool((w["skill"] == 0).all()) for w in policy.actor.seen)
+
+
+def test_reward_to_go_update():
+    actor = ScriptedActor()
+    policy = HierarchicalPolicy(actor, context_length=5, target_return=3.0, observation_keys=OBS)
+    rewards = [2.0, -1.0, 5.0, 0.5]  # r_1..r_4
+    sums = [0.0]
+    for r in rewards:
+        sums.append(sums[-1] + r)
+    got = []
+    for t, s in enumerate(sums):
+        out = policy(_step(t, reward_sum=s))
+        got.append(float(out["return_to_go"]))
+    expected = [3.0]
+    for r in rewards:
+        expected.append(max(expected[-1] - r, 0.0))
+    assert got == pytest.approx(expected)  # [3, 1, 2, 0, 0]
+    # the window the actor saw at the last step holds the whole R history, oldest first
+    assert actor.seen[-1]["return_to_go"][0, :, 0].tolist() == pytest.approx(expected)
+
+
+def test_window_is_left_padded_and_reset_at_timestep_zero():
+    actor = ScriptedActor()
+    policy = HierarchicalPolicy(actor, context_length=3, target_return=1.0, observation_keys=OBS)
+    for t in range(4):
+        policy(_step(t))
+    last = actor.seen[-1]
+    assert last["mask"][0].tolist() == [True, True, True]
+    assert last["observation", "proprio"][0, :, 0].tolist() == [1.0, 2.0, 3.0]
+    assert last["timestep"][0].tolist() == [1, 2, 3]
+    # the actions taken at steps 1 and 2 were written back; the current one is a placeholder
+    assert last["action"][0, :, 0].tolist() == pytest.approx([0.01, 0.02, 0.0])
+    policy(_step(0))
+    first = actor.seen[-1]
+    assert first["mask"][0].tolist() == [False, False, True]
+    assert first["observation", "proprio"][0, -1, 0] == 0.0
+
+
+def test_batched_rows_switch_independently():
+    actor = ScriptedActor(next_skill=2)
+    policy = HierarchicalPolicy(actor, context_length=3, target_return=1.0, observation_keys=OBS)
+    policy(_step(0, batch=2, done=[False, False], reward_sum=[0.0, 0.0]))
+    out = policy(_step(1, batch=2, done=[True, False], reward_sum=[1.0, -1.0]))
+    assert out["skill"].tolist() == [2, 0]
+    assert out["return_to_go"][:, 0].tolist() == pytest.approx([0.0, 2.0])
+    assert out["action"][:, 0].tolist() == pytest.approx([0.21, 0.01])
+
+
+def test_missing_reward_sum_is_a_clear_error():
+    policy = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS)
+    td = _step(0).exclude("episode_reward")
+    with pytest.raises(KeyError, match="RewardSum"):
+        policy(td)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="skill_source"):
+        HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS,
+                           skill_source="oracle")
+    with pytest.raises(ValueError, match="context_length"):
+        HierarchicalPolicy(ScriptedActor(), context_length=0, target_return=1.0, observation_keys=OBS)
+
+
+def test_rollout_in_the_cell_never_reads_the_state():
+    from torchrl_test.data.synthetic import synthetic_trajectories
+    from torchrl_test.modules import TESTModel
+
+    model = TESTModel.from_example(synthetic_trajectories(1, seed=0)[:4], embed_dim=16, num_layers=1, num_heads=2,
+                                   context_length=4, seed=0)
+    policy = HierarchicalPolicy(model.make_actor(), context_length=4, target_return=5.0)
+    assert not any(isinstance(k, tuple) and k[0] == "state" for k in policy.in_keys)
+    env = make_eval_env("square_table", seed=0)
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(policy(td.exclude("state")))
+        td = td["next"].clone()
+    assert td["timestep"] == 3
+
+
+def test_batched_over_serial_envs():
+    from torchrl.envs import SerialEnv
+
+    from torchrl_test.data.synthetic import synthetic_trajectories
+    from torchrl_test.modules import TESTModel
+
+    model = TESTModel.from_example(synthetic_trajectories(1, seed=0)[:4], embed_dim=16, num_layers=1, num_heads=2,
+                                   context_length=4, seed=0)
+    policy = HierarchicalPolicy(model.make_actor(), context_length=4, target_return=5.0)
+    env = SerialEnv(2, lambda: make_eval_env("square_table", seed=0))
+    rollout = env.rollout(3, policy)
+    env.close()
+    assert rollout.batch_size == torch.Size([2, 3])
+    assert rollout["skill"].shape == (2, 3)

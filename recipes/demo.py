@@ -1,8 +1,14 @@
-"""`make demo`: the end-to-end slice of the pipeline that has landed so far.
+"""`make demo`: the quickstart, a small end-to-end run of the whole pipeline (about 5-10 minutes on 2 cores).
 
-Runs the heuristic skill policies, chained by their finite state machine, on the square table in
-the tactile assembly cell (the TorchRL env), and prints, per episode, the policy steps spent in
-each skill and whether the leg was assembled. Later stages extend this script.
+1. a scripted assembly: the heuristic skill policies, chained by their finite state machine, on
+   the square table in the tactile cell (per-episode steps in each skill);
+2. collect a small heuristic dataset on the square table;
+3. train TEST and one baseline (LSTM+GMM) briefly on it;
+4. evaluate them and the heuristic on the square table (in distribution) and the stool (zero-shot)
+   on the same fixed initial states, and print Table 1's layout.
+
+The full reproduction is ``python -m recipes.reproduce`` (see ``docs/results.rst``). Rerunning the
+demo reuses what it already wrote under ``--results-dir`` (delete the folder for a fresh run).
 """
 
 from __future__ import annotations
@@ -39,23 +45,55 @@ def scripted_assembly(furniture: str = "square_table", episodes: int = 3, seed: 
     return results
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--furniture", default="square_table")
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    start = time.perf_counter()
-    results = scripted_assembly(args.furniture, args.episodes, args.seed)
-    print(f"Scripted one-leg assembly of the {args.furniture} (heuristic skill policies + FSM)")
-    header = "episode  success  steps  " + "  ".join(f"{name:>6s}" for name in SKILL_NAMES) + "  thread(mm)"
-    print(header)
+def print_scripted(furniture: str, results: list[dict], seconds: float) -> None:
+    print(f"Scripted one-leg assembly of the {furniture} (heuristic skill policies + FSM)")
+    print("episode  success  steps  " + "  ".join(f"{name:>6s}" for name in SKILL_NAMES) + "  thread(mm)")
     for r in results:
         skills = "  ".join(f"{r['per_skill'][name]:6d}" for name in SKILL_NAMES)
         print(f"{r['episode']:7d}  {str(r['success']):>7s}  {r['steps']:5d}  {skills}  {r['thread_depth_mm']:10.2f}")
     rate = sum(r["success"] for r in results) / len(results)
     print(f"success rate {rate:.2f}, mean steps {sum(r['steps'] for r in results) / len(results):.1f}, "
-          f"{time.perf_counter() - start:.1f} s")
+          f"{seconds:.1f} s\n")
+
+
+def demo_config(args: argparse.Namespace) -> dict:
+    """The reproduction pipeline's configuration, scaled to a quickstart."""
+    return {
+        "results_dir": args.results_dir,
+        "dataset": {"path": args.dataset, "num_segments": None, "num_episodes": args.collect_episodes, "seed": 0,
+                    "num_workers": 1},
+        "methods": ["lstm_gmm", "test", "heuristic"],
+        "seeds": [args.seed],
+        "train": {"num_batches": args.batches, "batch_size": 32, "warmup_steps": min(100, args.batches // 10)},
+        "eval": {"episodes": args.eval_episodes},
+        "noise": {"levels_cm": []},
+        "figures": {"tsne_episodes": 0, "videos": False},
+        "progress": not args.quiet,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from torchrl_test.evaluation.pipeline import run_pipeline
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results-dir", default="results/demo")
+    parser.add_argument("--dataset", default="datasets/demo")
+    parser.add_argument("--collect-episodes", type=int, default=60)
+    parser.add_argument("--batches", type=int, default=800)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--scripted-episodes", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    if args.scripted_episodes > 0:
+        t = time.perf_counter()
+        print_scripted("square_table", scripted_assembly("square_table", args.scripted_episodes, args.seed),
+                       time.perf_counter() - t)
+    report = run_pipeline(demo_config(args))
+    print(f"quickstart finished in {time.perf_counter() - start:.0f} s (AR: return normalized by the heuristic's; "
+          "ASR: success rate; AS: policy steps, failures at 80). Full run: python -m recipes.reproduce")
+    return report
 
 
 if __name__ == "__main__":

@@ -1,0 +1,68 @@
+"""The reproduction pipeline: bad input, resumption, and the quickstart end to end (slow)."""
+
+import json
+
+import pytest
+
+from torchrl_test.evaluation.pipeline import default_config, run_pipeline, write_report
+
+
+def test_missing_results_folder(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no results folder"):
+        write_report(default_config(results_dir=str(tmp_path / "nowhere")))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no evaluation"):
+        write_report(default_config(results_dir=str(tmp_path / "empty")))
+
+
+@pytest.mark.parametrize("override, match", [({"methods": ["test", "ppo", "heuristic"]}, "unknown method"),
+                                             ({"furniture": ["square_table", "chair"]}, "unknown furniture"),
+                                             ({"methods": ["test"]}, "heuristic")])
+def test_bad_configuration(tmp_path, override, match):
+    with pytest.raises(ValueError, match=match):
+        run_pipeline({"results_dir": str(tmp_path / "r"), **override})
+
+
+def _tiny(tmp_path, **extra):
+    cfg = {"results_dir": str(tmp_path / "results"),
+           "dataset": {"path": str(tmp_path / "data"), "num_segments": None, "num_episodes": 2},
+           "methods": ["lstm_gmm", "heuristic"], "furniture": ["square_table"], "seeds": [0],
+           "train": {"num_batches": 2, "batch_size": 4, "warmup_steps": 1},
+           "models": {"lstm_gmm": {"hidden_size": 8}},
+           "eval": {"episodes": 1}, "noise": {"method": "lstm_gmm", "levels_cm": [1.0]},
+           "figures": {"tsne_episodes": 0, "videos": False}, "progress": False}
+    cfg.update(extra)
+    return cfg
+
+
+def test_pipeline_resumes_from_its_outputs(tmp_path, capsys):
+    cfg = _tiny(tmp_path)
+    report = run_pipeline(cfg)
+    root = tmp_path / "results"
+    assert (root / "table1.md").exists() and (root / "table1.csv").exists() and (root / "table2.md").exists()
+    assert [r["key"] for r in report["table1"]] == ["lstm_gmm", "heuristic"]
+    assert report["table1"][1]["AR_square_table"] == pytest.approx(1.0)
+    stamp = {p.name: p.stat().st_mtime_ns for p in (root / "eval").glob("*.json")}
+    ckpt = (root / "checkpoints" / "lstm_gmm_seed0.pt").stat().st_mtime_ns
+    run_pipeline(cfg)  # everything exists: nothing is retrained or re-evaluated
+    assert {p.name: p.stat().st_mtime_ns for p in (root / "eval").glob("*.json")} == stamp
+    assert (root / "checkpoints" / "lstm_gmm_seed0.pt").stat().st_mtime_ns == ckpt
+    # an interrupted evaluation (its file missing) is redone alone
+    (root / "eval" / "heuristic__square_table__seed0.json").unlink()
+    run_pipeline(cfg)
+    assert (root / "eval" / "heuristic__square_table__seed0.json").exists()
+    assert len(json.loads((root / "summary.json").read_text())["runs"]) == 3
+
+
+@pytest.mark.slow
+def test_quickstart_end_to_end(tmp_path, capsys):
+    from recipes.demo import main
+
+    report = main(["--results-dir", str(tmp_path / "demo"), "--dataset", str(tmp_path / "data"),
+                   "--collect-episodes", "3", "--batches", "5", "--eval-episodes", "2", "--scripted-episodes", "1",
+                   "--quiet"])
+    out = capsys.readouterr().out
+    assert "Scripted one-leg assembly" in out
+    assert "| Method (Square Table / Stool) | AR (↑) | ASR (↑) | AS (↓) |" in out
+    assert [r["key"] for r in report["table1"]] == ["lstm_gmm", "test", "heuristic"]
+    assert all("AS_stool" in r for r in report["table1"])

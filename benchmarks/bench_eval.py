@@ -1,0 +1,74 @@
+"""Evaluation throughput: episodes/s of TEST's hierarchical policy against the heuristic.
+
+Both run on the same fixed initial states of the square table (one thread). The learned policy
+is a checkpoint when ``--checkpoint`` is given (e.g. ``results/reproduce/checkpoints/test_seed0.pt``),
+else a TEST model of the reproduction's size trained for a few batches on synthetic data (its
+speed does not depend on training, its episode lengths do: compare ``policy_steps_per_s``).
+Printed: episodes/s and policy steps/s of each, the per-step decision latency of the learned
+policy, and the cost ratio of a learned step over a heuristic step (env included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import torch
+
+from benchmarks.common import peak_rss_mib, report
+from torchrl_test.data.heuristics import HeuristicPolicy
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.evaluation import evaluate_policy, initial_state_list, load_policy, train_method
+
+
+def _timed(policy, states) -> dict:
+    start = time.perf_counter()
+    episodes = evaluate_policy(policy, "square_table", states, progress=False)
+    wall = time.perf_counter() - start
+    steps = sum(e["episode_steps"] for e in episodes)
+    return {"episodes_per_s": len(episodes) / wall, "policy_steps_per_s": steps / wall, "steps": steps,
+            "success": sum(e["success"] for e in episodes) / len(episodes)}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", default=None)
+    parser.add_argument("--episodes", type=int, default=4)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    states = initial_state_list("square_table", args.episodes, seed=1234)
+    path = args.checkpoint
+    if path is None:
+        path = train_method("test", synthetic_trajectories(8, seed=0), tempfile.mkdtemp() + "/test.pt",
+                            num_batches=2, batch_size=8)
+    policy = load_policy(path)
+    heuristic = _timed(HeuristicPolicy("square_table", seed=0), states)
+    learned = _timed(policy, states)
+    # decision latency alone: the policy on a recorded observation, window full
+    from torchrl_test.evaluation import make_eval_env
+
+    env = make_eval_env("square_table", seed=0, initial_states=states[:1])
+    td = env.reset()
+    for _ in range(policy.context_length):
+        td = env.step(policy(td))["next"].clone()
+    start = time.perf_counter()
+    n = 50
+    for _ in range(n):
+        policy(td.clone())
+    latency = (time.perf_counter() - start) / n
+    report("eval", furniture="square_table", episodes=args.episodes, threads=1,
+           checkpoint=args.checkpoint or "synthetic-trained TEST (embed 64, 2 layers)",
+           learned_episodes_per_s=round(learned["episodes_per_s"], 3),
+           learned_policy_steps_per_s=round(learned["policy_steps_per_s"], 2),
+           learned_success=learned["success"],
+           heuristic_episodes_per_s=round(heuristic["episodes_per_s"], 3),
+           heuristic_policy_steps_per_s=round(heuristic["policy_steps_per_s"], 2),
+           heuristic_success=heuristic["success"],
+           learned_decision_latency_ms=round(1e3 * latency, 3),
+           step_cost_ratio_learned_over_heuristic=round(heuristic["policy_steps_per_s"] / learned["policy_steps_per_s"], 3),
+           peak_rss_mib=round(peak_rss_mib(), 1))
+
+
+if __name__ == "__main__":
+    main()

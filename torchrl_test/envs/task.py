@@ -40,7 +40,7 @@ from torchrl_test.envs.geometry import (
     quat_rotate,
     rotvec_of,
 )
-from torchrl_test.envs.scene import grasp_candidates
+from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM"]
@@ -285,7 +285,10 @@ class OneLegAssembly:
         mujoco.mj_objectVelocity(cell.model, cell.data, mujoco.mjtObj.mjOBJ_SITE, cell.tcp_site, vel, 0)
         proprio = np.concatenate([cell.tcp_pos, cell.tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force])
         cam = cell.camera
-        vision = np.concatenate([cam.estimate[0], cam.estimate[1], cam.visible.astype(np.float64)])
+        # The camera tracks the parts' tags; the assembly target (the hole) follows from the top's
+        # estimated pose and the furniture's CAD, as a tag-based pipeline derives it.
+        hole_pos, hole_quat = hole_pose_world(self.spec, cam.estimate[1])
+        vision = np.concatenate([cam.estimate[0], hole_pos, hole_quat, cam.visible.astype(np.float64)])
         obs = {
             "proprio": proprio.astype(np.float32),
             "vision": vision.astype(np.float32),

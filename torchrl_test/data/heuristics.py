@@ -44,7 +44,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test.envs.cell import CellConfig
-from torchrl_test.envs.embodiment import NEUTRAL_YAW, wrap_angle
+from torchrl_test.envs.embodiment import clip_tool_twist, tool_twist
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.geometry import (
     angle_between,
@@ -53,7 +53,6 @@ from torchrl_test.envs.geometry import (
     quat_mul,
     quat_rotate,
     rotvec_of,
-    yaw_of_tool,
 )
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.envs.task import TaskConfig
@@ -91,8 +90,7 @@ class _Waypoint:
     leg_frame: bool = False  # pos/quat are a target for the held leg's tip, servoed every step
 
 
-def _twist(quat: np.ndarray) -> float:
-    return wrap_angle(yaw_of_tool(quat) - NEUTRAL_YAW)
+_twist = tool_twist
 
 
 class SkillFSM:
@@ -233,8 +231,9 @@ class SkillFSM:
             wp = self.plan[0]
             if wp.leg_frame:
                 current_pos, current_quat = obs["leg_pose"][:3], obs["leg_pose"][3:]
-            else:
+            else:  # the cell clips tool targets to the wrist's twist range: so does the arrival test
                 current_pos, current_quat = obs["tcp_pos"], obs["tcp_quat"]
+                wp.quat = clip_tool_twist(wp.quat, self.cell_config.wrist_limit)
             err = float(np.linalg.norm(wp.pos - current_pos))
             ang = float(np.linalg.norm(rotvec_of(quat_mul(wp.quat, quat_conj(current_quat)))))
             grip_ok = (wp.grip > 0) == obs["closing"]

@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
+from torchrl_test.envs.embodiment import clip_tool_twist
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.geometry import (
     angle_between,
@@ -249,11 +250,7 @@ class AssemblyCell:
             norm = np.linalg.norm(correction_axis)
             if norm > 1e-9:
                 quat = quat_mul(axis_angle_quat(correction_axis / norm * (tilt - cfg.max_tilt)), quat)
-        twist = self.driver.twist_of(quat)
-        if abs(twist) > cfg.wrist_limit:
-            # A rotation about world z changes the closing axis' heading one for one.
-            excess = twist - math.copysign(cfg.wrist_limit, twist)
-            quat = quat_mul(axis_angle_quat([0.0, 0.0, -excess]), quat)
+        quat = clip_tool_twist(quat, cfg.wrist_limit)
         return pos, quat
 
     def _set_grip(self, grip: float) -> None:

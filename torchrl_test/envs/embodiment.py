@@ -12,9 +12,9 @@ import math
 import mujoco
 import numpy as np
 
-from torchrl_test.envs.geometry import quat_rotate, yaw_of_tool
+from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate, yaw_of_tool
 
-__all__ = ["FloatingDriver", "wrap_angle", "NEUTRAL_YAW"]
+__all__ = ["FloatingDriver", "wrap_angle", "tool_twist", "clip_tool_twist", "NEUTRAL_YAW"]
 
 #: Heading of the closing axis of a tool pointing straight down with zero twist.
 NEUTRAL_YAW = -math.pi / 2
@@ -22,6 +22,21 @@ NEUTRAL_YAW = -math.pi / 2
 
 def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def tool_twist(quat: np.ndarray) -> float:
+    """Wrist twist of a downward tool with orientation ``quat``, relative to the neutral twist."""
+    return wrap_angle(yaw_of_tool(quat) - NEUTRAL_YAW)
+
+
+def clip_tool_twist(quat: np.ndarray, limit: float) -> np.ndarray:
+    """``quat`` with its wrist twist clipped to ``[-limit, limit]`` (a turn about world z: it
+    changes the closing axis' heading one for one)."""
+    twist = tool_twist(quat)
+    if abs(twist) <= limit:
+        return quat
+    excess = twist - math.copysign(limit, twist)
+    return quat_mul(axis_angle_quat([0.0, 0.0, -excess]), quat)
 
 
 class Driver:
@@ -53,7 +68,7 @@ class Driver:
         qpos[self._free_qadr + 3 : self._free_qadr + 7] = palm_quat
 
     def twist_of(self, quat: np.ndarray) -> float:
-        return wrap_angle(yaw_of_tool(quat) - NEUTRAL_YAW)
+        return tool_twist(quat)
 
     def wrist_twist(self) -> float:
         return self.twist_of(self.cell.tcp_quat)

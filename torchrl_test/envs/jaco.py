@@ -77,7 +77,7 @@ class JacoDriver(Driver):
     gain = 30.0
     # An arm's tool moves slower than a floating gripper's, within its joint speeds.
     max_speed = 0.2
-    max_angular_speed = 1.5
+    max_angular_speed = 0.8
 
     def __init__(self, cell):
         super().__init__(cell)

@@ -18,6 +18,8 @@ Examples:
 
 from __future__ import annotations
 
+import copy
+
 import gymnasium
 import numpy as np
 from gymnasium import spaces
@@ -43,7 +45,8 @@ class FurnitureGymEnv(gymnasium.Env):
     def __init__(self, furniture: str | FurnitureSpec = "square_table", embodiment: str = "floating", *,
                  vision_noise: float | None = None, max_steps: int | None = None, render_mode: str | None = None,
                  task_config: TaskConfig | None = None):
-        config = task_config or TaskConfig()
+        # A copy: the overrides below must not leak into the caller's config.
+        config = copy.deepcopy(task_config) if task_config is not None else TaskConfig()
         if vision_noise is not None:
             config.cell.vision_noise = vision_noise
         if max_steps is not None:

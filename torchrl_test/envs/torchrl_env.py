@@ -24,6 +24,8 @@ Examples:
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -64,7 +66,8 @@ class FurnitureEnv(EnvBase):
                  initial_states: list[dict] | None = None, device="cpu"):
         super().__init__(device=device, batch_size=torch.Size([]))
         self.furniture = get_furniture(furniture)
-        config = task_config or TaskConfig()
+        # A copy: the overrides below must not leak into the caller's config.
+        config = copy.deepcopy(task_config) if task_config is not None else TaskConfig()
         if vision_noise is not None:
             config.cell.vision_noise = vision_noise
         if max_steps is not None:

@@ -3,6 +3,10 @@
 Reads a dataset (or builds synthetic trajectories), samples it as context windows, builds the
 TEST model and its loss, and trains them on :class:`torchrl.trainers.Trainer`. Configuration:
 ``recipes/config/train_test.yaml``; ``resume=true`` continues from the checkpoint.
+
+Data-parallel: ``torchrun --nproc_per_node=N -m recipes.train_test ...`` (gloo on CPU, NCCL on
+GPU; ``data.batch_size`` is per rank): each rank samples its own shard of windows, gradients are
+averaged over the ranks, rank 0 writes the logs and the checkpoint (see docs/scaling.rst).
 """
 
 from __future__ import annotations
@@ -16,12 +20,17 @@ from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel, resolve_device
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.trainers import load_checkpoint, make_logger, make_offline_trainer
+from torchrl_test.trainers.distributed import DistributedContext, init_distributed
 
 
-def load_windows(cfg: DictConfig) -> TensorDictReplayBuffer:
-    """The dataset as a buffer of [batch_size, context_length] windows: the one place it is read."""
+def load_windows(cfg: DictConfig, ctx: DistributedContext | None = None) -> TensorDictReplayBuffer:
+    """The dataset as a buffer of [batch_size, context_length] windows: the one place it is read.
+
+    Under data-parallel training each rank samples the window ends of its own shard.
+    """
+    ctx = ctx or DistributedContext()
     window = cfg.data.context_length
-    sampler = ContextWindowSampler(window=window, traj_key=cfg.data.traj_key)
+    sampler = ContextWindowSampler(window=window, traj_key=cfg.data.traj_key, num_shards=ctx.world_size, shard=ctx.rank)
     steps_per_batch = cfg.data.batch_size * window
     if cfg.dataset != "synthetic":
         return load_dataset(cfg.dataset, batch_size=steps_per_batch, sampler=sampler)
@@ -32,8 +41,9 @@ def load_windows(cfg: DictConfig) -> TensorDictReplayBuffer:
 
 
 def train(cfg: DictConfig):
-    device = resolve_device(cfg.device)
-    windows = load_windows(cfg)
+    ctx = init_distributed(cfg.distributed.backend, device=cfg.device)  # a world of one without torchrun
+    device = ctx.device(resolve_device(cfg.device))
+    windows = load_windows(cfg, ctx)
 
     m = cfg.model
     model = TESTModel.from_example(
@@ -82,7 +92,7 @@ def train(cfg: DictConfig):
         min_lr_ratio=cfg.optim.min_lr_ratio,
         clip_norm=cfg.optim.clip_norm,
         optim_steps_per_batch=2 if cfg.loss.mode == "alternating" else 1,
-        logger=make_logger(cfg.logger.backend, cfg.logger.log_dir, cfg.logger.exp_name),
+        logger=make_logger(cfg.logger.backend if ctx.is_main else "none", cfg.logger.log_dir, cfg.logger.exp_name),
         log_interval=cfg.logger.log_interval,
         progress_bar=cfg.train.progress_bar,
         seed=cfg.seed,
@@ -92,6 +102,7 @@ def train(cfg: DictConfig):
         config=config,
         evaluate=None,  # the evaluation issue provides the rollout metrics
         eval_interval=cfg.eval_interval,
+        ddp=ctx.enabled,
     )
     if cfg.resume:
         load_checkpoint(trainer, cfg.checkpoint.path, config)

@@ -3,6 +3,7 @@
 #   python -m recipes.train_test dataset=/path/to/dataset train.num_batches=20000
 #   python -m recipes.train_test resume=true                      # continue from checkpoint.path
 #   python -m recipes.train_test model.modalities=[proprio,vision]   # the w/o-TEPO ablation
+#   torchrun --nproc_per_node=2 -m recipes.train_test             # DDP: 2 ranks, batch_size per rank
 seed: 0
 device: auto                 # auto | cpu | cuda
 dataset: synthetic           # a dataset directory (torchrl_test.data.load_dataset) or "synthetic"
@@ -61,6 +62,9 @@ checkpoint:
   path: ${run_dir}/checkpoint.pt
   interval: 500              # batches (0: only at the end)
 resume: false
+
+distributed:
+  backend: auto              # under torchrun: auto (nccl on GPU, gloo on CPU) | gloo | nccl
 
 eval_interval: 0             # batches between evaluations (the evaluation issue plugs in here)
 

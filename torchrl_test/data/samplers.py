@@ -48,6 +48,10 @@ class ContextWindowSampler(SliceSampler):
             :class:`~torchrl.data.SliceSampler`). Defaults to ``True``.
         generator (torch.Generator, optional): source of randomness (a replay buffer built with
             ``generator=`` overrides it).
+        num_shards (int): split the window ends into this many interleaved shards (step ``p``
+            belongs to shard ``p % num_shards``), as a data-parallel job does with one shard per
+            rank. Defaults to ``1``.
+        shard (int): the shard this sampler draws from, in ``[0, num_shards)``. Defaults to ``0``.
 
     Examples:
         >>> from torchrl.data import TensorDictReplayBuffer, LazyTensorStorage
@@ -77,9 +81,13 @@ class ContextWindowSampler(SliceSampler):
         drop_last: bool = False,
         cache_values: bool = True,
         generator: torch.Generator | None = None,
+        num_shards: int = 1,
+        shard: int = 0,
     ):
         if int(window) < 1:
             raise ValueError(f"window must be a positive number of steps, got {window}")
+        if int(num_shards) < 1 or not 0 <= int(shard) < int(num_shards):
+            raise ValueError(f"need num_shards >= 1 and 0 <= shard < num_shards, got shard={shard} of {num_shards}")
         if end_key is not None:
             traj_key = None
         super().__init__(
@@ -96,6 +104,7 @@ class ContextWindowSampler(SliceSampler):
         self.shuffle = shuffle
         self.drop_last = drop_last
         self._rng = generator
+        self.num_shards, self.shard = int(num_shards), int(shard)
         self._order: torch.Tensor | None = None
         self._cursor = 0
         self._ran_out = False
@@ -148,14 +157,22 @@ class ContextWindowSampler(SliceSampler):
         return len(storage)
 
     def _ends(self, lengths: torch.Tensor, num: int) -> torch.Tensor:
-        """Positions (in ``[0, sum(lengths))``) of the window ends of the next batch."""
-        total = int(lengths.sum())
+        """Positions (in ``[0, sum(lengths))``, in this sampler's shard) of the next batch's window ends."""
+        if self.num_shards == 1:
+            return self._shard_ends(int(lengths.sum()), num, lengths.device)
+        total = (int(lengths.sum()) - self.shard + self.num_shards - 1) // self.num_shards
+        if total < 1:
+            raise ValueError(f"shard {self.shard} of {self.num_shards} is empty: only {int(lengths.sum())} steps stored")
+        return self._shard_ends(total, num, lengths.device) * self.num_shards + self.shard
+
+    def _shard_ends(self, total: int, num: int, device) -> torch.Tensor:
+        # Indices in [0, total) of the shard's positions.
         if not self.without_replacement:
-            return torch.randint(total, (num,), generator=self._rng).to(lengths.device)
+            return torch.randint(total, (num,), generator=self._rng).to(device)
         if self._order is None or self._order.numel() != total or self._cursor >= total:
-            self._new_epoch(total, lengths.device)
+            self._new_epoch(total, device)
         if self.drop_last and total - self._cursor < num:
-            self._new_epoch(total, lengths.device)
+            self._new_epoch(total, device)
         if num > total and self.drop_last:
             raise ValueError(f"batch of {num} windows but an epoch has only {total} with drop_last=True")
         ends = self._order[self._cursor : self._cursor + num]
@@ -190,7 +207,8 @@ class ContextWindowSampler(SliceSampler):
         return (
             f"{type(self).__name__}(window={self.window}, traj_key={self.traj_key}, "
             f"end_key={self.end_key if self.traj_key is None else None}, "
-            f"without_replacement={self.without_replacement}, mask_key={self.mask_key})"
+            f"without_replacement={self.without_replacement}, mask_key={self.mask_key}"
+            + (f", shard={self.shard}/{self.num_shards})" if self.num_shards > 1 else ")")
         )
 
 

@@ -28,6 +28,12 @@ from torch import nn
 from torchrl.record.loggers import CSVLogger, Logger
 from torchrl.trainers import DefaultOptimizationStepper, LRSchedulerHook, Trainer
 
+from torchrl_test.trainers.distributed import (
+    DataParallelStepper,
+    broadcast_module,
+    distributed_context,
+)
+
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CheckpointError",
@@ -206,33 +212,45 @@ def save_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
     ``config`` (a JSON-serialisable mapping, e.g. the model and loss configuration) is stored so
     :func:`load_checkpoint` can refuse a checkpoint of another configuration. The file is written
     atomically and loads with ``torch.load(path, weights_only=True)``.
+
+    In a multi-rank job (:mod:`torchrl_test.trainers.distributed`) every rank must call it at the
+    same point: the ranks' sampler and RNG states are gathered to rank 0, which alone writes the
+    file (``"ranks"``: one entry per rank; ``"trainer"`` is rank 0's state, a plain checkpoint).
     """
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "config": _canonical(config),
-        "trainer": trainer.state_dict(),
-        "rng": {
-            "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        },
-    }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
+    ctx = distributed_context()
+    rng = _rng_state()
+    ranks = None
+    if ctx.enabled:
+        ranks = [None] * ctx.world_size
+        torch.distributed.all_gather_object(ranks, {"collector": trainer.collector.state_dict(), "rng": rng})
+    if ctx.is_main:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": _canonical(config),
+            "trainer": trainer.state_dict(),
+            "rng": rng,
+        }
+        if ranks is not None:
+            payload["ranks"] = ranks
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(payload, tmp)
+        tmp.replace(path)
+    if ctx.enabled:
+        torch.distributed.barrier()  # the file exists for every rank once this returns
     return path
 
 
-def load_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping | None = None) -> dict:
-    """Restore a :func:`save_checkpoint` file into ``trainer`` (and the global RNG); returns the payload.
+def _rng_state() -> dict:
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
 
-    Raises:
-        FileNotFoundError: no such file.
-        CheckpointError: not a torchrl_test checkpoint, or saved with a different ``config``.
-    """
-    path = pathlib.Path(path)
+
+def _read_checkpoint(path: pathlib.Path, config: Mapping | None) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
@@ -249,13 +267,53 @@ def load_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
         raise CheckpointError(
             f"{path} was saved with another configuration (differs in {differ}): saved {saved}, current {current}"
         )
+    return payload
+
+
+def load_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping | None = None) -> dict:
+    """Restore a :func:`save_checkpoint` file into ``trainer`` (and the global RNG); returns the payload.
+
+    In a multi-rank job every rank calls it: rank 0 reads the file (no shared filesystem needed)
+    and sends it to the others, and each rank restores its own sampler and RNG state. A checkpoint
+    of an ``N``-rank run resumes with ``N`` ranks, or in one process (as rank 0).
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: not a torchrl_test checkpoint, saved with a different ``config``, or by
+            a job with another number of ranks.
+    """
+    path = pathlib.Path(path)
+    ctx = distributed_context()
+    if not ctx.enabled:
+        payload = _read_checkpoint(path, config)
+    else:  # rank 0 reads; every rank raises the same error if it cannot
+        box = [None, None]
+        if ctx.is_main:
+            try:
+                box[0] = _read_checkpoint(path, config)
+            except (FileNotFoundError, CheckpointError) as err:
+                box[1] = err
+        torch.distributed.broadcast_object_list(box, src=0)
+        payload, error = box
+        if error is not None:
+            raise error
+    ranks = payload.get("ranks")
+    saved_world = 1 if ranks is None else len(ranks)
+    if ctx.world_size > 1 and saved_world != ctx.world_size:
+        raise CheckpointError(
+            f"{path} was saved by a {saved_world}-rank job; resume it with {saved_world} ranks "
+            f"(this job has {ctx.world_size})"
+        )
     try:
         trainer.load_state_dict(payload["trainer"])
+        if ctx.world_size > 1:
+            trainer.collector.load_state_dict(ranks[ctx.rank]["collector"])
     except (KeyError, RuntimeError, ValueError) as err:
         raise CheckpointError(f"{path} does not match this trainer: {err}") from err
-    torch.set_rng_state(payload["rng"]["torch"])
-    if payload["rng"]["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(payload["rng"]["cuda"])
+    rng = ranks[ctx.rank]["rng"] if ctx.world_size > 1 else payload["rng"]
+    torch.set_rng_state(rng["torch"])
+    if rng["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
     return payload
 
 
@@ -388,6 +446,7 @@ def make_offline_trainer(
     evaluate: Callable[[], Mapping[str, float]] | None = None,
     eval_interval: int = 0,
     eval_module: nn.Module | None = None,
+    ddp: bool | None = None,
 ) -> Trainer:
     """A :class:`torchrl.trainers.Trainer` that trains ``loss_module`` on ``num_batches`` buffer batches.
 
@@ -396,6 +455,15 @@ def make_offline_trainer(
     follows :class:`WarmupCosine` over all optimiser steps. ``frames_per_batch`` (what the Trainer
     counts per batch; default ``buffer.batch_size * buffer.context_length``) sets the progress bar
     and ``log_interval`` (in batches). Resume with :func:`load_checkpoint` before ``train()``.
+
+    Data-parallel training (``ddp=True``, or ``None``: when a multi-rank process group is
+    initialised, see :func:`~torchrl_test.trainers.distributed.init_distributed`): rank 0's
+    parameters are broadcast, each rank's sampling generator and torch RNG are seeded
+    ``seed + rank`` (give each rank its own shard of windows too, e.g. ``ContextWindowSampler(...,
+    num_shards=world_size, shard=rank)``), gradients are averaged over the ranks before clipping
+    (:class:`~torchrl_test.trainers.distributed.DataParallelStepper`), and only rank 0 logs,
+    shows progress and writes checkpoints. ``num_batches`` counts optimiser steps; a step
+    consumes ``world_size`` local batches.
 
     Examples:
         >>> import torch
@@ -416,6 +484,18 @@ def make_offline_trainer(
             frames_per_batch = int(buffer.batch_size) * int(getattr(buffer, "context_length", 1))
         except (AttributeError, TypeError) as err:
             raise ValueError("pass frames_per_batch: it cannot be read from the buffer") from err
+    ctx = distributed_context()
+    if ddp is None:
+        ddp = ctx.enabled
+    if ddp and not ctx.enabled:
+        raise RuntimeError("ddp=True needs an initialised multi-rank process group (launch with torchrun)")
+    stepper = _DetachedStepper()
+    if ddp:
+        seed = seed + ctx.rank
+        broadcast_module(loss_module)
+        stepper = DataParallelStepper()
+        if not ctx.is_main:
+            logger, progress_bar = None, False
     source = OfflineBatches(buffer, num_batches, seed=seed, device=device)
     if optimizer is None:
         optimizer = make_optimizer(loss_module, lr=lr, weight_decay=weight_decay, betas=betas)
@@ -426,7 +506,7 @@ def make_offline_trainer(
         optim_steps_per_batch=optim_steps_per_batch,
         loss_module=loss_module,
         optimizer=optimizer,
-        optimization_stepper=_DetachedStepper(),
+        optimization_stepper=stepper,
         logger=logger,
         clip_grad_norm=True,
         clip_norm=clip_norm,

@@ -12,6 +12,7 @@ averaged over the ranks, rank 0 writes the logs and the checkpoint (see docs/sca
 from __future__ import annotations
 
 import hydra
+import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -113,7 +114,11 @@ def train(cfg: DictConfig):
 
 @hydra.main(config_path="config", config_name="train_test", version_base=None)
 def main(cfg: DictConfig) -> None:
-    train(cfg)
+    try:
+        train(cfg)
+    finally:
+        if torch.distributed.is_initialized():  # under torchrun
+            torch.distributed.destroy_process_group()
 
 
 if __name__ == "__main__":

@@ -172,3 +172,20 @@ def test_batched_over_serial_envs():
     env.close()
     assert rollout.batch_size == torch.Size([2, 3])
     assert rollout["skill"].shape == (2, 3)
+
+
+def test_in_a_torchrl_collector():
+    from torchrl.collectors import Collector
+
+    from torchrl_test.data.synthetic import synthetic_trajectories
+    from torchrl_test.modules import TESTModel
+
+    model = TESTModel.from_example(synthetic_trajectories(1, seed=0)[:4], embed_dim=16, num_layers=1, num_heads=2,
+                                   context_length=4, seed=0)
+    policy = HierarchicalPolicy(model.make_actor(), context_length=4, target_return=5.0)
+    collector = Collector(lambda: make_eval_env("square_table", seed=0), policy, frames_per_batch=4,
+                                  total_frames=8, auto_register_policy_transforms=False)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and batches[1]["next", "timestep"][-1] == 8
+    assert batches[1]["return_to_go"].shape[-1] == 1

@@ -29,6 +29,9 @@ def collect(cfg: DictConfig):
         flush_every=cfg.flush_every,
         overwrite=cfg.overwrite,
         progress=cfg.progress,
+        backend=cfg.backend,
+        ray_address=cfg.ray.address,
+        ray_init=OmegaConf.to_container(cfg.ray.init),
     )
     if cfg.summary:
         print(format_summary(summarize(cfg.path, verify=False)))

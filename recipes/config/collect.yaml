@@ -3,6 +3,7 @@
 #   python -m recipes.collect num_workers=2 path=datasets/square_table
 #   python -m recipes.collect furniture=stool path=datasets/stool num_segments=200   # held-out furniture
 #   python -m recipes.collect num_segments=null num_episodes=10 path=/tmp/tiny
+#   python -m recipes.collect backend=ray num_workers=8 ray.address=auto   # on a Ray cluster
 # Rerunning the same command after an interrupt (even kill -9) resumes the collection; a finished
 # dataset is reopened; another configuration in an existing directory needs overwrite=true.
 path: datasets/${furniture}  # dataset directory
@@ -11,6 +12,10 @@ num_segments: 2000           # the paper's 2,000 skill-segment trajectories
 num_episodes: null           # or: a number of episodes (set num_segments=null)
 seed: 0
 num_workers: 1               # worker processes (episodes are seeded by index: any count gives the same data)
+backend: local               # local (worker processes) | ray (TorchRL RayCollector actors; pip install 'torchrl_test[ray]')
+ray:
+  address: null              # null: start a local Ray cluster for the run; "auto" / "ray://head:10001": join one
+  init: {}                   # more ray.init keyword arguments, e.g. {runtime_env: {working_dir: .}}
 flush_every: 8               # episodes per atomic commit
 overwrite: false
 progress: true

@@ -19,6 +19,10 @@ the worker count and a killed run could not be replayed episode by episode. Whol
 index keep the dataset reproducible and resumable; they scale the same way (one env per worker,
 results streamed back in order, rows never held in RAM beyond one commit batch).
 
+``backend="ray"`` runs the workers as TorchRL :class:`~torchrl.collectors.distributed.RayCollector`
+actors on a Ray cluster instead, over the same episode indices, writer and manifest (see
+:mod:`torchrl_test.data.distributed`); the dataset is the same.
+
 Examples:
     >>> import tempfile
     >>> from torchrl_test.data.collect import collect_dataset
@@ -260,7 +264,8 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
                     num_episodes: int | None = None, seed: int = 0, num_workers: int = 1,
                     heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
                     vision_noise: float | None = None, flush_every: int = 8, overwrite: bool = False,
-                    progress: bool = True, start_method: str | None = None) -> TensorDictReplayBuffer:
+                    progress: bool = True, start_method: str | None = None, backend: str = "local",
+                    ray_address: str | None = None, ray_init: dict | None = None) -> TensorDictReplayBuffer:
     """Collect heuristic demonstrations into a dataset directory and return its replay buffer.
 
     Episodes run in index order until at least ``num_segments`` skill segments (or exactly
@@ -277,7 +282,8 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
         num_segments: stop once this many skill segments are stored (default: the paper's 2,000).
         num_episodes: stop after this many episodes instead.
         seed: collection seed.
-        num_workers: worker processes rolling out episodes (1 runs in this process).
+        num_workers: worker processes rolling out episodes (1 runs in this process); Ray actors
+            with ``backend="ray"``.
         heuristic: heuristic policy configuration.
         max_steps: episode cap; vision_noise: camera noise (see :class:`FurnitureEnv`).
         flush_every: episodes per commit.
@@ -287,6 +293,12 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
             platform has it (the workers then start in well under a second instead of importing
             torch and MuJoCo again; they run single-threaded and the pool starts before this
             process has run any parallel work), else ``"spawn"``.
+        backend: ``"local"`` (worker processes of this machine) or ``"ray"`` (TorchRL's
+            ``RayCollector`` actors; needs ``pip install 'torchrl_test[ray]'``). Any backend resumes
+            a collection of another.
+        ray_address: with ``backend="ray"``, the cluster to join (``"auto"``, ``"ray://head:10001"``);
+            ``None`` starts a local Ray cluster for the run.
+        ray_init: with ``backend="ray"``, more :func:`ray.init` keyword arguments.
 
     Examples:
         >>> import tempfile
@@ -303,6 +315,12 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
     target = num_segments if num_segments is not None else num_episodes
     if int(target) < 1:
         raise ValueError(f"the collection target must be >= 1, got {target}")
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if backend == "ray":
+        from torchrl_test.data.distributed import RayEpisodeStream, require_ray
+
+        require_ray("collect_dataset(backend='ray')")
     if num_workers < 1 or flush_every < 1:
         raise ValueError(f"num_workers and flush_every must be >= 1, got {num_workers} and {flush_every}")
     if isinstance(heuristic, dict):
@@ -327,9 +345,14 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
     done = (lambda c: c["segments"] >= num_segments) if num_segments is not None else \
         (lambda c: c["episodes"] >= num_episodes)
     start_time, start_episodes = time.perf_counter(), counts["episodes"]
-    stream = _EpisodeStream(runner_kwargs, counts["episodes"], num_workers, start_method)
+    if backend == "ray":  # at most one episode per missing segment
+        left = num_episodes - counts["episodes"] if num_episodes is not None else num_segments - counts["segments"]
+        stream = RayEpisodeStream(runner_kwargs, counts["episodes"], num_workers, max_episodes=left,
+                                  ray_address=ray_address, ray_init=ray_init)
+    else:
+        stream = _EpisodeStream(runner_kwargs, counts["episodes"], num_workers, start_method)
     # How this run went (kept in the manifest: resumed collections list one session per run).
-    session = {"num_workers": num_workers, "start_episode": start_episodes, "episodes": 0, "seconds": 0.0,
+    session = {"backend": backend, "num_workers": num_workers, "start_episode": start_episodes, "episodes": 0, "seconds": 0.0,
                "first_episode_seconds": None}
     writer.manifest.setdefault("sessions", []).append(session)
     bar = None

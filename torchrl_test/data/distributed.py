@@ -218,11 +218,12 @@ class RayEpisodeStream:
         num_cpus_per_worker: Ray CPUs reserved by each actor.
 
     Examples:
-        >>> if ray_available():  # doctest: +SKIP
-        ...     stream = RayEpisodeStream(dict(furniture="square_table", seed=0), 0, 2, max_episodes=2)
-        ...     [int(next(stream)["episode"][0]) for _ in range(2)]
-        ...     stream.close()
+        >>> stream = RayEpisodeStream(dict(furniture="square_table", seed=0), 0, 2, max_episodes=2)  # doctest: +SKIP
+        >>> [int(next(stream)["episode"][0]) for _ in range(2)]  # doctest: +SKIP
         [0, 1]
+        >>> stream.close()  # doctest: +SKIP
+
+    (Skipped in the doctests: it starts a Ray cluster; ``tests/data/test_collect_ray.py`` runs it.)
     """
 
     def __init__(self, runner_kwargs: dict, start: int, num_workers: int, max_episodes: int, *,

@@ -119,3 +119,18 @@ def test_bad_inputs(steps, tmp_path):
     torch.save({"format": "something else"}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a policy checkpoint"):
         load_policy(tmp_path / "other.pt")
+
+
+def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_path):
+    from torchrl_test.evaluation.methods import ObservationNormalizer
+
+    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
+    ckpt = read_checkpoint(path)
+    stats = ckpt["observation_stats"]["proprio"]
+    x = steps["observation", "proprio"]
+    assert torch.allclose(stats["loc"], x.mean(0)) and torch.allclose(stats["scale"], x.std(0).clamp_min(1e-3))
+    policy = load_policy(path)
+    assert isinstance(policy.actor, ObservationNormalizer)
+    # the wrapped network sees standardized inputs: its GSA normalization was fitted on them
+    net = policy.actor.actor.module[0]
+    assert net.input_mean[:16].abs().max() < 1e-4

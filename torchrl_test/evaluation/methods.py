@@ -34,6 +34,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test.evaluation.policy import HierarchicalPolicy
 from torchrl_test.modules import TESTModel
@@ -42,7 +43,8 @@ from torchrl_test.objectives import TESTLoss
 from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, make_offline_trainer
 
-__all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "check_method",
+__all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
+           "check_method", "observation_stats",
            "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -61,6 +63,57 @@ _TEST_DEFAULTS = dict(embed_dim=64, num_layers=2, num_heads=4, dropout=0.1, ense
 
 class LayoutError(ValueError):
     """A checkpoint's observation layout differs from the env's."""
+
+
+def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation") -> dict:
+    """Per-element mean and standard deviation (floored at 1e-3) of each modality over flat steps."""
+    stats = {}
+    for m in modalities:
+        x = steps.get((observation_key, m)).float()
+        stats[m] = {"loc": x.mean(0), "scale": x.std(0).clamp_min(1e-3)}
+    return stats
+
+
+class ObservationNormalizer(TensorDictModuleBase):
+    """Standardizes the ``("observation", m)`` entries with dataset statistics, then calls ``actor``.
+
+    Every learned method trains on standardized observations (as Decision Transformer and
+    robomimic do: raw positions in metres differ by millimetres); the statistics travel in the
+    checkpoint and this wrapper applies them at deployment. The input is not modified.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> actor = TensorDictModule(lambda x: x * 1, in_keys=[("observation", "proprio")], out_keys=["y"])
+        >>> norm = ObservationNormalizer(actor, {"proprio": {"loc": torch.ones(2), "scale": 2 * torch.ones(2)}})
+        >>> norm(TensorDict({("observation", "proprio"): torch.full((1, 2), 3.0)}, [1]))["y"].tolist()
+        [[1.0, 1.0]]
+    """
+
+    def __init__(self, actor: TensorDictModuleBase, stats: Mapping, observation_key: str = "observation") -> None:
+        super().__init__()
+        self.actor = actor
+        self.observation_key = observation_key
+        self.modalities = list(stats)
+        for m in self.modalities:
+            self.register_buffer(f"_loc_{m}", torch.as_tensor(stats[m]["loc"]).float())
+            self.register_buffer(f"_scale_{m}", torch.as_tensor(stats[m]["scale"]).float())
+        self.in_keys = list(actor.in_keys)
+        self.out_keys = list(actor.out_keys)
+
+    def normalize(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """A shallow copy of ``tensordict`` with standardized observation entries."""
+        td = tensordict.copy()
+        for m in self.modalities:
+            key = (self.observation_key, m)
+            x = td.get(key, None)
+            if x is not None:
+                td.set(key, (x.float() - getattr(self, f"_loc_{m}")) / getattr(self, f"_scale_{m}"))
+        return td
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.actor(self.normalize(tensordict))
 
 
 def check_method(method: str) -> str:
@@ -125,6 +178,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         steps = steps.clone(False)
         steps.set("skill", torch.zeros_like(steps.get("skill")))
         steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
+    stats = observation_stats(steps, build["modalities"])
+    steps = ObservationNormalizer(_Identity(), stats).normalize(steps)
     torch.manual_seed(seed)
     net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed)
     if isinstance(net, GSAPolicyNet):
@@ -153,11 +208,20 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "policy": policy_kwargs,
         "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "seconds": seconds, "final": final},
         "state_dict": net.state_dict(),
+        "observation_stats": stats,
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(checkpoint, tmp)
     tmp.replace(path)
     return path
+
+
+class _Identity(TensorDictModuleBase):
+    in_keys: list = []
+    out_keys: list = []
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -213,5 +277,7 @@ def load_policy(path: str | Path, *, env=None, target_return: float | None = Non
     if not math.isfinite(ret):
         raise ValueError(f"target return {ret} is not finite")
     keys = [("observation", m) for m in ckpt["layout"]]
+    if ckpt.get("observation_stats"):
+        actor = ObservationNormalizer(actor, ckpt["observation_stats"])
     return HierarchicalPolicy(actor, context_length=ckpt["context_length"], target_return=ret, observation_keys=keys,
                               record_keys=record_keys, **ckpt["policy"])

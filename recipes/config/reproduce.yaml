@@ -20,7 +20,7 @@ train:
   num_batches: 2000
   batch_size: 32
   context_length: 10
-  lr: 3.0e-4
+  lr: 1.0e-3
   warmup_steps: 100
   target_quantile: 0.9            # target return R_0: this quantile of the dataset's episode returns
 models:

@@ -68,7 +68,7 @@ _DEFAULTS = {
     "methods": list(METHODS),
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
-    "train": {"num_batches": 2000, "batch_size": 32, "context_length": 10, "lr": 3e-4, "warmup_steps": 100,
+    "train": {"num_batches": 2000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},

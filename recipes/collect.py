@@ -15,7 +15,12 @@ from torchrl_test.data.inspect import format_summary, summarize
 
 
 def collect(cfg: DictConfig):
-    """Collect the dataset described by ``cfg``; returns its replay buffer."""
+    """Collect the dataset described by ``cfg``; returns its replay buffer.
+
+    ``backend=ray`` collects on TorchRL's RayCollector: a local Ray cluster started for the run,
+    or the one at ``ray.address`` (see docs/scaling.rst).
+    """
+    ray_init = OmegaConf.select(cfg, "ray.init", default=None)
     rb = collect_dataset(
         cfg.path,
         furniture=cfg.furniture,
@@ -29,9 +34,9 @@ def collect(cfg: DictConfig):
         flush_every=cfg.flush_every,
         overwrite=cfg.overwrite,
         progress=cfg.progress,
-        backend=cfg.backend,
-        ray_address=cfg.ray.address,
-        ray_init=OmegaConf.to_container(cfg.ray.init),
+        backend=OmegaConf.select(cfg, "backend", default="local"),
+        ray_address=OmegaConf.select(cfg, "ray.address", default=None),
+        ray_init=None if ray_init is None else OmegaConf.to_container(ray_init),
     )
     if cfg.summary:
         print(format_summary(summarize(cfg.path, verify=False)))

@@ -42,7 +42,8 @@ def load_windows(cfg: DictConfig, ctx: DistributedContext | None = None) -> Tens
 
 
 def train(cfg: DictConfig):
-    ctx = init_distributed(cfg.distributed.backend, device=cfg.device)  # a world of one without torchrun
+    # A world of one without torchrun.
+    ctx = init_distributed(OmegaConf.select(cfg, "distributed.backend", default="auto"), device=cfg.device)
     device = ctx.device(resolve_device(cfg.device))
     windows = load_windows(cfg, ctx)
 

@@ -1,10 +1,13 @@
 """Ray-backed collection: the local backend's dataset from TorchRL RayCollector actors; resume; no ray."""
 
 import functools
+import pathlib
 
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 
+from recipes.collect import collect
 from torchrl_test.data import collect_dataset, load_dataset, read_manifest
 from torchrl_test.data import distributed as ray_collect
 from torchrl_test.data.collect import EpisodeRunner
@@ -15,6 +18,15 @@ from torchrl_test.data.distributed import (
     unpad_episodes,
 )
 
+CONFIG_DIR = str(pathlib.Path(__file__).resolve().parents[2] / "recipes" / "config")
+
+
+def recipe_config(path, *overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return compose("collect", overrides=[f"path={path}", "num_segments=null", "num_episodes=2", "seed=0",
+                                             "progress=false", "summary=false", *overrides])
+
+
 needs_ray = pytest.mark.skipif(not ray_available(), reason="ray is not installed: pip install 'torchrl_test[ray]'")
 
 
@@ -23,6 +35,8 @@ def test_without_ray_the_ray_backend_says_how_to_install_it(monkeypatch, tmp_pat
     with pytest.raises(ImportError, match=r"pip install 'torchrl_test\[ray\]'"):
         collect_dataset(tmp_path / "d", **small_config, backend="ray")
     assert not (tmp_path / "d").exists()  # refused before anything is written
+    with pytest.raises(ImportError, match=r"torchrl_test\[ray\]"):  # the recipe's backend option
+        collect(recipe_config(tmp_path / "d", "backend=ray"))
     with pytest.raises(ValueError, match="backend"):
         collect_dataset(tmp_path / "d", **small_config, backend="slurm")
 
@@ -47,8 +61,8 @@ def test_episode_collector_shards_the_indices_and_pads_whole_episodes():
 @needs_ray
 def test_local_ray_cluster_collects_the_local_dataset_and_resumes(small_dataset, small_config, tmp_path, monkeypatch):
     reference = read_manifest(small_dataset)
-    # Two Ray actors on a local cluster started for the run: the same rows as the local backend.
-    rb = collect_dataset(tmp_path / "ray", **small_config, num_workers=2, backend="ray")
+    # The recipe, two Ray actors on a local cluster started for the run: the local backend's rows.
+    rb = collect(recipe_config(tmp_path / "ray", "backend=ray", "num_workers=2"))
     manifest = read_manifest(tmp_path / "ray")
     assert manifest["checksums"]["sha256"] == reference["checksums"]["sha256"]
     assert manifest["sessions"][-1]["backend"] == "ray" and len(rb) == len(load_dataset(small_dataset))

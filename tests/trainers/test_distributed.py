@@ -148,6 +148,11 @@ def test_ranks_stay_in_step_and_resume_exactly(two_ranks):
     assert [r["collector"]["batches_done"] for r in payload["ranks"]] == [BATCHES] * WORLD
     states = [r["collector"]["generator"] for r in payload["ranks"]]
     assert not torch.equal(states[0], states[1])  # each rank its own sampling stream
+    steps, _ = combined_batches()  # a 2-rank checkpoint also loads in one process, as rank 0
+    single = make_trainer(make_loss(steps), sharded_buffer(steps, 0), BATCHES)
+    load_checkpoint(single, out / "ckpt.pt")
+    assert single.collector.batches_done == BATCHES
+    assert torch.equal(single.collector.generator.get_state(), states[0])
 
 
 def test_shards_split_the_window_ends():

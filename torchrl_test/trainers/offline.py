@@ -461,9 +461,9 @@ def make_offline_trainer(
     parameters are broadcast, each rank's sampling generator and torch RNG are seeded
     ``seed + rank`` (give each rank its own shard of windows too, e.g. ``ContextWindowSampler(...,
     num_shards=world_size, shard=rank)``), gradients are averaged over the ranks before clipping
-    (:class:`~torchrl_test.trainers.distributed.DataParallelStepper`), and only rank 0 logs,
-    shows progress and writes checkpoints. ``num_batches`` counts optimiser steps; a step
-    consumes ``world_size`` local batches.
+    (:class:`~torchrl_test.trainers.distributed.DataParallelStepper`), and only rank 0 logs (its
+    local batch's losses), evaluates, shows progress and writes checkpoints. ``num_batches``
+    counts optimiser steps; a step consumes ``world_size`` local batches.
 
     Examples:
         >>> import torch
@@ -517,7 +517,7 @@ def make_offline_trainer(
     schedule = WarmupCosine(warmup_steps, num_batches * optim_steps_per_batch, min_lr_ratio)
     LRSchedulerHook(torch.optim.lr_scheduler.LambdaLR(optimizer, schedule), interval="optim").register(trainer)
     trainer.register_op("post_optim_complete_log", _LearningRateLog(optimizer))
-    if evaluate is not None and eval_interval:
+    if evaluate is not None and eval_interval and (not ddp or ctx.is_main):  # rank 0 evaluates and logs
         EvaluationHook(evaluate, eval_interval, module=eval_module).register(trainer)
     if checkpoint_path is not None:
         CheckpointHook(checkpoint_path, checkpoint_interval, config).register(trainer)

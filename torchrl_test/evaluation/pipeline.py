@@ -59,7 +59,7 @@ from torchrl_test.evaluation.report import (
     write_csv,
 )
 
-__all__ = ["default_config", "run_pipeline", "write_report", "load_evaluations"]
+__all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddings", "write_report"]
 
 _DEFAULTS = {
     "results_dir": "results/reproduce",
@@ -228,22 +228,49 @@ def write_report(cfg: Mapping) -> dict:
     return out
 
 
+def skill_embeddings(policy, rollout) -> np.ndarray:
+    """TEST's skill-token embeddings (``"hidden"``) along one episode ``rollout`` of any policy.
+
+    The episode's observations, skills, actions and reward-to-go (suffix sums of its rewards) are
+    laid out as the model's context windows and read by the model's encoder, so heuristic
+    trajectories (which visit every skill) can be embedded as well as TEST's own.
+    """
+    from torchrl_test.trainers import ContextWindows
+
+    steps = rollout.select("observation", "skill", "action", "timestep").clone()
+    reward = rollout.get(("next", "reward")).reshape(-1, 1)
+    steps.set("return_to_go", reward.flip(0).cumsum(0).flip(0))
+    steps.set("episode", torch.zeros(steps.shape[0], dtype=torch.long))
+    windows = ContextWindows(steps, policy.context_length, 1)[torch.arange(steps.shape[0])]
+    normalizer = policy.actor
+    model = normalizer.actor.module[0]
+    with torch.no_grad():
+        hidden = model.encoder(normalizer.normalize(windows))["hidden"][:, -1]
+    return hidden.numpy()
+
+
 def _tsne(cfg, root: Path, states: Mapping[str, list]) -> None:
     path = root / "tsne_skills.png"
     n = int(cfg["figures"]["tsne_episodes"])
     if path.exists() or n <= 0 or "test" not in cfg["methods"]:
         return
-    embeddings, skills, furniture = [], [], []
+    from torchrl_test.data.heuristics import HeuristicPolicy
+
+    policy = load_policy(root / "checkpoints" / f"test_seed{cfg['seeds'][0]}.pt")
+    embeddings, skills, furniture, source = [], [], [], []
     for f in cfg["furniture"]:
-        policy = load_policy(root / "checkpoints" / f"test_seed{cfg['seeds'][0]}.pt", record_keys=["hidden"])
-        for e in evaluate_policy(policy, f, states[f][:n], seed=cfg["eval"]["env_seed"], progress=False,
-                                 keep_keys=["hidden", "skill"]):
-            embeddings.append(e["rollout"]["hidden"].numpy())
-            skills.append(e["rollout"]["skill"].numpy())
-            furniture += [f] * e["rollout"].shape[0]
+        for name, actor in (("heuristic", HeuristicPolicy(f, seed=0)), ("test", policy)):
+            for e in evaluate_policy(actor, f, states[f][:n], seed=cfg["eval"]["env_seed"], progress=False,
+                                     keep_keys=["observation", "skill", "action", "timestep", ("next", "reward")]):
+                rollout = e["rollout"]
+                embeddings.append(skill_embeddings(policy, rollout))
+                skills.append(rollout["skill"].numpy())
+                furniture += [f] * rollout.shape[0]
+                source += [name] * rollout.shape[0]
     embeddings, skills = np.concatenate(embeddings), np.concatenate(skills)
-    np.savez(root / "tsne_skills.npz", embeddings=embeddings, skills=skills, furniture=np.asarray(furniture))
-    plot_tsne(tsne_embedding(embeddings, seed=0), skills, furniture, path)
+    np.savez(root / "tsne_skills.npz", embeddings=embeddings, skills=skills, furniture=np.asarray(furniture),
+             source=np.asarray(source))
+    plot_tsne(tsne_embedding(embeddings, seed=0), skills, furniture, path, source=source)
     _log(f"wrote {path}")
 
 

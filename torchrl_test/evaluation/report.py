@@ -125,22 +125,32 @@ def tsne_embedding(embeddings: np.ndarray, *, seed: int = 0, perplexity: float =
     return TSNE(2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(embeddings)
 
 
-def plot_tsne(points: np.ndarray, skills: np.ndarray, furniture: Sequence[str], path: str | Path) -> Path:
-    """Scatter of t-SNE ``points`` coloured by skill, one marker per furniture."""
+def plot_tsne(points: np.ndarray, skills: np.ndarray, furniture: Sequence[str], path: str | Path,
+              source: Sequence[str] | None = None) -> Path:
+    """Scatter of t-SNE ``points`` coloured by skill, one marker per furniture.
+
+    With ``source`` (the policy that produced each point), points of ``"test"`` rollouts are drawn
+    as black-edged crosses over the others.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     markers = {"square_table": "o", "stool": "^"}
-    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    fig, ax = plt.subplots(figsize=(6, 4.8))
     furniture = np.asarray(furniture)
+    source = np.asarray(source) if source is not None else np.full(len(points), "")
     for z, name in enumerate(SKILL_NAMES):
         for f in np.unique(furniture):
-            sel = (skills == z) & (furniture == f)
+            sel = (skills == z) & (furniture == f) & (source != "test")
             if sel.any():
                 ax.scatter(points[sel, 0], points[sel, 1], s=9, marker=markers.get(str(f), "s"), color=f"C{z}",
                            alpha=0.7, label=f"{name} ({str(f).replace('_', ' ')})")
+    own = source == "test"
+    if own.any():
+        ax.scatter(points[own, 0], points[own, 1], s=14, marker="x", c=[f"C{int(z)}" for z in skills[own]],
+                   linewidths=0.8, label="TEST's own rollouts")
     ax.set_title("t-SNE of TEST's skill-token embeddings")
     ax.set_xticks([])
     ax.set_yticks([])

@@ -66,3 +66,15 @@ def test_quickstart_end_to_end(tmp_path, capsys):
     assert "| Method (Square Table / Stool) | AR (↑) | ASR (↑) | AS (↓) |" in out
     assert [r["key"] for r in report["table1"]] == ["lstm_gmm", "test", "heuristic"]
     assert all("AS_stool" in r for r in report["table1"])
+
+
+def test_other_initial_states_are_reevaluated(tmp_path):
+    cfg = _tiny(tmp_path)
+    run_pipeline(cfg)
+    path = tmp_path / "results" / "eval" / "heuristic__square_table__seed0.json"
+    before = json.loads(path.read_text())
+    cfg["eval"] = {"episodes": 2}
+    run_pipeline(cfg)
+    after = json.loads(path.read_text())
+    assert len(before["episodes"]) == 1 and len(after["episodes"]) == 2
+    assert after["initial_states"][0] == before["initial_states"][0]

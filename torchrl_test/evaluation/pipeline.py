@@ -153,7 +153,12 @@ def _policy(method: str, root: Path, seed: int, furniture: str):
 def _evaluate(cfg, root, method, furniture, seed, states, noise_cm=0.0) -> None:
     path = _eval_path(root, method, furniture, seed, noise_cm)
     if path.exists():
-        return
+        done = json.loads(path.read_text())
+        recorded = done.get("initial_states")
+        if (recorded == json.loads(json.dumps(states)) if recorded is not None
+                else len(done["episodes"]) == len(states)):  # files of older versions: the count
+            return
+        _log(f"{path.name} was evaluated on other initial states: redoing it")
     start = time.perf_counter()
     # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
     env_seed = cfg["eval"]["env_seed"] + (1000 * seed if method == "heuristic" else 0)
@@ -163,7 +168,7 @@ def _evaluate(cfg, root, method, furniture, seed, states, noise_cm=0.0) -> None:
                                if cfg["progress"] else False)
     seconds = time.perf_counter() - start
     _write_json(path, {"method": method, "furniture": furniture, "seed": seed, "noise_cm": noise_cm,
-                       "seconds": seconds, "episodes": episodes})
+                       "seconds": seconds, "initial_states": states, "episodes": episodes})
     asr = np.mean([e["success"] for e in episodes])
     steps = np.mean([e["steps"] for e in episodes])
     _log(f"eval {method} {furniture} seed {seed} noise {noise_cm}cm: ASR {asr:.2f} AS {steps:.1f} ({seconds:.0f} s)")

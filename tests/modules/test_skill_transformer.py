@@ -79,7 +79,10 @@ def test_changing_a_future_step_never_changes_earlier_outputs(model, batch, key)
     if value.dtype == torch.long:
         value[:, t:] = (value[:, t:] + 1) % 5
     else:
-        value[:, t:] = value[:, t:] + torch.randn_like(value[:, t:])
+        # A seeded change of the input's own scale (reward-to-go is scaled down before its tokenizer).
+        scale = 1.0 / model.encoder.rtg_tokenizer.scale if key == "return_to_go" else 1.0
+        noise = torch.randn(value[:, t:].shape, generator=torch.Generator().manual_seed(0))
+        value[:, t:] = value[:, t:] + scale * noise
     out = _hidden(model, changed)
     torch.testing.assert_close(out[:, :t], base[:, :t], rtol=0, atol=1e-6)
     # step t's own observations and skill are visible at its skill token

@@ -306,6 +306,7 @@ def run_pipeline(cfg: Mapping) -> dict:
     root = Path(cfg["results_dir"])
     root.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
+    commit = _git_commit()  # the code this invocation runs
     t0 = time.perf_counter()
 
     learned = [m for m in cfg["methods"] if m in LEARNED_METHODS]
@@ -346,7 +347,7 @@ def run_pipeline(cfg: Mapping) -> dict:
     timings["total_s"] = time.perf_counter() - t0
     summary_path = root / "summary.json"
     previous = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    runs = previous.get("runs", []) + [{"commit": _git_commit(), "timings": timings, "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
+    runs = previous.get("runs", []) + [{"commit": commit, "timings": timings, "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
     _write_json(summary_path, {"config": cfg, "runs": runs, "references": report["references"]})
     print((root / "table1.md").read_text())
     if (root / "table2.md").exists():

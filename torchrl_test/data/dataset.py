@@ -59,7 +59,9 @@ __all__ = ["DatasetError", "SCHEMA_VERSION", "REQUIRED_KEYS", "FURNITURE_IDS", "
            "read_manifest", "load_dataset", "dataset_checksum", "DatasetWriter"]
 
 FORMAT = "torchrl_test.offline_dataset"
-SCHEMA_VERSION = 1
+#: Bumped whenever what a key means changes. 2: ``("observation", "vision")`` holds the target
+#: hole's pose where version 1 held the top's (a model trained on one cannot act on the other).
+SCHEMA_VERSION = 2
 MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"

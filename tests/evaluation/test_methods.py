@@ -134,3 +134,16 @@ def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_pa
     # the wrapped network sees standardized inputs: its GSA normalization was fitted on them
     net = policy.actor.actor.module[0]
     assert net.input_mean[:16].abs().max() < 1e-4
+
+
+def test_rollout_evaluator_plugs_into_the_evaluation_hook(steps, tmp_path):
+    from torchrl_test.evaluation import rollout_evaluator
+    from torchrl_test.trainers import EvaluationHook
+
+    policy = load_policy(train_method("lstm_gmm", steps, tmp_path / "l.pt", num_batches=1, batch_size=4,
+                                      model=TINY["lstm_gmm"]))
+    evaluate = rollout_evaluator(policy, num_episodes=1)
+    first = evaluate()
+    assert first["steps"] == 80.0 and first["success"] == 0.0
+    logged = EvaluationHook(evaluate, interval=1)()
+    assert logged["eval/return"] == pytest.approx(first["return"])  # same states, deterministic policy

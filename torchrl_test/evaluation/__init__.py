@@ -14,6 +14,7 @@ from torchrl_test.evaluation.harness import (
     check_furniture,
     evaluate_policy,
     initial_state_list,
+    rollout_evaluator,
 )
 from torchrl_test.evaluation.methods import (
     LEARNED_METHODS,
@@ -52,5 +53,6 @@ __all__ = [
     "mean_ci",
     "normalized_return",
     "read_checkpoint",
+    "rollout_evaluator",
     "train_method",
 ]

@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics
 from torchrl_test.evaluation.policy import make_eval_env
 
-__all__ = ["FURNITURE", "check_furniture", "evaluate_policy", "initial_state_list"]
+__all__ = ["FURNITURE", "check_furniture", "evaluate_policy", "initial_state_list", "rollout_evaluator"]
 
 #: Furniture of the tables: in distribution (the training data's) and zero-shot.
 FURNITURE = ("square_table", "stool")
@@ -91,3 +91,28 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
             iterator.set_postfix(success=f"{success / (i + 1):.2f}")
     env.close()
     return episodes
+
+
+def rollout_evaluator(policy: TensorDictModuleBase, furniture: str = "square_table", *, num_episodes: int = 5,
+                      state_seed: int = 1234, seed: int = 0, prefix: str = "") -> Callable[[], dict]:
+    """A zero-argument callable for :class:`~torchrl_test.trainers.EvaluationHook`: rollout metrics.
+
+    Each call rolls ``policy`` (e.g. a :class:`~torchrl_test.evaluation.HierarchicalPolicy` over the
+    model being trained) out from the same ``num_episodes`` seeded initial states and returns the
+    mean success, steps (failures at the cap) and return, keyed ``<prefix>success`` etc. (the hook
+    logs them under ``eval/``).
+
+    Examples:
+        >>> from torchrl_test.data.heuristics import HeuristicPolicy
+        >>> evaluate = rollout_evaluator(HeuristicPolicy("square_table"), num_episodes=1)
+        >>> sorted(evaluate())
+        ['return', 'steps', 'success']
+    """
+    states = initial_state_list(furniture, num_episodes, state_seed)
+
+    def evaluate() -> dict:
+        episodes = evaluate_policy(policy, furniture, states, seed=seed, progress=False)
+        return {f"{prefix}{name}": sum(e[name] for e in episodes) / len(episodes)
+                for name in ("success", "steps", "return")}
+
+    return evaluate

@@ -328,7 +328,9 @@ def run_pipeline(cfg: Mapping) -> dict:
     t1 = time.perf_counter()
     e = cfg["eval"]
     states = {f: initial_state_list(f, e["episodes"], e["state_seed"]) for f in cfg["furniture"]}
-    for m in cfg["methods"]:
+    # the heuristic first (AR's reference), then TEST, then the others: a partial run reports early
+    order = sorted(cfg["methods"], key=lambda m: (m != "heuristic", m != "test"))
+    for m in order:
         for f in cfg["furniture"]:
             for s in cfg["seeds"]:
                 _evaluate(cfg, root, m, f, s, states[f])

@@ -147,3 +147,15 @@ def test_rollout_evaluator_plugs_into_the_evaluation_hook(steps, tmp_path):
     assert first["steps"] == 80.0 and first["success"] == 0.0
     logged = EvaluationHook(evaluate, interval=1)()
     assert logged["eval/return"] == pytest.approx(first["return"])  # same states, deterministic policy
+
+
+def test_checkpoint_of_another_dataset_schema(steps, tmp_path):
+    from torchrl_test.data.dataset import SCHEMA_VERSION
+
+    old = train_method("lstm_gmm", steps, tmp_path / "old.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"],
+                       dataset_schema=SCHEMA_VERSION - 1)
+    with pytest.raises(LayoutError, match="schema version"):
+        load_policy(old)
+    ok = train_method("lstm_gmm", steps, tmp_path / "ok.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"],
+                      dataset_schema=SCHEMA_VERSION)
+    assert load_policy(ok).context_length == 10

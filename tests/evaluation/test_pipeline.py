@@ -78,3 +78,17 @@ def test_other_initial_states_are_reevaluated(tmp_path):
     after = json.loads(path.read_text())
     assert len(before["episodes"]) == 1 and len(after["episodes"]) == 2
     assert after["initial_states"][0] == before["initial_states"][0]
+
+
+def test_dataset_of_an_old_schema_is_a_clear_error(tmp_path):
+    from torchrl_test.data.dataset import DatasetError
+
+    cfg = _tiny(tmp_path)
+    run_pipeline(cfg)
+    manifest = tmp_path / "data" / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m["schema_version"] -= 1
+    manifest.write_text(json.dumps(m))
+    cfg["results_dir"] = str(tmp_path / "other")
+    with pytest.raises(DatasetError, match="schema version"):
+        run_pipeline(cfg)

@@ -162,12 +162,15 @@ def _build(method: str, example: TensorDictBase, build: Mapping, context_length:
 
 def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: int = 0, num_batches: int = 1000,
                  batch_size: int = 32, context_length: int = 10, lr: float = 3e-4, warmup_steps: int = 50,
-                 model: Mapping | None = None, target_quantile: float = 0.9, progress: bool = False) -> Path:
+                 model: Mapping | None = None, target_quantile: float = 0.9, progress: bool = False,
+                 dataset_schema: int | None = None) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
     LSTM+GMM: ``hidden_size``, ``num_layers``, ``num_modes``; BC+GSA: ``num_clusters``, ``hidden``)
-    and ``modalities``. Same ``seed``, same weights and batches. Returns ``path``.
+    and ``modalities``. ``dataset_schema`` (the dataset's schema version, recorded in the
+    checkpoint) lets :func:`load_policy` refuse the checkpoint once the cell's observations mean
+    something else. Same ``seed``, same weights and batches. Returns ``path``.
     """
     check_method(method)
     if steps.batch_dims != 1:
@@ -209,6 +212,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "seconds": seconds, "final": final},
         "state_dict": net.state_dict(),
         "observation_stats": stats,
+        "dataset_schema": dataset_schema,
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(checkpoint, tmp)
@@ -262,6 +266,12 @@ def load_policy(path: str | Path, *, env=None, target_return: float | None = Non
     outputs copied to the env's tensordict at each step (e.g. ``["hidden"]`` for the t-SNE).
     """
     ckpt = read_checkpoint(path)
+    from torchrl_test.data.dataset import SCHEMA_VERSION
+
+    schema = ckpt.get("dataset_schema")
+    if schema is not None and schema != SCHEMA_VERSION:
+        raise LayoutError(f"checkpoint {path} was trained on a dataset of schema version {schema}; the cell's "
+                          f"observations now follow version {SCHEMA_VERSION} (their meaning changed): retrain it")
     if env is not None:
         check_layout(ckpt["layout"], env_layout(env), source=f"checkpoint {path}")
     example_fields = {("observation", m): torch.zeros(2, *s) for m, s in ckpt["layout"].items()}

@@ -127,14 +127,21 @@ def _dataset_steps(cfg: Mapping):
     d = cfg["dataset"]
     path = Path(d["path"])
     if (path / "manifest.json").exists():
-        try:
+        from torchrl_test.data.dataset import read_manifest
+
+        if read_manifest(path)["status"] == "complete":  # raises on another schema version
             return load_dataset(path, verify=False)[:]
-        except Exception as err:  # unfinished: collect_dataset resumes it
-            _log(f"dataset {path}: {err}; collecting")
+        _log(f"dataset {path} is unfinished: resuming its collection")
     _log(f"collecting the dataset into {path}")
     kwargs = {"num_segments": d.get("num_segments")} if d.get("num_episodes") is None else {"num_episodes": d["num_episodes"]}
     rb = collect_dataset(path, seed=d["seed"], num_workers=d["num_workers"], progress=cfg["progress"], **kwargs)
     return rb[:]
+
+
+def _dataset_schema(cfg: Mapping) -> int:
+    from torchrl_test.data.dataset import read_manifest
+
+    return int(read_manifest(cfg["dataset"]["path"])["schema_version"])
 
 
 def _eval_path(root: Path, method: str, furniture: str, seed: int, noise_cm: float = 0.0) -> Path:
@@ -321,7 +328,8 @@ def run_pipeline(cfg: Mapping) -> dict:
             train_method(m, steps, root / "checkpoints" / f"{m}_seed{s}.pt", seed=s, num_batches=t["num_batches"],
                          batch_size=t["batch_size"], context_length=t["context_length"], lr=t["lr"],
                          warmup_steps=t["warmup_steps"], model=cfg["models"].get(m, {}),
-                         target_quantile=t["target_quantile"], progress=cfg["progress"])
+                         target_quantile=t["target_quantile"], progress=cfg["progress"],
+                         dataset_schema=_dataset_schema(cfg))
             _log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
     timings["train_s"] = time.perf_counter() - t0 - timings.get("dataset_s", 0.0)
 

@@ -125,6 +125,18 @@ def tsne_embedding(embeddings: np.ndarray, *, seed: int = 0, perplexity: float =
     return TSNE(2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(embeddings)
 
 
+def _save_figure(fig, path: str | Path) -> Path:
+    """Write ``fig`` to ``path`` (parents created) and free it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
 def plot_tsne(points: np.ndarray, skills: np.ndarray, furniture: Sequence[str], path: str | Path,
               source: Sequence[str] | None = None) -> Path:
     """Scatter of t-SNE ``points`` coloured by skill, one marker per furniture.
@@ -155,12 +167,7 @@ def plot_tsne(points: np.ndarray, skills: np.ndarray, furniture: Sequence[str], 
     ax.set_xticks([])
     ax.set_yticks([])
     ax.legend(fontsize=6, ncol=2, markerscale=1.5)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def barplot_steps_per_skill(rows: Sequence[Mapping], path: str | Path, furniture: str = "square_table") -> Path:
@@ -183,12 +190,7 @@ def barplot_steps_per_skill(rows: Sequence[Mapping], path: str | Path, furniture
     ax.set_ylabel("average steps (↓)")
     ax.set_title(f"Average steps per skill ({furniture.replace('_', ' ')})")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def markdown_to_rst(markdown: str, caption: str = "") -> str:

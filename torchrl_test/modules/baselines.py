@@ -34,6 +34,8 @@ from torch import distributions as D
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
+from torchrl_test.modules.skill_transformer import observation_shapes as _observation_shapes
+
 __all__ = ["GMM", "GSAPolicyNet", "LSTMGMMNet", "observation_shapes"]
 
 DEFAULT_MODALITIES = ("proprio", "vision", "tactile")
@@ -41,17 +43,9 @@ DEFAULT_MODALITIES = ("proprio", "vision", "tactile")
 
 def observation_shapes(example: TensorDictBase, modalities: Sequence[str] | None = None,
                        observation_key: str = "observation") -> dict[str, tuple[int, ...]]:
-    """Per-step feature shape of each modality present in ``example`` (batch dims stripped)."""
-    observations = example.get(observation_key)
-    if modalities is None:
-        modalities = [m for m in DEFAULT_MODALITIES if m in observations.keys()]
-    shapes = {}
-    for name in modalities:
-        value = observations.get(name, None)
-        if value is None:
-            raise KeyError(f"example has no entry {(observation_key, name)!r} for modality {name!r}")
-        shapes[name] = tuple(value.shape[example.batch_dims:])
-    return shapes
+    """Per-step feature shape of each modality present in ``example`` (batch dims stripped); the
+    baselines default to :data:`DEFAULT_MODALITIES` (no pixels)."""
+    return _observation_shapes(example, modalities, observation_key, candidates=DEFAULT_MODALITIES)
 
 
 def _flat_features(td: TensorDictBase, keys: Mapping[str, NestedKey], shapes: Mapping[str, tuple]) -> torch.Tensor:

@@ -52,6 +52,25 @@ DEFAULT_MODALITIES = ("proprio", "vision", "tactile", "pixels")
 DISTRIBUTIONS = {"normal": IndependentNormal, "tanh_normal": TanhNormal}
 
 
+def observation_shapes(example: TensorDictBase, modalities: Sequence[str] | None = None,
+                       observation_key: NestedKey = "observation", *,
+                       candidates: Sequence[str] = DEFAULT_MODALITIES) -> dict[str, tuple[int, ...]]:
+    """Per-step feature shape of each modality in ``example`` (batch dims stripped).
+
+    Without ``modalities``, those of ``candidates`` present under ``observation_key``.
+    """
+    observations = example.get(observation_key)
+    if modalities is None:
+        modalities = [m for m in candidates if m in observations.keys()]
+    shapes = {}
+    for name in modalities:
+        value = observations.get(name, None)
+        if value is None:
+            raise KeyError(f"example has no entry {(observation_key, name)!r} for modality {name!r}")
+        shapes[name] = tuple(value.shape[example.batch_dims:])
+    return shapes
+
+
 def resolve_device(device: str | torch.device | None) -> torch.device:
     """``"auto"`` (or None) -> CUDA when available, else CPU; anything else -> ``torch.device``."""
     if device is None or device == "auto":
@@ -411,16 +430,8 @@ class TESTModel(TensorDictSequential):
         keyword arguments go to :class:`SkillTransformer`; the same ``seed`` gives the same
         weights. ``device="auto"`` picks CUDA when available.
         """
-        nbatch = example.batch_dims
-        observations = example.get(observation_key)
-        if modalities is None:
-            modalities = [m for m in DEFAULT_MODALITIES if m in observations.keys()]
-        feature_shapes = {}
-        for name in modalities:
-            value = observations.get(name, None)
-            if value is None:
-                raise KeyError(f"example has no entry {(observation_key, name)!r} to size modality {name!r}")
-            feature_shapes[name] = tuple(value.shape[nbatch:])
+        feature_shapes = observation_shapes(example, modalities, observation_key)
+        modalities = list(feature_shapes)
         action_key = encoder_kwargs.get("action_key", "action")
         action_dim = example.get(action_key).shape[-1]
         encoder_kwargs.setdefault("modality_keys", {m: (observation_key, m) for m in modalities})

@@ -77,6 +77,7 @@ def train(cfg: DictConfig):
         lambda_init=cfg.loss.lambda_init,
         learn_lambda=cfg.loss.learn_lambda,
         target_entropy=target_entropy if target_entropy == "auto" else float(target_entropy),
+        beta=cfg.loss.beta,
         functional=cfg.loss.functional,
     ).to(device)
 

@@ -36,6 +36,7 @@ loss:
   lambda_init: 0.01          # entropy weight lambda
   learn_lambda: false
   target_entropy: auto       # auto = -action_dim
+  beta: 0.5                  # beta-NLL: per-dimension likelihood weighted by the detached variance^beta
   label_smoothing: 0.0
   functional: true
 

@@ -136,6 +136,24 @@ def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_pa
     assert net.input_mean[:16].abs().max() < 1e-4
 
 
+def test_taxel_grids_are_standardized_per_channel(steps):
+    from torchrl_test.evaluation.methods import observation_stats
+
+    stats = observation_stats(steps, ["proprio", "tactile"])
+    tactile = steps["observation", "tactile"]  # [N, pads, channels, rows, cols]
+    assert stats["proprio"]["loc"].shape == (16,)
+    assert stats["tactile"]["loc"].shape == (1, tactile.shape[2], 1, 1)
+    depth = tactile[:, :, 0]
+    torch.testing.assert_close(stats["tactile"]["loc"][0, 0, 0, 0], depth.mean())
+    torch.testing.assert_close(stats["tactile"]["scale"][0, 0, 0, 0], depth.std().clamp_min(1e-3))
+
+
+def test_checkpoint_records_the_beta_of_its_loss(steps, tmp_path):
+    path = train_method("test", steps, tmp_path / "t.pt", num_batches=1, batch_size=4, context_length=5,
+                        model=TINY["test"], beta=0.25)
+    assert read_checkpoint(path)["train"]["beta"] == 0.25
+
+
 def test_rollout_evaluator_plugs_into_the_evaluation_hook(steps, tmp_path):
     from torchrl_test.evaluation import rollout_evaluator
     from torchrl_test.trainers import EvaluationHook

@@ -184,6 +184,15 @@ def test_wrong_shapes_name_the_key(model, batch):
         model(bad)
 
 
+def test_skill_and_timestep_tables_start_at_the_scale_of_the_observation_tokens(batch):
+    # An N(0, 1) timestep table (PyTorch's default) swamps the observation tokens: the model then
+    # fits each timestep's mean action and ignores what it sees.
+    enc = TESTModel.from_example(batch, **SMALL).encoder
+    proprio = enc.tokenizers["proprio"](batch["observation", "proprio"]).detach()
+    for table in (enc.timestep_embedding, enc.skill_tokenizer):
+        assert table.weight.std() < 0.05 < proprio.std()
+
+
 def test_same_seed_same_weights(batch):
     a, b = TESTModel.from_example(batch, **SMALL), TESTModel.from_example(batch, **SMALL)
     c = TESTModel.from_example(batch, **{**SMALL, "seed": 1})

@@ -308,3 +308,38 @@ def test_out_keys_describe_the_output(kind, batch, extra):
     loss = make(kind, batch, **extra)
     assert set(loss(batch).keys()) == set(loss.out_keys)
     assert set(loss.in_keys) >= {loss.tensor_keys.mask}
+
+
+def _diag_actor(linear, scale):
+    net = TensorDictModule(linear, in_keys=["obs"], out_keys=["loc"])
+    fixed = TensorDictModule(lambda loc: torch.full_like(loc, scale), in_keys=["loc"], out_keys=["scale"])
+    return ProbabilisticActor(TensorDictSequential(net, fixed), in_keys=["loc", "scale"],
+                              distribution_class=IndependentNormal)
+
+
+def test_beta_nll_gives_every_mean_a_squared_error_gradient():
+    td = TensorDict(obs=torch.randn(8, 4, 3), action=torch.randn(8, 4, 2), batch_size=[8, 4])
+    grads = {}
+    for beta in (0.0, 1.0):
+        for scale in (0.1, 1.0):
+            torch.manual_seed(0)
+            linear = torch.nn.Linear(3, 2)
+            loss = TEPOLoss(_diag_actor(linear, scale), beta=beta, lambda_init=0.0, functional=False)
+            loss(td)["loss_nll"].backward()
+            grads[beta, scale] = linear.weight.grad.clone()
+    # plain likelihood: the mean's gradient scales with 1 / sigma^2; beta = 1: it does not depend on sigma
+    torch.testing.assert_close(grads[0.0, 0.1], 100 * grads[0.0, 1.0])
+    torch.testing.assert_close(grads[1.0, 0.1], grads[1.0, 1.0])
+    torch.testing.assert_close(grads[1.0, 1.0], grads[0.0, 1.0])  # sigma = 1: the same loss
+
+
+def test_beta_nll_needs_a_diagonal_gaussian(batch):
+    model = test_model(batch)
+    with pytest.raises(ValueError, match="beta must lie in"):
+        TEPOLoss(model.make_actor(ensemble=True), beta=2.0)
+    full = TESTModel.from_example(batch, seed=0, covariance="full", **SMALL)
+    loss = TEPOLoss(full.make_actor(ensemble=True), beta=0.5)
+    with pytest.raises(ValueError, match="diagonal Gaussian"):
+        loss(batch)
+    out = make("test", batch, beta=0.5)(batch)  # the TEST ensemble is diagonal by default
+    assert torch.isfinite(out["loss_nll"]) and out["loss_nll"].requires_grad

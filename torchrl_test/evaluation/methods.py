@@ -65,12 +65,29 @@ class LayoutError(ValueError):
     """A checkpoint's observation layout differs from the env's."""
 
 
+#: Feature rank -> the feature dimension that holds channels: images (C, H, W) and taxel grids
+#: (pads, C, rows, cols) are standardized per channel, vectors per element.
+_CHANNEL_DIM = {3: 0, 4: 1}
+
+
 def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation") -> dict:
-    """Per-element mean and standard deviation (floored at 1e-3) of each modality over flat steps."""
+    """Mean and standard deviation (floored at 1e-3) of each modality over flat ``[N]`` steps.
+
+    Vectors get per-element statistics. Images and taxel grids get per-channel ones, broadcast
+    over the other feature dimensions: a taxel that is almost always untouched would otherwise get
+    a tiny scale, and its rare contacts would enter the network at dozens of standard deviations.
+    """
     stats = {}
     for m in modalities:
         x = steps.get((observation_key, m)).float()
-        stats[m] = {"loc": x.mean(0), "scale": x.std(0).clamp_min(1e-3)}
+        rank = x.ndim - 1
+        if rank in _CHANNEL_DIM:
+            keep = 1 + _CHANNEL_DIM[rank]
+            dims = [d for d in range(x.ndim) if d != keep]
+            loc, scale = x.mean(dims, keepdim=True)[0], x.std(dims, keepdim=True)[0]
+        else:
+            loc, scale = x.mean(0), x.std(0)
+        stats[m] = {"loc": loc, "scale": scale.clamp_min(1e-3)}
     return stats
 
 
@@ -139,15 +156,19 @@ def _modalities(method: str, model: Mapping) -> list[str]:
     return modalities
 
 
-def _build(method: str, example: TensorDictBase, build: Mapping, context_length: int, seed: int):
-    """(network, actor for the loss, loss, policy keyword arguments) of a learned method."""
+def _build(method: str, example: TensorDictBase, build: Mapping, context_length: int, seed: int, beta: float = 0.0):
+    """(network, actor for the loss, loss, policy keyword arguments) of a learned method.
+
+    ``beta`` is the beta-NLL weight of the methods with a diagonal Gaussian policy (the TEST
+    variants and BC+GSA); LSTM+GMM keeps its mixture's plain likelihood.
+    """
     kwargs = dict(build)
     modalities = kwargs.pop("modalities")
     if method.startswith("test"):
         kwargs = {**_TEST_DEFAULTS, **kwargs}
         net = TESTModel.from_example(example, modalities=modalities, context_length=context_length, seed=seed, **kwargs)
         no_stm = method == "test_wo_stm"
-        loss = TESTLoss(net.make_actor(ensemble=True), stm_coef=0.0 if no_stm else 1.0)
+        loss = TESTLoss(net.make_actor(ensemble=True), stm_coef=0.0 if no_stm else 1.0, beta=beta)
         policy_kwargs = dict(skill_source="chain" if no_stm else "stm", condition_on_skill=not no_stm)
         return net, net.make_actor(), loss, policy_kwargs
     if method == "lstm_gmm":
@@ -157,18 +178,21 @@ def _build(method: str, example: TensorDictBase, build: Mapping, context_length:
     else:
         raise ValueError(f"method {method!r} is not trained (learned methods: {list(LEARNED_METHODS)})")
     actor = net.make_actor()
-    return net, actor, BCLoss(actor), dict(skill_source="chain", condition_on_skill=False)
+    loss = BCLoss(actor, beta=beta if method == "bc_gsa" else 0.0)
+    return net, actor, loss, dict(skill_source="chain", condition_on_skill=False)
 
 
 def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: int = 0, num_batches: int = 1000,
                  batch_size: int = 32, context_length: int = 10, lr: float = 3e-4, warmup_steps: int = 50,
-                 model: Mapping | None = None, target_quantile: float = 0.9, progress: bool = False,
-                 dataset_schema: int | None = None) -> Path:
+                 model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
+                 progress: bool = False, dataset_schema: int | None = None) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
     LSTM+GMM: ``hidden_size``, ``num_layers``, ``num_modes``; BC+GSA: ``num_clusters``, ``hidden``)
-    and ``modalities``. ``dataset_schema`` (the dataset's schema version, recorded in the
+    and ``modalities``. ``beta`` is the beta-NLL weight of the diagonal-Gaussian policies (see
+    :class:`~torchrl_test.objectives.TEPOLoss`: with the plain likelihood the cell's small, hard
+    dimensions, such as the pick's sideways approach, are never fitted). ``dataset_schema`` (the dataset's schema version, recorded in the
     checkpoint) lets :func:`load_policy` refuse the checkpoint once the cell's observations mean
     something else. Same ``seed``, same weights and batches. Returns ``path``.
     """
@@ -184,7 +208,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     stats = observation_stats(steps, build["modalities"])
     steps = ObservationNormalizer(_Identity(), stats).normalize(steps)
     torch.manual_seed(seed)
-    net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed)
+    net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed, beta)
     if isinstance(net, GSAPolicyNet):
         net.fit_abstraction(steps, seed=seed)
     windows = ContextWindows(steps, context_length, batch_size)
@@ -209,7 +233,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "context_length": int(context_length),
         "target_return": target_return_of(steps, target_quantile),
         "policy": policy_kwargs,
-        "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "seconds": seconds, "final": final},
+        "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "beta": float(beta),
+                  "seconds": seconds, "final": final},
         "state_dict": net.state_dict(),
         "observation_stats": stats,
         "dataset_schema": dataset_schema,

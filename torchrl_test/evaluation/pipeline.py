@@ -69,7 +69,7 @@ _DEFAULTS = {
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
     "train": {"num_batches": 2000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
-              "target_quantile": 0.9},
+              "target_quantile": 0.9, "beta": 0.5},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -328,7 +328,7 @@ def run_pipeline(cfg: Mapping) -> dict:
             train_method(m, steps, root / "checkpoints" / f"{m}_seed{s}.pt", seed=s, num_batches=t["num_batches"],
                          batch_size=t["batch_size"], context_length=t["context_length"], lr=t["lr"],
                          warmup_steps=t["warmup_steps"], model=cfg["models"].get(m, {}),
-                         target_quantile=t["target_quantile"], progress=cfg["progress"],
+                         target_quantile=t["target_quantile"], beta=t["beta"], progress=cfg["progress"],
                          dataset_schema=_dataset_schema(cfg))
             _log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
     timings["train_s"] = time.perf_counter() - t0 - timings.get("dataset_s", 0.0)

@@ -50,6 +50,8 @@ __all__ = ["SkillTransformer", "TESTModel", "HeadModule", "DEFAULT_MODALITIES", 
 
 DEFAULT_MODALITIES = ("proprio", "vision", "tactile", "pixels")
 DISTRIBUTIONS = {"normal": IndependentNormal, "tanh_normal": TanhNormal}
+#: Standard deviation of the skill and timestep embedding tables at initialisation.
+EMBEDDING_INIT_STD = 0.02
 
 
 def observation_shapes(example: TensorDictBase, modalities: Sequence[str] | None = None,
@@ -196,6 +198,11 @@ class SkillTransformer(TensorDictModuleBase):
         self.action_tokenizer = VectorTokenizer(self.action_dim, embed_dim)
         self.timestep_embedding = nn.Embedding(max_timestep, embed_dim)
         self.token_type = nn.Parameter(torch.zeros(self.tokens_per_step, embed_dim))
+        # GPT-2 scale, as the backbone's own tables. At PyTorch's N(0, 1) default the timestep table
+        # dwarfs the observation tokens and the model fits each timestep's mean action instead of
+        # reading the observations (on the cell's data: pick-x R^2 0.0 against 0.44 at this scale).
+        for table in (self.skill_tokenizer, self.timestep_embedding):
+            nn.init.normal_(table.weight, std=EMBEDDING_INIT_STD)
         self.backbone = CausalTransformer(
             embed_dim, num_layers, num_heads, dropout, max_tokens=self.context_length * self.tokens_per_step
         )

@@ -17,6 +17,7 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 
 from torchrl_test.objectives.common import SequenceLossBase
+from torchrl_test.objectives.tepo import action_terms
 
 __all__ = ["BCLoss"]
 
@@ -30,6 +31,9 @@ class BCLoss(SequenceLossBase):
             :class:`~torchrl_test.modules.baselines.LSTMGMMNet`).
 
     Keyword Args:
+        beta: beta-NLL weight of a diagonal Gaussian actor (see
+            :class:`~torchrl_test.objectives.TEPOLoss`); ``0`` is the plain likelihood, the only
+            choice for a mixture.
         reduction: ``"mean"`` (over real steps), ``"sum"`` or ``"none"``.
         functional: hold the actor's parameters functionally.
 
@@ -69,9 +73,12 @@ class BCLoss(SequenceLossBase):
     actor_network_params: TensorDictBase
     target_actor_network_params: TensorDictBase
 
-    def __init__(self, actor_network: ProbabilisticTensorDictSequential, *, reduction: str | None = None,
-                 functional: bool = True) -> None:
+    def __init__(self, actor_network: ProbabilisticTensorDictSequential, *, beta: float = 0.0,
+                 reduction: str | None = None, functional: bool = True) -> None:
         super().__init__()
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta must lie in [0, 1], got {beta}")
+        self.beta = float(beta)
         if not hasattr(actor_network, "get_dist"):
             raise TypeError(f"BCLoss needs a probabilistic actor with get_dist, got {type(actor_network).__name__}")
         self._register_network(actor_network, "actor_network", functional)
@@ -93,7 +100,10 @@ class BCLoss(SequenceLossBase):
         tensordict = tensordict.copy()
         with self._network("actor_network"):
             dist = self.actor_network.get_dist(tensordict)
-        nll = -dist.log_prob(action)
+        if self.beta > 0:  # beta-NLL over a diagonal Gaussian, as in TEPOLoss
+            nll = -action_terms(dist, action, tensordict.batch_dims, beta=self.beta)[0]
+        else:
+            nll = -dist.log_prob(action)
         if nll.shape != tensordict.batch_size:
             raise ValueError(f"BCLoss: log_prob has shape {tuple(nll.shape)}, expected the batch shape "
                              f"{tuple(tensordict.batch_size)} (use a distribution over the whole action vector)")

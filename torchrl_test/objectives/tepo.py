@@ -1,7 +1,9 @@
 """The Tactile Ensemble Policy Optimization loss (the paper's eq. nll).
 
 ``L_TEPO = E[-log pi_phi(a | c, z) - lambda H[pi_phi(. | c, z)]]``, with ``lambda`` fixed or
-learned towards a target entropy.
+learned towards a target entropy. With ``beta > 0`` the likelihood term is the beta-NLL of Seitzer
+et al. (2022): each action dimension's negative log-likelihood is weighted by its (detached)
+variance to the power ``beta``.
 
 Examples:
     >>> import torch
@@ -27,13 +29,20 @@ from torchrl_test.objectives.common import EntropyWeight, SequenceLossBase
 __all__ = ["TEPOLoss", "action_terms"]
 
 
-def action_terms(dist: D.Distribution, target: torch.Tensor, batch_dims: int, entropy_samples: int = 1):
+def action_terms(dist: D.Distribution, target: torch.Tensor, batch_dims: int, entropy_samples: int = 1,
+                 beta: float = 0.0):
     """Per-position ``(log_prob, entropy)`` of ``target`` under ``dist``, averaged over ensemble dims.
 
     ``dist`` may carry extra batch dimensions after the first ``batch_dims`` (ensemble members):
     the target is broadcast over them and both terms are averaged, so every member is trained by
     its own likelihood. Distributions without a closed-form entropy (e.g.
     :class:`~torchrl.modules.TanhNormal`) get a reparametrised Monte-Carlo estimate.
+
+    ``beta > 0`` returns the beta-weighted log-likelihood instead: the sum over action dimensions
+    of ``sigma_d^(2 beta) log N(a_d; mu_d, sigma_d)`` with ``sigma`` detached. Plain likelihood
+    lets a dimension that is hard to fit keep a large ``sigma`` and with it a vanishing gradient
+    on its mean (``(mu - a) / sigma^2``) while the easy dimensions take the capacity; ``beta = 1``
+    gives every mean the gradient of a squared error. Needs a diagonal Gaussian.
     """
     extra = len(dist.batch_shape) - batch_dims
     if extra < 0:
@@ -49,7 +58,14 @@ def action_terms(dist: D.Distribution, target: torch.Tensor, batch_dims: int, en
         target = target.unsqueeze(batch_dims)
     if event_dims and not torch.is_floating_point(target):
         target = target.to(torch.get_default_dtype())
-    log_prob = dist.log_prob(target)
+    if beta > 0:
+        normal = dist.base_dist if isinstance(dist, D.Independent) else None
+        if not isinstance(normal, D.Normal) or event_dims != 1:
+            raise ValueError(f"beta > 0 needs a diagonal Gaussian (Independent(Normal)), got {type(dist).__name__}")
+        weight = normal.scale.detach().pow(2 * beta)
+        log_prob = (weight * normal.log_prob(target)).sum(-1)
+    else:
+        log_prob = dist.log_prob(target)
     try:
         entropy = dist.entropy()
     except NotImplementedError:
@@ -78,6 +94,10 @@ class TEPOLoss(SequenceLossBase):
         target_entropy: the entropy target; ``"auto"`` is ``-action_dim`` (read from the batch).
         min_lambda, max_lambda: optional clamp of a learned lambda.
         entropy_samples: Monte-Carlo samples for distributions without a closed-form entropy.
+        beta: weight the likelihood per action dimension by the detached variance to this power
+            (beta-NLL, Seitzer et al. 2022; ``0`` is the plain likelihood, ``0.5`` their default;
+            diagonal Gaussians only). Actions whose dimensions differ in scale or in how hard
+            they are to predict need it: see :func:`action_terms`.
         reduction: ``"mean"`` (over real steps), ``"sum"`` or ``"none"`` (``[B, H]``).
         functional: hold the actor's parameters functionally (TorchRL's default) or use it as-is.
 
@@ -128,10 +148,14 @@ class TEPOLoss(SequenceLossBase):
         min_lambda: float | None = None,
         max_lambda: float | None = None,
         entropy_samples: int = 1,
+        beta: float = 0.0,
         reduction: str | None = None,
         functional: bool = True,
     ) -> None:
         super().__init__()
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta must lie in [0, 1], got {beta}")
+        self.beta = float(beta)
         if not hasattr(actor_network, "get_dist"):
             raise TypeError(f"TEPOLoss needs a probabilistic actor with get_dist, got {type(actor_network).__name__}")
         self._register_network(actor_network, "actor_network", functional)
@@ -164,7 +188,7 @@ class TEPOLoss(SequenceLossBase):
         target = self._target(tensordict, self.tensor_keys.action)
         if self._auto_target and self.lambda_weight.learn:
             self.lambda_weight.target_entropy.fill_(-float(target.shape[-1]))
-        log_prob, entropy = action_terms(dist, target, tensordict.batch_dims, self.entropy_samples)
+        log_prob, entropy = action_terms(dist, target, tensordict.batch_dims, self.entropy_samples, self.beta)
         mask = self._mask(tensordict, log_prob.shape)
         lam = self.lambda_weight.value
         out = {

@@ -72,6 +72,19 @@ def test_released_leg_does_not_unscrew(table_cell):
     assert abs(cell.thread_depth - settled) < 5e-5
 
 
+@pytest.mark.parametrize("direction", [-1, 1])
+def test_pushing_or_pulling_an_engaged_leg_does_not_drive_the_thread(table_cell, direction):
+    # A coarse thread is self-locking: only a turn advances it (a learned policy once screwed the
+    # leg home by pushing straight down, with the tool never turning).
+    cell = table_cell
+    engage(cell)
+    twist(cell, -45)
+    start = cell.thread_depth
+    for _ in range(5):
+        cell.move(cell.tcp_pos + [0, 0, direction * 0.02], cell.tcp_quat, 0.3)
+    assert abs(cell.thread_depth - start) < 5e-4
+
+
 def test_misaligned_insertion_does_not_engage(table_cell):
     cell = table_cell
     grasp_leg(cell)

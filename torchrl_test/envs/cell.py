@@ -44,6 +44,8 @@ _BADQPOS, _BADQVEL, _BADQACC = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoc
                                 int(mujoco.mjtWarning.mjWARN_BADQACC))
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                         mujoco.mjtWarning.mjWARN_BADQACC)
+# How far the slide may lead or lag its hinge on the helix (its normal error is about 20 um).
+_HELIX_SLACK = 2e-4
 
 
 def _norm(v) -> float:
@@ -75,6 +77,7 @@ class CellConfig:
     reach_angle_tolerance: float = math.radians(3.0)
     engage_lateral_tolerance: float = 0.0015
     engage_angle_tolerance: float = math.radians(5.0)
+    thread_friction: float = 0.3
     safety: dict = field(default_factory=dict)
 
 
@@ -121,6 +124,14 @@ class AssemblyCell:
         joint = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)  # noqa: E731
         self.slide_qadr = int(m.jnt_qposadr[joint(n.thread_slide)])
         self.hinge_qadr = int(m.jnt_qposadr[joint(n.thread_hinge)])
+        self._hinge_dof = int(m.jnt_dofadr[joint(n.thread_hinge)])
+        self._slide_dof = int(m.jnt_dofadr[joint(n.thread_slide)])
+        self._hinge_friction = float(m.dof_frictionloss[self._hinge_dof])
+        self._helix_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "thread_helix")
+        # Self-locking needs friction torque mu * r * F to outgrow the helix's F * pitch / 2 pi.
+        if self.config.thread_friction * self.spec.thread_radius <= self.spec.thread_pitch / (2 * math.pi):
+            raise ValueError(f"thread_friction={self.config.thread_friction} does not lock a thread of pitch "
+                             f"{self.spec.thread_pitch} m and radius {self.spec.thread_radius} m")
         self.leg_qadr = int(m.jnt_qposadr[joint("leg_free")])
         self.finger_qadr = [int(m.jnt_qposadr[joint(j)]) for j in n.finger_joints]
         self.finger_act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in n.finger_actuators]
@@ -213,6 +224,7 @@ class AssemblyCell:
         d.mocap_pos[self.rack_mocap] = [rack_xy[0], rack_xy[1], 0.0]
         d.mocap_quat[self.rack_mocap] = [1, 0, 0, 0]
         d.eq_active[self.weld_eq] = 0
+        m.dof_frictionloss[self._hinge_dof] = self._hinge_friction
         m.geom_contype[self.ledge_geom] = 1
         m.geom_conaffinity[self.ledge_geom] = 1
         leg = d.qpos[self.leg_qadr : self.leg_qadr + 7]
@@ -266,6 +278,31 @@ class AssemblyCell:
     def _physics_tick(self) -> None:
         mujoco.mj_step(self.model, self.data, self._substeps)
         self._update_thread()
+        if self.data.eq_active[self.weld_eq]:
+            self._lock_thread()
+
+    def _lock_thread(self) -> None:
+        """Make the engaged thread self-locking: only a turn of the leg advances it.
+
+        The helix (a slide coupled to a hinge by a soft equality) is back-drivable: pushing the
+        held leg down turns it in the fingers, or, against friction, stretches the helix by
+        millimetres, and either screws the leg in without a turn of the tool. A real coarse thread
+        is self-locking because its friction torque ``mu * r * F`` grows with the axial load ``F``
+        faster than the torque the lead turns the load into, ``F * pitch / (2 pi)``. So, once per
+        control tick, the hinge's friction is set from the helix's load, and a slide that has run
+        ahead of (or behind) its hinge by more than the helix's normal compliance is put back on
+        the helix.
+        """
+        m, d = self.model, self.data
+        nefc = d.nefc
+        rows = (d.efc_type[:nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id[:nefc] == self._helix_eq)
+        load = float(np.abs(d.efc_force[:nefc][rows]).sum())
+        m.dof_frictionloss[self._hinge_dof] = self._hinge_friction + self.config.thread_friction * self.spec.thread_radius * load
+        on_helix = d.qpos[self.hinge_qadr] * self.spec.thread_pitch / (2 * math.pi)
+        ahead = d.qpos[self.slide_qadr] - on_helix
+        if abs(ahead) > _HELIX_SLACK:
+            d.qpos[self.slide_qadr] = on_helix + math.copysign(_HELIX_SLACK, ahead)
+            d.qvel[self._slide_dof] = 0.0
 
     def _update_thread(self) -> None:
         if self.data.eq_active[self.weld_eq]:

@@ -135,8 +135,11 @@ def test_two_ranks_match_one_process_on_the_combined_batch(two_ranks):
     assert any(not torch.equal(before[k], single[k]) for k in single)  # it did train
     for r in ranks:
         assert r["fixed"].keys() == single.keys()
+        # 8 Adam steps at lr 1e-2 move parameters by up to 5e-2; float summation order differs
+        # between the two reductions and Adam's normalization amplifies it on near-zero gradients
+        # to a few 1e-5. A rank that skipped the averaging would be off by the size of an update.
         for k in single:
-            torch.testing.assert_close(r["fixed"][k], single[k], rtol=1e-4, atol=1e-5, msg=k)
+            torch.testing.assert_close(r["fixed"][k], single[k], rtol=1e-4, atol=1e-4, msg=k)
 
 
 def test_ranks_stay_in_step_and_resume_exactly(two_ranks):

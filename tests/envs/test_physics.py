@@ -85,6 +85,13 @@ def test_pushing_or_pulling_an_engaged_leg_does_not_drive_the_thread(table_cell,
     assert abs(cell.thread_depth - start) < 5e-4
 
 
+def test_a_thread_friction_too_small_to_lock_is_refused():
+    from torchrl_test.envs.cell import AssemblyCell, CellConfig
+
+    with pytest.raises(ValueError, match="thread_friction=0.05 does not lock"):
+        AssemblyCell("square_table", config=CellConfig(thread_friction=0.05))
+
+
 def test_misaligned_insertion_does_not_engage(table_cell):
     cell = table_cell
     grasp_leg(cell)

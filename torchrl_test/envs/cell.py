@@ -57,7 +57,12 @@ TOOL_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
 
 @dataclass
 class CellConfig:
-    """Rates, limits and sensor settings of the cell (SI units)."""
+    """Rates, limits and sensor settings of the cell (SI units).
+
+    ``thread_friction`` is the friction coefficient of the engaged thread: the hinge's friction
+    torque grows by ``thread_friction * thread_radius`` per newton of axial load, which must beat
+    the lead (``pitch / 2 pi`` per newton) for the thread to be self-locking.
+    """
 
     control_dt: float = 0.01
     tactile_hz: float = 30.0

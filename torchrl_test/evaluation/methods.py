@@ -192,9 +192,10 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     LSTM+GMM: ``hidden_size``, ``num_layers``, ``num_modes``; BC+GSA: ``num_clusters``, ``hidden``)
     and ``modalities``. ``beta`` is the beta-NLL weight of the diagonal-Gaussian policies (see
     :class:`~torchrl_test.objectives.TEPOLoss`: with the plain likelihood the cell's small, hard
-    dimensions, such as the pick's sideways approach, are never fitted). ``dataset_schema`` (the dataset's schema version, recorded in the
-    checkpoint) lets :func:`load_policy` refuse the checkpoint once the cell's observations mean
-    something else. Same ``seed``, same weights and batches. Returns ``path``.
+    dimensions, such as the pick's sideways approach, are never fitted). ``dataset_schema`` (the
+    dataset's schema version, recorded in the checkpoint) lets :func:`load_policy` refuse the
+    checkpoint once the cell's observations mean something else. Same ``seed``, same weights and
+    batches. Returns ``path``.
     """
     check_method(method)
     if steps.batch_dims != 1:

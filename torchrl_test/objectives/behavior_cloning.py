@@ -76,9 +76,7 @@ class BCLoss(SequenceLossBase):
     def __init__(self, actor_network: ProbabilisticTensorDictSequential, *, beta: float = 0.0,
                  reduction: str | None = None, functional: bool = True) -> None:
         super().__init__()
-        if not 0.0 <= beta <= 1.0:
-            raise ValueError(f"beta must lie in [0, 1], got {beta}")
-        self.beta = float(beta)
+        self.beta = self._check_beta(beta)
         if not hasattr(actor_network, "get_dist"):
             raise TypeError(f"BCLoss needs a probabilistic actor with get_dist, got {type(actor_network).__name__}")
         self._register_network(actor_network, "actor_network", functional)

@@ -128,6 +128,13 @@ class SequenceLossBase(LossModule):
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
         return reduction
 
+    @staticmethod
+    def _check_beta(beta: float) -> float:
+        """The beta-NLL weight (see :func:`~torchrl_test.objectives.tepo.action_terms`), in [0, 1]."""
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta must lie in [0, 1], got {beta}")
+        return float(beta)
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         # No value estimator: keep the padding mask in step with the mask key.
         self.loss_mask_key = self.tensor_keys.mask

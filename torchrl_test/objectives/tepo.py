@@ -153,9 +153,7 @@ class TEPOLoss(SequenceLossBase):
         functional: bool = True,
     ) -> None:
         super().__init__()
-        if not 0.0 <= beta <= 1.0:
-            raise ValueError(f"beta must lie in [0, 1], got {beta}")
-        self.beta = float(beta)
+        self.beta = self._check_beta(beta)
         if not hasattr(actor_network, "get_dist"):
             raise TypeError(f"TEPOLoss needs a probabilistic actor with get_dist, got {type(actor_network).__name__}")
         self._register_network(actor_network, "actor_network", functional)

@@ -70,6 +70,16 @@ def test_load_dataset_is_a_sampling_ready_replay_buffer(small_dataset):
     assert bool(((seg == seg[:, -1:]) | ~batch["mask"]).all())
 
 
+def test_loading_writes_nothing(small_dataset):
+    # Several processes load one dataset at once (the reproduction's parallel halves): a reader
+    # must not write, or two of them race on the same file.
+    load_dataset(small_dataset)
+    before = {p: p.stat().st_mtime_ns for p in small_dataset.rglob("*") if p.is_file()}
+    load_dataset(small_dataset, batch_size=4)
+    after = {p: p.stat().st_mtime_ns for p in small_dataset.rglob("*") if p.is_file()}
+    assert after == before
+
+
 def test_missing_and_non_dataset_directories(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_dataset(tmp_path / "nothing")

@@ -156,7 +156,7 @@ def _quiet_torchrl():
 
 
 def _write_json_atomic(path: Path, obj: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # concurrent writers never share a file
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1, sort_keys=False)
         f.flush()
@@ -222,7 +222,15 @@ def _check_files(root: Path, schema: dict, rows: int) -> None:
 
 
 def _open_storage(root: Path, rows: int, capacity: int) -> LazyMemmapStorage:
-    _write_json_atomic(root / "storage_metadata.json", {"metadata": {}, "is_pytree": False, "len": rows})
+    # The storage's own length must be the committed row count; readers of a finished dataset
+    # find it so and write nothing (several processes may load one dataset at once).
+    meta_path, meta = root / "storage_metadata.json", {"metadata": {}, "is_pytree": False, "len": rows}
+    try:
+        current = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        current = None
+    if current != meta:
+        _write_json_atomic(meta_path, meta)
     storage = LazyMemmapStorage(capacity, scratch_dir=root, existsok=True)
     try:
         storage.loads(root)

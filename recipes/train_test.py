@@ -1,6 +1,7 @@
 """Train TEST offline: ``python -m recipes.train_test [hydra overrides]``.
 
-Reads a dataset (or builds synthetic trajectories), samples it as context windows, builds the
+Reads a dataset (or builds synthetic trajectories), samples it as context windows (optionally
+hindsight-relabeled: ``data.relabel=future data.traj_key=segment``), builds the
 TEST model and its loss, and trains them on :class:`torchrl.trainers.Trainer`. Configuration:
 ``recipes/config/train_test.yaml``; ``resume=true`` continues from the checkpoint.
 
@@ -22,22 +23,33 @@ from torchrl_test.modules import TESTModel, resolve_device
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.trainers import load_checkpoint, make_logger, make_offline_trainer
 from torchrl_test.trainers.distributed import DistributedContext, init_distributed
+from torchrl_test.transforms import HindsightRelabel
 
 
 def load_windows(cfg: DictConfig, ctx: DistributedContext | None = None) -> TensorDictReplayBuffer:
     """The dataset as a buffer of [batch_size, context_length] windows: the one place it is read.
 
-    Under data-parallel training each rank samples the window ends of its own shard.
+    Under data-parallel training each rank samples the window ends of its own shard. With
+    ``data.relabel`` set, every sampled window passes through :class:`HindsightRelabel`.
     """
     ctx = ctx or DistributedContext()
+    relabel = OmegaConf.select(cfg, "data.relabel", default=None)
+    if relabel is not None and cfg.data.traj_key != "segment":
+        raise ValueError(f"data.relabel={relabel!r} draws one goal per skill segment: it needs data.traj_key=segment, "
+                         f"got data.traj_key={cfg.data.traj_key!r}")
     window = cfg.data.context_length
     sampler = ContextWindowSampler(window=window, traj_key=cfg.data.traj_key, num_shards=ctx.world_size, shard=ctx.rank)
     steps_per_batch = cfg.data.batch_size * window
     if cfg.dataset != "synthetic":
-        return load_dataset(cfg.dataset, batch_size=steps_per_batch, sampler=sampler)
-    steps = synthetic_trajectories(cfg.synthetic.num_episodes, seed=cfg.seed)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler, batch_size=steps_per_batch)
-    buffer.extend(steps)
+        buffer = load_dataset(cfg.dataset, batch_size=steps_per_batch, sampler=sampler)
+    else:
+        steps = synthetic_trajectories(cfg.synthetic.num_episodes, seed=cfg.seed)
+        buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler,
+                                        batch_size=steps_per_batch)
+        buffer.extend(steps)
+    if relabel is not None:
+        buffer.append_transform(HindsightRelabel(relabel, cfg.data.relabel_ratio, seed=cfg.seed + ctx.rank,
+                                                 relabeled_key="relabeled"))
     return buffer
 
 

@@ -15,6 +15,9 @@ data:
   context_length: 10         # H steps per window
   batch_size: 64             # windows per batch
   traj_key: episode          # windows stay within an episode ("segment": within one skill)
+  relabel: null              # hindsight relabeling of every sampled window: null | future | final | uniform
+                             #   (needs traj_key=segment: one relabeled goal per skill segment)
+  relabel_ratio: 0.8         # fraction of the windows relabeled
 
 model:
   modalities: [proprio, vision, tactile]   # one token each per step, in this order

@@ -57,3 +57,18 @@ def test_recipe_on_a_collected_dataset(tmp_path):
     assert trainer.collector.batches_done == 2
     rows = (tmp_path / "run" / "logs" / "train_test" / "scalars" / "loss_nll.csv").read_text().splitlines()
     assert len(rows) == 2
+
+
+def test_recipe_relabels_its_windows_in_hindsight(tmp_path):
+    trainer = train(config(tmp_path, "train.num_batches=2", "data.relabel=future", "data.traj_key=segment",
+                           "data.relabel_ratio=1.0", "logger.backend=none"))
+    assert trainer.collector.batches_done == 2
+    batch = trainer.collector.buffer.sample()
+    assert bool(batch["relabeled"].any())
+
+
+def test_recipe_refuses_relabeling_windows_that_span_segments(tmp_path):
+    import pytest
+
+    with pytest.raises(ValueError, match="needs data.traj_key=segment"):
+        train(config(tmp_path, "train.num_batches=1", "data.relabel=future"))

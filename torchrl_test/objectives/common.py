@@ -16,7 +16,7 @@ import contextlib
 import math
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.objectives import LossModule
@@ -127,6 +127,10 @@ class SequenceLossBase(LossModule):
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
         return reduction
+
+    def _sequence_in_keys(self, network: TensorDictModuleBase, target: NestedKey) -> list:
+        """The keys a loss reads: its network's inputs, its target and the padding mask, sorted."""
+        return sorted(set(network.in_keys) | {target, self.tensor_keys.mask}, key=str)
 
     @staticmethod
     def _check_beta(beta: float) -> float:

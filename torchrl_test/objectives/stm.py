@@ -113,8 +113,7 @@ class STMLoss(SequenceLossBase):
 
     @property
     def in_keys(self):
-        keys = set(self.skill_network.in_keys) | {self.tensor_keys.skill_target, self.tensor_keys.mask}
-        return sorted(keys, key=str)
+        return self._sequence_in_keys(self.skill_network, self.tensor_keys.skill_target)
 
     @property
     def out_keys(self):

@@ -171,8 +171,7 @@ class TEPOLoss(SequenceLossBase):
 
     @property
     def in_keys(self):
-        keys = set(self.actor_network.in_keys) | {self.tensor_keys.action, self.tensor_keys.mask}
-        return sorted(keys, key=str)
+        return self._sequence_in_keys(self.actor_network, self.tensor_keys.action)
 
     @property
     def out_keys(self):

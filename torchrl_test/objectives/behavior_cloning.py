@@ -77,11 +77,7 @@ class BCLoss(SequenceLossBase):
                  reduction: str | None = None, functional: bool = True) -> None:
         super().__init__()
         self.beta = self._check_beta(beta)
-        if not hasattr(actor_network, "get_dist"):
-            raise TypeError(f"BCLoss needs a probabilistic actor with get_dist, got {type(actor_network).__name__}")
-        self._register_network(actor_network, "actor_network", functional)
-        self.reduction = self._check_reduction(reduction)
-        self.loss_mask_key = self.tensor_keys.mask
+        self._init_loss(actor_network, "actor_network", functional=functional, reduction=reduction, needs_dist=True)
 
     @property
     def in_keys(self):

@@ -102,6 +102,19 @@ class SequenceLossBase(LossModule):
         True
     """
 
+    def _init_loss(self, network: TensorDictModuleBase, name: str, *, functional: bool, reduction: str | None,
+                   needs_dist: bool = False) -> None:
+        """Register ``network`` as ``name``, check ``reduction`` and keep the padding mask in step.
+
+        ``needs_dist``: the network must be a probabilistic actor (with ``get_dist``).
+        """
+        if needs_dist and not hasattr(network, "get_dist"):
+            raise TypeError(f"{type(self).__name__} needs a probabilistic actor with get_dist, "
+                            f"got {type(network).__name__}")
+        self._register_network(network, name, functional)
+        self.reduction = self._check_reduction(reduction)
+        self.loss_mask_key = self.tensor_keys.mask
+
     def _register_network(self, network: TensorDictModuleBase, name: str, functional: bool) -> None:
         self._functional = bool(functional)
         if self._functional:

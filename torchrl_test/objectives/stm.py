@@ -106,10 +106,8 @@ class STMLoss(SequenceLossBase):
         functional: bool = True,
     ) -> None:
         super().__init__()
-        self._register_network(skill_network, "skill_network", functional)
+        self._init_loss(skill_network, "skill_network", functional=functional, reduction=reduction)
         self.label_smoothing = float(label_smoothing)
-        self.reduction = self._check_reduction(reduction)
-        self.loss_mask_key = self.tensor_keys.mask
 
     @property
     def in_keys(self):

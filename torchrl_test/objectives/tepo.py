@@ -154,9 +154,7 @@ class TEPOLoss(SequenceLossBase):
     ) -> None:
         super().__init__()
         self.beta = self._check_beta(beta)
-        if not hasattr(actor_network, "get_dist"):
-            raise TypeError(f"TEPOLoss needs a probabilistic actor with get_dist, got {type(actor_network).__name__}")
-        self._register_network(actor_network, "actor_network", functional)
+        self._init_loss(actor_network, "actor_network", functional=functional, reduction=reduction, needs_dist=True)
         self._auto_target = target_entropy == "auto"
         self.lambda_weight = EntropyWeight(
             lambda_init,
@@ -166,8 +164,6 @@ class TEPOLoss(SequenceLossBase):
             max_value=max_lambda,
         )
         self.entropy_samples = int(entropy_samples)
-        self.reduction = self._check_reduction(reduction)
-        self.loss_mask_key = self.tensor_keys.mask
 
     @property
     def in_keys(self):

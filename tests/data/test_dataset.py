@@ -177,6 +177,17 @@ def test_an_existing_dataset_is_never_overwritten_unless_asked(dataset_copy, sma
     assert after["config"]["seed"] == 1 and after["counts"]["episodes"] == 1
 
 
+def test_a_dataset_written_before_an_option_existed_is_reopened(dataset_copy, small_config):
+    # A manifest without a later-added heuristic field (at its behaviour-preserving default)
+    # still identifies the same collection; the same field at another value does not.
+    manifest = json.loads((dataset_copy / "manifest.json").read_text())
+    del manifest["config"]["heuristic"]["approach_noise"]
+    (dataset_copy / "manifest.json").write_text(json.dumps(manifest))
+    assert len(collect_dataset(dataset_copy, **small_config)) == manifest["counts"]["steps"]
+    with pytest.raises(FileExistsError, match=r"differs in \['heuristic'\]"):
+        collect_dataset(dataset_copy, **small_config, heuristic={"approach_noise": 0.01})
+
+
 def test_a_foreign_directory_is_never_written(tmp_path, small_config):
     SMALL = small_config
     (tmp_path / "notes.txt").write_text("mine")

@@ -337,7 +337,9 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
                   heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task_config))
     # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
     capacity = int(target) * task_config.max_steps
-    writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite)
+    defaults = dict(heuristic=dataclasses.asdict(HeuristicConfig()), task=dataclasses.asdict(TaskConfig()))
+    writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite,
+                           defaults=defaults)
     if writer.complete:
         return writer.open()
 

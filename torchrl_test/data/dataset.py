@@ -313,6 +313,17 @@ def _empty_counts() -> dict:
             "steps_per_skill": dict.fromkeys(SKILL_NAMES, 0)}
 
 
+def _with_defaults(config: dict, defaults: dict) -> dict:
+    """``config`` with the keys it lacks taken from ``defaults``, recursively."""
+    out = dict(config)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(value, dict) and isinstance(out[key], dict):
+            out[key] = _with_defaults(out[key], value)
+    return out
+
+
 class DatasetWriter:
     """Writes episodes into a dataset directory with atomic commits; resumes an unfinished one.
 
@@ -328,6 +339,9 @@ class DatasetWriter:
         config: the collection's configuration (JSON-serializable); it identifies the dataset.
         capacity: maximum number of rows the collection may write.
         overwrite: replace an existing dataset.
+        defaults: the configuration's default values (nested like ``config``). A key that a
+            stored manifest lacks counts as this default: an option added to the collection later,
+            whose default reproduces the old behaviour, does not orphan datasets written before it.
 
     Examples:
         >>> import tempfile
@@ -342,9 +356,11 @@ class DatasetWriter:
         (1, 26)
     """
 
-    def __init__(self, path: str | Path, *, furniture: str, config: dict, capacity: int, overwrite: bool = False):
+    def __init__(self, path: str | Path, *, furniture: str, config: dict, capacity: int, overwrite: bool = False,
+                 defaults: dict | None = None):
         self.path = Path(path)
         self.config = json.loads(json.dumps(config))  # as it reads back from JSON
+        self.defaults = json.loads(json.dumps(defaults or {}))
         self.furniture = furniture
         self.capacity = int(capacity)
         self.complete = False
@@ -395,13 +411,13 @@ class DatasetWriter:
             if overwrite:
                 return self._wipe()
             raise
-        same = manifest["furniture"] == self.furniture and manifest["config"] == self.config
+        stored = _with_defaults(manifest["config"], self.defaults)
+        same = manifest["furniture"] == self.furniture and stored == self.config
         if same and not overwrite:
             return manifest
         if overwrite:
             return self._wipe()
-        differ = sorted(k for k in set(manifest["config"]) | set(self.config)
-                        if manifest["config"].get(k) != self.config.get(k))
+        differ = sorted(k for k in set(stored) | set(self.config) if stored.get(k) != self.config.get(k))
         if manifest["furniture"] != self.furniture:
             differ.insert(0, "furniture")
         raise FileExistsError(f"{path / MANIFEST} holds a dataset of another configuration (differs in {differ}); "

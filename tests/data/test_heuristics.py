@@ -34,3 +34,19 @@ def test_the_same_seed_replays_the_same_actions_and_another_does_not():
     c = EpisodeRunner("square_table", seed=6)(0)
     assert torch.equal(a["action"], b["action"])
     assert a.shape != c.shape or not torch.equal(a["action"], c["action"])
+
+
+def test_approach_noise_puts_corrections_into_the_reach_and_still_assembles():
+    # Off-axis, tilted approach waypoints give the reach steps corrective moves (a learner that
+    # drifts off the nominal path has seen the way back); the default leaves the data unchanged.
+    noisy = {"approach_noise": 0.01, "approach_angle_noise": 0.1}
+    plain = [EpisodeRunner("square_table", seed=3)(k) for k in range(3)]
+    tilted = [EpisodeRunner("square_table", seed=3, heuristic=noisy)(k) for k in range(3)]
+
+    def reach_turn(rows):  # largest commanded rotation in the reach steps, normalized units
+        return float(rows["action"][rows["skill"] == Skill.REACH][:, 3:6].abs().max())
+
+    assert min(reach_turn(r) for r in tilted) > 2 * max(reach_turn(r) for r in plain)
+    assert sum(bool(r["next", "success"][-1]) for r in tilted) >= 2
+    again = EpisodeRunner("square_table", seed=3, heuristic={"approach_noise": 0.0, "approach_angle_noise": 0.0})(0)
+    assert torch.equal(again["action"], plain[0]["action"])

@@ -20,8 +20,11 @@ waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, a
 scripts do), random step sizes, and randomized sub-skill segments: detours (8% of the pick
 steps), pauses (4% of all steps), partial moves (20%: a random 50-100% of the step) and retries
 (an insertion that trips the safety monitor backs off and starts again, up to 4 times; a leg that
-is no longer held during reach or insert is picked up again). It fails the way such a script does: by running out of the 80-step budget after
-retries, or by a slip or a drop that the safety monitor reports.
+is no longer held during reach or insert is picked up again). Opt-in (``approach_noise``,
+``approach_angle_noise``): off-axis, tilted approach waypoints above the hole, so the reach data
+holds the corrections a drifting learner needs (the default reach never turns the leg).
+It fails the way such a script does: by running out of the 80-step budget after retries, or by
+a slip or a drop that the safety monitor reports.
 
 Examples:
     >>> from torchrl_test.envs import FurnitureEnv
@@ -74,6 +77,8 @@ class HeuristicConfig:
     insert_noise_prob: float = 0.5
     insert_noise: float = 0.005
     align_noise: float = 0.0007
+    approach_noise: float = 0.0
+    approach_angle_noise: float = 0.0
     detour_prob: float = 0.08
     pause_prob: float = 0.04
     partial_prob: float = 0.2
@@ -183,9 +188,15 @@ class SkillFSM:
             extra = c.insert_noise if self.rng.random() < c.insert_noise_prob else 0.0
             noise = (self.rng.normal(0, c.target_noise, 3) + self.rng.normal(0, extra, 3)) * [1, 1, 0.5]
             above = hole_pos + axis * 0.05
+            q1 = q2 = leg_quat
+            if c.approach_angle_noise > 0:
+                q1 = quat_mul(axis_angle_quat(self.rng.normal(0.0, c.approach_angle_noise, 3)), leg_quat)
+                q2 = quat_mul(axis_angle_quat(self.rng.normal(0.0, c.approach_angle_noise, 3)), leg_quat)
+            if c.approach_noise > 0:  # descend to the hover point from off the axis: corrective data
+                above = above + self.rng.normal(0, c.approach_noise, 3) * [1, 1, 0]
             hover = hole_pos + axis * 0.012 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
-            return [_Waypoint(above + noise, leg_quat, grip, 0.004, True),
-                    _Waypoint(above, leg_quat, grip, 0.003, True),
+            return [_Waypoint(above + noise, q1, grip, 0.004, True),
+                    _Waypoint(above, q2, grip, 0.003, True),
                     _Waypoint(hover, leg_quat, grip, 0.0015, True)]
         if self.skill == Skill.INSERT:
             self.attempts += 1

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -142,3 +143,22 @@ def test_divergence_truncates_with_a_flag():
     td["skill"] = torch.tensor(0)
     td = env.step(td)
     assert bool(td["next", "truncated"]) and bool(td["next", "diverged"])
+
+
+def test_reach_is_done_above_the_hole_and_still_done_once_the_leg_is_in_it():
+    # beta_reach: the held leg's tip on the hole axis (3 mm), aligned, at most 25 mm above the
+    # face. A policy that goes straight in without stopping at the hover point has reached too.
+    from torchrl_test.skills import Skill
+
+    task = FurnitureEnv("square_table", seed=0).task
+    task.reset(np.random.default_rng(0))
+    cell = task.cell
+    grasp_leg(cell)
+    cell.move(*leg_above_hole(cell, lateral=(0.006, 0.0), height=0.01), 0.3)
+    assert not task.skill_done(Skill.REACH)  # 6 mm off the axis
+    cell.move(*leg_above_hole(cell, height=0.01), 0.3)
+    assert task.skill_done(Skill.REACH)
+    pos, quat = leg_above_hole(cell, height=-(cell.spec.entry_depth + 0.0025))
+    cell.move(pos, quat, 0.3)
+    assert cell.engaged and task.tip_in_hole()[2] < 0
+    assert task.skill_done(Skill.REACH)

@@ -237,8 +237,10 @@ class OneLegAssembly:
             rack_top = spec.thread_length * 0.6
             return cell.grasped and cell.data.xpos[cell.leg_body][2] > rack_top + 0.01
         if skill == Skill.REACH:
+            # On the axis, aligned, at most 25 mm above the face: also a leg taken past the hover
+            # point straight into the hole (the heuristic always stops at the hover point).
             tip = self.tip_in_hole()
-            return (cell.grasped and math.hypot(tip[0], tip[1]) < 0.003 and 0.0 < tip[2] < 0.025
+            return (cell.grasped and math.hypot(tip[0], tip[1]) < 0.003 and tip[2] < 0.025
                     and angle_between(cell.leg_axis(), self.hole_axis()) < math.radians(5))
         if skill == Skill.INSERT:
             return cell.engaged

@@ -226,6 +226,19 @@ def test_ensemble_mean_and_spread(batch):
     assert single(batch.copy())["action_uncertainty"].abs().max() == 0
 
 
+def test_skill_heads_give_each_skill_its_own_output_layer(batch):
+    model = TESTModel.from_example(batch, **SMALL, skill_heads=True).eval()
+    skill = batch["skill"]
+    before = model(batch.copy())["loc"]
+    with torch.no_grad():  # move the output layer of the batch's first skill only
+        z = int(skill[0, -1])
+        model.tepo.module.layer2.weight.unflatten(0, (model.tepo.module.num_skills, 3))[z] += 1.0
+    changed = (model(batch.copy())["loc"] - before).abs().sum(-1) > 0
+    assert changed[skill == z].all() and not changed[skill != z].any()
+    shared = TESTModel.from_example(batch, **SMALL)
+    assert shared.tepo.module.layer2.weight.shape[0] == 3  # one output layer (per member) for all skills
+
+
 def test_unbatched_window_and_plain_backbone(model, batch):
     out = model(batch[2].copy())  # a single [H] window
     torch.testing.assert_close(out["loc"], model(batch.copy())["loc"][2], atol=1e-5, rtol=1e-5)

@@ -82,6 +82,12 @@ class EnsembleGaussianHead(nn.Module):
         min_scale: lower bound of every standard deviation / Cholesky diagonal.
         init_scale: standard deviation at initialisation.
         skill_embed_dim: size of the skill embedding (``0`` disables skill conditioning).
+        skill_heads: give every skill its own output layer (the paper's set of intra-skill
+            policies ``pi(a | c, z)`` on a shared trunk): the members' hidden layer is shared,
+            the layer that maps it to the action distribution is chosen by ``z``. A skill
+            embedding alone lets the skills' data pull one output layer in different directions:
+            on the cell's reach, a shared layer conditioned by a one-hot skill completed 0 of
+            10 reaches where per-skill output layers completed 6 (docs/results.rst).
 
     ``forward(hidden, skill)`` returns ``(loc, scale, member_loc, member_scale, uncertainty)``
     with member tensors carrying the ensemble dimension before the action dimension(s).
@@ -106,6 +112,7 @@ class EnsembleGaussianHead(nn.Module):
         min_scale: float = 1e-3,
         init_scale: float = 0.5,
         skill_embed_dim: int = 16,
+        skill_heads: bool = False,
     ) -> None:
         super().__init__()
         if covariance not in COVARIANCES:
@@ -116,6 +123,8 @@ class EnsembleGaussianHead(nn.Module):
             raise ValueError(f"init_scale ({init_scale}) must exceed min_scale ({min_scale})")
         self.action_dim = int(action_dim)
         self.ensemble_size = int(ensemble_size)
+        self.num_skills = int(num_skills)
+        self.skill_heads = bool(skill_heads)
         self.covariance = covariance
         self.min_scale = float(min_scale)
         self.skill_embedding = nn.Embedding(num_skills, skill_embed_dim) if skill_embed_dim else None
@@ -123,7 +132,8 @@ class EnsembleGaussianHead(nn.Module):
         in_features = embed_dim + skill_embed_dim
         self.layer1 = nn.Linear(in_features, self.ensemble_size * hidden_dim)
         n_scale = self.action_dim if covariance == "diag" else self.action_dim * (self.action_dim + 1) // 2
-        self.layer2 = _EnsembleLinear(self.ensemble_size, hidden_dim, self.action_dim + n_scale)
+        groups = self.num_skills if self.skill_heads else 1
+        self.layer2 = _EnsembleLinear(groups * self.ensemble_size, hidden_dim, self.action_dim + n_scale)
         # softplus(x + bias) + min_scale == init_scale at x == 0
         self.scale_bias = math.log(math.expm1(init_scale - min_scale))
         if covariance == "full":
@@ -139,7 +149,13 @@ class EnsembleGaussianHead(nn.Module):
         if self.skill_embedding is not None:
             x = torch.cat([hidden, self.skill_embedding(skill.long())], dim=-1)
         y = F.gelu(self.layer1(x)).unflatten(-1, (self.ensemble_size, -1))
-        y = self.layer2(y)
+        if self.skill_heads:  # each sample through its skill's K output layers
+            k = self.ensemble_size
+            weight = self.layer2.weight.unflatten(0, (self.num_skills, k))[skill.long()]
+            bias = self.layer2.bias.unflatten(0, (self.num_skills, k))[skill.long()]
+            y = torch.einsum("...ki,...kio->...ko", y, weight) + bias
+        else:
+            y = self.layer2(y)
         member_loc, raw_scale = y[..., : self.action_dim], y[..., self.action_dim :]
         loc = member_loc.mean(-2)
         deviation = member_loc - loc.unsqueeze(-2)

@@ -423,6 +423,7 @@ class TESTModel(TensorDictSequential):
         ensemble_size: int = 5,
         covariance: str = "diag",
         min_scale: float = 1e-3,
+        skill_heads: bool = False,
         seed: int | None = None,
         device: str | torch.device | None = "cpu",
         **encoder_kwargs,
@@ -435,7 +436,8 @@ class TESTModel(TensorDictSequential):
         ``example[action_key]``. ``modalities`` defaults to every known modality
         (``proprio``, ``vision``, ``tactile``, ``pixels``) present in ``example``. Remaining
         keyword arguments go to :class:`SkillTransformer`; the same ``seed`` gives the same
-        weights. ``device="auto"`` picks CUDA when available.
+        weights. ``skill_heads`` gives every skill its own TEPO output layer
+        (:class:`~torchrl_test.modules.heads.EnsembleGaussianHead`). ``device="auto"`` picks CUDA when available.
         """
         feature_shapes = observation_shapes(example, modalities, observation_key)
         modalities = list(feature_shapes)
@@ -455,6 +457,7 @@ class TESTModel(TensorDictSequential):
                 ensemble_size=ensemble_size,
                 covariance=covariance,
                 min_scale=min_scale,
+                skill_heads=skill_heads,
             )
             model = cls(encoder, stm, tepo)
         return model.to(resolve_device(device))

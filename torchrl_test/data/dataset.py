@@ -14,7 +14,7 @@ committed rows into ``data/`` at their exact size, records their checksums and o
 the manifest ``"complete"``.
 
 Every step is one row. Keys (shapes are per step): ``("observation", "proprio" [16] | "vision"
-[16] | "tactile" [2, 4, 9, 7])`` and the same under ``"next"``; ``"action"`` [7];
+[19] | "tactile" [2, 4, 9, 7])`` and the same under ``"next"``; ``"action"`` [7];
 ``("state", "leg_pose" [7] | "top_pose" [7] | "thread_depth" [1] | "achieved" [16])`` and under
 ``"next"``; ``"skill"``, ``"next_skill"``, ``"segment"``, ``"episode"``, ``"timestep"``,
 ``"furniture"`` (int64 []); ``"goal"`` [16] (the segment's goal ``g_t``); ``"task_goal"`` [16];
@@ -61,7 +61,8 @@ __all__ = ["DatasetError", "SCHEMA_VERSION", "REQUIRED_KEYS", "FURNITURE_IDS", "
 FORMAT = "torchrl_test.offline_dataset"
 #: Bumped whenever what a key means changes. 2: ``("observation", "vision")`` holds the target
 #: hole's pose where version 1 held the top's (a model trained on one cannot act on the other).
-SCHEMA_VERSION = 2
+#: 3: ``vision`` ends with the hole's position relative to the tool (19 numbers, was 16).
+SCHEMA_VERSION = 3
 MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"

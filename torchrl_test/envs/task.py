@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 
 ACTION_DIM = 7
 PROPRIO_DIM = 16
-VISION_DIM = 16
+VISION_DIM = 19
 
 
 @dataclass
@@ -288,9 +288,12 @@ class OneLegAssembly:
         proprio = np.concatenate([cell.tcp_pos, cell.tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force])
         cam = cell.camera
         # The camera tracks the parts' tags; the assembly target (the hole) follows from the top's
-        # estimated pose and the furniture's CAD, as a tag-based pipeline derives it.
+        # estimated pose and the furniture's CAD, as a tag-based pipeline derives it. The hole
+        # relative to the tool (a calibrated camera's target in robot coordinates) spares a
+        # network the subtraction of two standardized inputs: the reach's precision hangs on it.
         hole_pos, hole_quat = hole_pose_world(self.spec, cam.estimate[1])
-        vision = np.concatenate([cam.estimate[0], hole_pos, hole_quat, cam.visible.astype(np.float64)])
+        vision = np.concatenate([cam.estimate[0], hole_pos, hole_quat, cam.visible.astype(np.float64),
+                                 hole_pos - cell.tcp_pos])
         obs = {
             "proprio": proprio.astype(np.float32),
             "vision": vision.astype(np.float32),

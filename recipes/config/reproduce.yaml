@@ -9,15 +9,18 @@ results_dir: results/reproduce
 report_only: false
 dataset:
   path: datasets/square_table    # reused when complete, else collected (or resumed)
-  num_segments: 2000
+  num_segments: 8000             # 4x the paper's 2,000 segments (reach needs them: docs/results.rst)
   num_episodes: null
   seed: 0
   num_workers: 1
+  heuristic:                     # HeuristicConfig overrides: corrective approach data (docs/heuristics.rst)
+    approach_noise: 0.006
+    approach_angle_noise: 0.052
 methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]
 furniture: [square_table, stool]  # the stool is never in the training data (zero-shot)
 seeds: [0, 1, 2]                  # training seeds (the heuristic: policy seeds)
 train:
-  num_batches: 2000
+  num_batches: 6000
   batch_size: 32
   context_length: 10
   lr: 1.0e-3

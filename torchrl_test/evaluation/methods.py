@@ -58,7 +58,8 @@ METHODS = {
 }
 LEARNED_METHODS = tuple(m for m in METHODS if m != "heuristic")
 POLICY_CHECKPOINT_FORMAT = "torchrl_test.policy_checkpoint"
-_TEST_DEFAULTS = dict(embed_dim=64, num_layers=2, num_heads=4, dropout=0.1, ensemble_size=5, modality_dropout=0.1)
+_TEST_DEFAULTS = dict(embed_dim=64, num_layers=2, num_heads=4, dropout=0.1, ensemble_size=5, modality_dropout=0.1,
+                      skill_heads=True)
 
 
 class LayoutError(ValueError):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import subprocess
 import time
 from collections.abc import Mapping
@@ -63,12 +64,12 @@ __all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddin
 
 _DEFAULTS = {
     "results_dir": "results/reproduce",
-    "dataset": {"path": "datasets/square_table", "num_segments": 2000, "num_episodes": None, "seed": 0,
-                "num_workers": 1},
+    "dataset": {"path": "datasets/square_table", "num_segments": 8000, "num_episodes": None, "seed": 0,
+                "num_workers": 1, "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052}},
     "methods": list(METHODS),
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
-    "train": {"num_batches": 2000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
+    "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9, "beta": 0.5},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -105,7 +106,7 @@ def _log(msg: str) -> None:
 
 def _write_json(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp = path.with_suffix(f"{path.suffix}.{os.getpid()}.tmp")  # two runs may share a results folder
     tmp.write_text(json.dumps(obj, indent=1, default=float))
     tmp.replace(path)
 
@@ -134,7 +135,8 @@ def _dataset_steps(cfg: Mapping):
         _log(f"dataset {path} is unfinished: resuming its collection")
     _log(f"collecting the dataset into {path}")
     kwargs = {"num_segments": d.get("num_segments")} if d.get("num_episodes") is None else {"num_episodes": d["num_episodes"]}
-    rb = collect_dataset(path, seed=d["seed"], num_workers=d["num_workers"], progress=cfg["progress"], **kwargs)
+    rb = collect_dataset(path, seed=d["seed"], num_workers=d["num_workers"], progress=cfg["progress"],
+                         heuristic=dict(d.get("heuristic") or {}), **kwargs)
     return rb[:]
 
 

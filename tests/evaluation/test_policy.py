@@ -189,3 +189,39 @@ def test_in_a_torchrl_collector():
     collector.shutdown()
     assert len(batches) == 2 and batches[1]["next", "timestep"][-1] == 8
     assert batches[1]["return_to_go"].shape[-1] == 1
+
+
+def test_record_executed_and_set_skill_put_another_controllers_step_into_the_window():
+    actor = ScriptedActor()
+    policy = HierarchicalPolicy(actor, context_length=3, target_return=5.0, observation_keys=OBS)
+    policy(_step(0))
+    policy.record_executed(torch.full((7,), 0.25), torch.tensor(int(Skill.REACH)))
+    assert int(policy.current_skill) == int(Skill.REACH)
+    policy.set_skill(int(Skill.INSERT))
+    policy(_step(1))
+    window = actor.seen[-1]
+    assert torch.equal(window["action"][0, -2], torch.full((7,), 0.25))  # the executed action, not its own
+    assert int(window["skill"][0, -2]) == int(Skill.REACH) and int(window["skill"][0, -1]) == int(Skill.INSERT)
+    with pytest.raises(ValueError, match="unknown skill"):
+        policy.set_skill(9)
+
+
+def test_evaluate_skill_hands_over_at_the_skills_start():
+    from torchrl_test.data.heuristics import HeuristicPolicy
+    from torchrl_test.evaluation import evaluate_skill, initial_state_list
+
+    states = initial_state_list("square_table", 3, seed=7)
+    taker = evaluate_skill(HeuristicPolicy("square_table"), Skill.REACH, "square_table", states)
+    assert all(r["handed_over"] for r in taker) and sum(r["completed"] for r in taker) >= 2
+
+    class Still(TensorDictModuleBase):  # never moves: never reaches
+        in_keys, out_keys = [], ["action"]
+
+        def forward(self, td):
+            td.set("action", torch.zeros(7))
+            return td
+
+    still = evaluate_skill(Still(), Skill.REACH, "square_table", states, budget=4)
+    assert not any(r["completed"] for r in still) and all(r["steps"] == 4 for r in still)
+    with pytest.raises(ValueError, match="budget"):
+        evaluate_skill(Still(), Skill.REACH, "square_table", states, budget=0)

@@ -13,6 +13,7 @@ from torchrl_test.evaluation.harness import (
     FURNITURE,
     check_furniture,
     evaluate_policy,
+    evaluate_skill,
     initial_state_list,
     rollout_evaluator,
 )
@@ -47,6 +48,7 @@ __all__ = [
     "check_method",
     "episode_metrics",
     "evaluate_policy",
+    "evaluate_skill",
     "initial_state_list",
     "load_policy",
     "make_eval_env",

@@ -17,11 +17,13 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import step_mdp
 
 from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics
 from torchrl_test.evaluation.policy import make_eval_env
 
-__all__ = ["FURNITURE", "check_furniture", "evaluate_policy", "initial_state_list", "rollout_evaluator"]
+__all__ = ["FURNITURE", "check_furniture", "evaluate_policy", "evaluate_skill", "initial_state_list",
+           "rollout_evaluator"]
 
 #: Furniture of the tables: in distribution (the training data's) and zero-shot.
 FURNITURE = ("square_table", "stool")
@@ -91,6 +93,82 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
             iterator.set_postfix(success=f"{success / (i + 1):.2f}")
     env.close()
     return episodes
+
+
+def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, initial_states: Sequence[dict], *,
+                   expert: TensorDictModuleBase | None = None, budget: int = 25, seed: int = 0,
+                   vision_noise: float | None = None) -> list[dict]:
+    """One skill in isolation: ``expert`` drives each episode to the start of ``skill``, then ``policy``.
+
+    The expert (default: the heuristic, with privileged state) acts until it announces ``skill``;
+    from that step ``policy`` acts, announcing ``skill``, until the env reports the skill's
+    termination ``beta_z`` (``skill_done``), ``budget`` policy steps, or the episode's end. The
+    policy is called on every step, so a context-window policy has the expert's observations in
+    its window; a :class:`~torchrl_test.evaluation.HierarchicalPolicy` also gets the expert's
+    executed actions and skills (``record_executed``) and is set to ``skill`` at the handoff.
+    Where a chain of learned skills fails, this tells which link breaks, from the states the
+    expert reaches.
+
+    Returns, per episode: ``handed_over`` (the expert reached ``skill``), ``completed``,
+    ``steps`` (policy steps) and ``safety_events``.
+
+    Examples:
+        >>> from torchrl_test.data.heuristics import HeuristicPolicy
+        >>> from torchrl_test.skills import Skill
+        >>> states = initial_state_list("square_table", 1, seed=0)
+        >>> evaluate_skill(HeuristicPolicy("square_table"), Skill.REACH, "square_table", states)[0]["completed"]
+        True
+    """
+    from torchrl_test.data.heuristics import HeuristicPolicy
+    from torchrl_test.skills import NUM_SKILLS
+
+    check_furniture(furniture)
+    if not 0 <= int(skill) < NUM_SKILLS:
+        raise ValueError(f"unknown skill index {skill}; skills are 0..{NUM_SKILLS - 1}")
+    if budget < 1:
+        raise ValueError(f"budget must be >= 1 policy step, got {budget}")
+    skill = int(skill)
+    expert = expert if expert is not None else HeuristicPolicy(furniture)
+    env = make_eval_env(furniture, initial_states=list(initial_states), vision_noise=vision_noise, seed=seed)
+    results = []
+    for i in range(len(initial_states)):
+        for module, s in ((expert, seed + i), (policy, seed + i)):
+            if hasattr(module, "reseed"):
+                module.reseed(s)
+        if hasattr(policy, "reset"):
+            policy.reset()
+        td = env.reset()
+        handed, completed, steps, safety = False, False, 0, 0
+        with torch.no_grad():
+            for _ in range(MAX_STEPS):
+                theirs = None if handed else expert(td.clone())
+                if not handed and int(theirs.get("skill")) == skill:
+                    handed = True
+                    if hasattr(policy, "set_skill"):  # the handoff is imposed, not a skill_done
+                        policy.set_skill(skill)
+                        td.set("skill_done", torch.zeros_like(td.get("skill_done")))
+                mine = policy(td.clone())
+                if handed:
+                    td.set("action", mine.get("action"))
+                    td.set("skill", torch.tensor(skill))
+                    steps += 1
+                else:
+                    td.set("action", theirs.get("action"))
+                    td.set("skill", theirs.get("skill"))
+                    if hasattr(policy, "record_executed"):
+                        policy.record_executed(theirs.get("action"), theirs.get("skill"))
+                td = env.step(td)
+                nxt = td.get("next")
+                if handed:
+                    safety += int(nxt.get("safety").item() > 0)
+                    completed = bool(nxt.get("skill_done").item())
+                if completed or steps >= budget or bool(nxt.get("done").item()):
+                    break
+                td = step_mdp(td)
+        results.append({"episode": i, "handed_over": handed, "completed": completed, "steps": steps,
+                        "safety_events": safety})
+    env.close()
+    return results
 
 
 def rollout_evaluator(policy: TensorDictModuleBase, furniture: str = "square_table", *, num_episodes: int = 5,

@@ -140,6 +140,30 @@ class HierarchicalPolicy(TensorDictModuleBase):
         """The skill each row executes now (``[B]``), None before the first call."""
         return self._skill
 
+    def set_skill(self, skill: int) -> None:
+        """Make every row execute ``skill`` from the next call on (a skill imposed from outside)."""
+        if self._skill is None:
+            raise RuntimeError("set_skill: call the policy on a step first")
+        if not 0 <= int(skill) < NUM_SKILLS:
+            raise ValueError(f"unknown skill index {skill}; skills are 0..{NUM_SKILLS - 1}")
+        self._skill = torch.full_like(self._skill, int(skill))
+
+    def record_executed(self, action: torch.Tensor, skill: torch.Tensor) -> None:
+        """Overwrite the last step's action and the current skill with what another controller did.
+
+        For a handoff (:func:`~torchrl_test.evaluation.evaluate_skill`): call the policy on every
+        step so its window sees every observation, let another controller act, and record that
+        controller's action and skill here, so the window holds the executed history. Batched
+        like the last call (``[B, A]`` and ``[B]``, or unbatched).
+        """
+        if self._window is None:
+            raise RuntimeError("record_executed: call the policy on the step first")
+        batch = self._window.shape[0]
+        self._window.get(self.action_key)[:, -1] = action.reshape(batch, -1).to(self._window.get(self.action_key))
+        self._skill = skill.reshape(batch).long().clone()
+        if self.condition_on_skill:
+            self._window.get(self.skill_key)[:, -1] = self._skill
+
     @property
     def return_to_go(self) -> torch.Tensor | None:
         """The current reward-to-go ``R_i`` of each row (``[B]``)."""

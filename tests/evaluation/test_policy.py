@@ -225,3 +225,7 @@ def test_evaluate_skill_hands_over_at_the_skills_start():
     assert not any(r["completed"] for r in still) and all(r["steps"] == 4 for r in still)
     with pytest.raises(ValueError, match="budget"):
         evaluate_skill(Still(), Skill.REACH, "square_table", states, budget=0)
+    # A hierarchical policy handed the first skill at the first step (before any window exists).
+    hierarchical = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=5.0, observation_keys=OBS)
+    first = evaluate_skill(hierarchical, Skill.PICK, "square_table", states[:1], budget=2)
+    assert first[0]["handed_over"] and first[0]["steps"] == 2

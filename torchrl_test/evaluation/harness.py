@@ -144,7 +144,9 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
                 theirs = None if handed else expert(td.clone())
                 if not handed and int(theirs.get("skill")) == skill:
                     handed = True
-                    if hasattr(policy, "set_skill"):  # the handoff is imposed, not a skill_done
+                    # The handoff is imposed, not a skill_done (at the first step a fresh policy
+                    # starts in its initial skill, the chain's first).
+                    if hasattr(policy, "set_skill") and getattr(policy, "current_skill", None) is not None:
                         policy.set_skill(skill)
                         td.set("skill_done", torch.zeros_like(td.get("skill_done")))
                 mine = policy(td.clone())

@@ -8,7 +8,7 @@
 results_dir: results/reproduce
 report_only: false
 dataset:
-  path: datasets/square_table    # reused when complete, else collected (or resumed)
+  path: datasets/square_table    # reused if it holds this collection, else collected (or resumed); another is refused
   num_segments: 8000             # 4x the paper's 2,000 segments (reach needs them: docs/results.rst)
   num_episodes: null
   seed: 0

@@ -123,17 +123,18 @@ def _check(cfg: Mapping) -> None:
 
 
 def _dataset_steps(cfg: Mapping):
-    from torchrl_test.data import collect_dataset, load_dataset
+    from torchrl_test.data import collect_dataset
 
     d = cfg["dataset"]
     path = Path(d["path"])
     if (path / "manifest.json").exists():
         from torchrl_test.data.dataset import read_manifest
 
-        if read_manifest(path)["status"] == "complete":  # raises on another schema version
-            return load_dataset(path, verify=False)[:]
-        _log(f"dataset {path} is unfinished: resuming its collection")
-    _log(f"collecting the dataset into {path}")
+        # raises on another schema version; a dataset of another configuration is refused below
+        if read_manifest(path)["status"] != "complete":
+            _log(f"dataset {path} is unfinished: resuming its collection")
+    else:
+        _log(f"collecting the dataset into {path}")
     kwargs = {"num_segments": d.get("num_segments")} if d.get("num_episodes") is None else {"num_episodes": d["num_episodes"]}
     rb = collect_dataset(path, seed=d["seed"], num_workers=d["num_workers"], progress=cfg["progress"],
                          heuristic=dict(d.get("heuristic") or {}), **kwargs)

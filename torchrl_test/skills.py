@@ -58,6 +58,13 @@ class Skill(enum.IntEnum):
         except KeyError:
             raise ValueError(f"unknown skill {name!r}; known skills: {SKILL_NAMES}") from None
 
+    @classmethod
+    def from_index(cls, index: int) -> Skill:
+        try:
+            return cls(int(index))
+        except ValueError:
+            raise ValueError(f"unknown skill index {index}; skills are {dict(enumerate(SKILL_NAMES))}") from None
+
 
 SKILL_NAMES: tuple[str, ...] = tuple(s.name.lower() for s in Skill)
 NUM_SKILLS = len(Skill)

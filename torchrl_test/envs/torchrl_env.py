@@ -35,7 +35,7 @@ from torchrl.envs import EnvBase
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.safety import SafetyRule
 from torchrl_test.envs.task import ACTION_DIM, PROPRIO_DIM, VISION_DIM, OneLegAssembly, TaskConfig
-from torchrl_test.skills import GOAL_DIM, NUM_SKILLS, SKILL_NAMES
+from torchrl_test.skills import GOAL_DIM, NUM_SKILLS, SKILL_NAMES, Skill
 
 __all__ = ["FurnitureEnv"]
 
@@ -153,9 +153,7 @@ class FurnitureEnv(EnvBase):
         skill = tensordict.get("skill", None)
         if skill is None:
             raise KeyError(f"FurnitureEnv.step: the input tensordict has no 'skill' key (one of {SKILL_NAMES})")
-        skill = int(skill.reshape(-1)[0])
-        if not 0 <= skill < NUM_SKILLS:
-            raise ValueError(f"unknown skill index {skill}; skills are {dict(enumerate(SKILL_NAMES))}")
+        skill = int(Skill.from_index(skill.reshape(-1)[0]))
         result = self.task.step(action.detach().cpu().numpy(), skill)
         out = self._observe(
             result["goal"], skill_done=result["skill_done"], success=result["success"], diverged=result["diverged"],

@@ -21,6 +21,7 @@ from torchrl.envs.utils import step_mdp
 
 from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics
 from torchrl_test.evaluation.policy import make_eval_env
+from torchrl_test.skills import Skill
 
 __all__ = ["FURNITURE", "check_furniture", "evaluate_policy", "evaluate_skill", "initial_state_list",
            "rollout_evaluator"]
@@ -120,14 +121,11 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
         True
     """
     from torchrl_test.data.heuristics import HeuristicPolicy
-    from torchrl_test.skills import NUM_SKILLS
 
     check_furniture(furniture)
-    if not 0 <= int(skill) < NUM_SKILLS:
-        raise ValueError(f"unknown skill index {skill}; skills are 0..{NUM_SKILLS - 1}")
+    skill = int(Skill.from_index(skill))
     if budget < 1:
         raise ValueError(f"budget must be >= 1 policy step, got {budget}")
-    skill = int(skill)
     expert = expert if expert is not None else HeuristicPolicy(furniture)
     env = make_eval_env(furniture, initial_states=list(initial_states), vision_noise=vision_noise, seed=seed)
     results = []

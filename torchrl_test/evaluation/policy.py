@@ -144,9 +144,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         """Make every row execute ``skill`` from the next call on (a skill imposed from outside)."""
         if self._skill is None:
             raise RuntimeError("set_skill: call the policy on a step first")
-        if not 0 <= int(skill) < NUM_SKILLS:
-            raise ValueError(f"unknown skill index {skill}; skills are 0..{NUM_SKILLS - 1}")
-        self._skill = torch.full_like(self._skill, int(skill))
+        self._skill = torch.full_like(self._skill, int(Skill.from_index(skill)))
 
     def record_executed(self, action: torch.Tensor, skill: torch.Tensor) -> None:
         """Overwrite the last step's action and the current skill with what another controller did.

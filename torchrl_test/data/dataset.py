@@ -42,7 +42,6 @@ import importlib.metadata
 import json
 import logging
 import math
-import os
 import platform
 import shutil
 import zlib
@@ -53,6 +52,7 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
+from torchrl_test._atomic import write_json_atomically
 from torchrl_test.skills import SKILL_NAMES
 
 __all__ = ["DatasetError", "SCHEMA_VERSION", "REQUIRED_KEYS", "FURNITURE_IDS", "furniture_id",
@@ -156,15 +156,6 @@ def _quiet_torchrl():
         logger.setLevel(level)
 
 
-def _write_json_atomic(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # concurrent writers never share a file
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def read_manifest(path: str | Path) -> dict:
     """The validated manifest of the dataset directory ``path``.
 
@@ -231,7 +222,7 @@ def _open_storage(root: Path, rows: int, capacity: int) -> LazyMemmapStorage:
     except (OSError, json.JSONDecodeError):
         current = None
     if current != meta:
-        _write_json_atomic(meta_path, meta)
+        write_json_atomically(meta_path, meta)
     storage = LazyMemmapStorage(capacity, scratch_dir=root, existsok=True)
     try:
         storage.loads(root)
@@ -431,7 +422,7 @@ class DatasetWriter:
         return None
 
     def _commit(self) -> None:
-        _write_json_atomic(self.path / MANIFEST, self.manifest)
+        write_json_atomically(self.path / MANIFEST, self.manifest)
 
     @property
     def counts(self) -> dict:

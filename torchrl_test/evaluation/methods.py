@@ -36,6 +36,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_test._atomic import write_atomically
 from torchrl_test.evaluation.policy import HierarchicalPolicy
 from torchrl_test.modules import TESTModel
 from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation_shapes
@@ -241,9 +242,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "observation_stats": stats,
         "dataset_schema": dataset_schema,
     }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(checkpoint, tmp)
-    tmp.replace(path)
+    write_atomically(path, lambda tmp: torch.save(checkpoint, tmp))
     return path
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import subprocess
 import time
 from collections.abc import Mapping
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrl_test._atomic import write_json_atomically
 from torchrl_test.evaluation.harness import (
     FURNITURE,
     check_furniture,
@@ -106,9 +106,7 @@ def _log(msg: str) -> None:
 
 def _write_json(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f"{path.suffix}.{os.getpid()}.tmp")  # two runs may share a results folder
-    tmp.write_text(json.dumps(obj, indent=1, default=float))
-    tmp.replace(path)
+    write_json_atomically(path, obj, default=float)  # two runs may share a results folder
 
 
 def _check(cfg: Mapping) -> None:

@@ -63,3 +63,41 @@ def test_occlusion_follows_the_line_of_sight():
     between = tag + 0.25 * (cell.camera.camera_pos - tag)
     cell.move(between - [0, 0, 0.0545], cell.tcp_quat, -1.0)
     assert not cell.camera.is_visible(cell.data, 0)
+
+
+@pytest.mark.parametrize("furniture", ["square_table", "stool"])
+def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
+    """Vision's last six numbers (the tracked leg's tip and axis in the hole frame) stay on the
+    true leg through a whole heuristic assembly, grasps and releases included, where the raw
+    estimate falls centimetres behind (latency, the tag hidden by the gripper)."""
+    from torchrl_test.data.heuristics import HeuristicPolicy
+    from torchrl_test.envs import FurnitureEnv
+    from torchrl_test.envs.furniture import get_furniture
+    from torchrl_test.envs.geometry import quat_conj, quat_rotate
+    from torchrl_test.envs.scene import hole_pose_world
+
+    spec = get_furniture(furniture)
+    rollout = FurnitureEnv(furniture, seed=0).rollout(80, HeuristicPolicy(furniture, seed=0), break_when_any_done=True)
+    assert bool(rollout["next", "success"][-1])
+    tracked, raw = [], []
+    for t in range(rollout.shape[0]):
+        vision = rollout["observation", "vision"][t].double().numpy()
+        hole_pos, hole_quat = hole_pose_world(spec, rollout["state", "top_pose"][t].double().numpy())
+        to_hole = quat_conj(hole_quat)
+        true_tip = quat_rotate(to_hole, rollout["state", "leg_pose"][t].double().numpy()[:3] - hole_pos)
+        tracked.append(np.linalg.norm(vision[19:22] - true_tip))
+        raw.append(np.linalg.norm(quat_rotate(to_hole, vision[0:3] - hole_pos) - true_tip))
+    assert max(tracked) < 0.002
+    assert max(raw) > 0.02
+    assert vision[22:25] == pytest.approx([0.0, 0.0, 1.0], abs=0.02)  # assembled: along the hole axis
+
+
+def test_held_part_tracker_needs_a_reference_site():
+    from torchrl_test.envs.sensors import HeldPartTracker, PoseCamera
+
+    cell = AssemblyCell("square_table")
+    camera = PoseCamera(cell.model, [0.0, 0.0, 1.0], {"leg": (cell.names.leg, cell.names.leg_tag)})
+    with pytest.raises(ValueError, match="reference_site"):
+        HeldPartTracker(camera)
+    with pytest.raises(ValueError, match="'nowhere' is not a site"):
+        PoseCamera(cell.model, [0.0, 0.0, 1.0], {"leg": (cell.names.leg, cell.names.leg_tag)}, reference_site="nowhere")

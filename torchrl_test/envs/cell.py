@@ -36,7 +36,7 @@ from torchrl_test.envs.geometry import (
 )
 from torchrl_test.envs.safety import SafetyMonitor, SafetyRule
 from torchrl_test.envs.scene import CAMERA_POS, build_scene, hole_pose_world
-from torchrl_test.envs.sensors import PoseCamera, TactilePads
+from torchrl_test.envs.sensors import HeldPartTracker, PoseCamera, TactilePads
 
 __all__ = ["AssemblyCell", "CellConfig", "MoveOutcome", "TOOL_DOWN"]
 
@@ -147,7 +147,9 @@ class AssemblyCell:
             m, CAMERA_POS, {"leg": (n.leg, n.leg_tag), "top": (n.top, n.top_tag)},
             rate_hz=self.config.vision_hz, latency_s=self.config.vision_latency,
             noise_std=self.config.vision_noise, rotation_noise_std=self.config.vision_rotation_noise,
+            reference_site=n.tcp,
         )
+        self.leg_tracker = HeldPartTracker(self.camera, 0)
         self.safety = SafetyMonitor(**self.config.safety)
         if embodiment == "floating":
             from torchrl_test.envs.embodiment import FloatingDriver
@@ -251,6 +253,7 @@ class AssemblyCell:
             self._physics_tick()
         self.camera.reset(d, rng)
         self.tactile_image, self.pad_force = self.tactile.read(d)
+        self.leg_tracker.reset()
         self._next_tactile = d.time + self._tactile_period
 
     # -- control -----------------------------------------------------------------------
@@ -370,6 +373,7 @@ class AssemblyCell:
                 self._next_tactile += self._tactile_period
                 self.tactile_image, self.pad_force = self.tactile.read(data, self.tactile_image)
                 self.tactile_frames += 1
+                self.leg_tracker.update(self.pad_force, self.tcp_pos, self.tcp_quat, data.time)
                 rule = self.safety.check(self.tactile_image, self.pad_force, self)
                 if rule is not SafetyRule.NONE:
                     self.driver.hold()

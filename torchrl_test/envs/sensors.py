@@ -9,7 +9,10 @@ y (mm) and slip speed (mm/s).
 :class:`PoseCamera` estimates the 6D pose of the leg and the top from a fixed camera, as an
 AprilTag tracker would: a part is visible only when the camera's line of sight to its tag is
 clear (a ray cast through the scene), frames come at a fixed rate with a latency, and positions
-carry Gaussian noise of a configurable standard deviation.
+carry Gaussian noise of a configurable standard deviation. With a ``reference_site`` (the tool),
+each frame also records the robot's own pose of that site at the capture (exact, from the
+kinematics, as a time-stamped robot state is), and :class:`HeldPartTracker` carries a held
+part's estimate with the tool between frames and while its tag is hidden.
 """
 
 from __future__ import annotations
@@ -20,9 +23,9 @@ import math
 import mujoco
 import numpy as np
 
-from torchrl_test.envs.geometry import axis_angle_quat, quat_mul
+from torchrl_test.envs.geometry import axis_angle_quat, quat_conj, quat_mul, quat_rotate
 
-__all__ = ["TactilePads", "PoseCamera", "TACTILE_CHANNELS"]
+__all__ = ["TactilePads", "PoseCamera", "HeldPartTracker", "TACTILE_CHANNELS"]
 
 TACTILE_CHANNELS = ("depth", "shear_x", "shear_y", "slip")
 #: Marker displacement per newton of shear on a taxel neighbourhood (gel compliance), mm/N.
@@ -123,10 +126,12 @@ class PoseCamera:
         latency_s: delay between a frame's capture and its availability.
         noise_std: standard deviation of the position noise, metres (per axis).
         rotation_noise_std: standard deviation of the rotation noise, radians.
+        reference_site: name of a site (the tool's) whose pose each frame records, in
+            :attr:`reference`; needed by :class:`HeldPartTracker`.
     """
 
     def __init__(self, model, camera_pos, targets, *, rate_hz=15.0, latency_s=0.05, noise_std=0.0,
-                 rotation_noise_std=0.0):
+                 rotation_noise_std=0.0, reference_site: str | None = None):
         if not (isinstance(noise_std, (int, float)) and math.isfinite(noise_std) and 0 <= noise_std <= 0.05):
             raise ValueError(f"vision noise_std must be a number in [0, 0.05] m, got {noise_std!r}")
         if rate_hz <= 0 or latency_s < 0:
@@ -142,6 +147,11 @@ class PoseCamera:
         self._tags = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for _, s in targets.values()]
         self._geomid = np.zeros(1, dtype=np.int32)
         self._group = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)
+        self.reference_site_id = None
+        if reference_site is not None:
+            self.reference_site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, reference_site)
+            if self.reference_site_id < 0:
+                raise ValueError(f"PoseCamera reference_site {reference_site!r} is not a site of the model")
         self.reset(None, np.random.default_rng(0))
 
     def reset(self, data, rng: np.random.Generator):
@@ -151,6 +161,8 @@ class PoseCamera:
         n = len(self.names)
         self.estimate = np.zeros((n, 7))
         self.estimate[:, 3] = 1.0
+        #: Pose of the reference site at the capture of each target's estimate.
+        self.reference = self.estimate.copy()
         self.visible = np.zeros(n, dtype=bool)
         self.frame_time = -math.inf
         self.frames_published = 0
@@ -174,7 +186,12 @@ class PoseCamera:
             if self.rotation_noise_std:
                 quat = quat_mul(axis_angle_quat(self.rng.normal(0.0, self.rotation_noise_std, 3)), quat)
             poses[k, :3], poses[k, 3:] = pos, quat
-        return poses, visible
+        reference = np.zeros(7)
+        reference[3] = 1.0
+        if self.reference_site_id is not None:
+            reference[:3] = data.site_xpos[self.reference_site_id]
+            mujoco.mju_mat2Quat(reference[3:], data.site_xmat[self.reference_site_id])
+        return poses, visible, reference
 
     def update(self, data, now: float) -> bool:
         """Capture due frames and publish those whose latency has elapsed; True if a frame was published."""
@@ -183,10 +200,91 @@ class PoseCamera:
             self._next_capture += self.period
         published = False
         while self._frames and self._frames[0][0] + self.latency <= now + 1e-9:
-            t, poses, visible = self._frames.popleft()
+            t, poses, visible, reference = self._frames.popleft()
             self.estimate[visible] = poses[visible]
+            self.reference[visible] = reference
             self.visible = visible
             self.frame_time = t
             self.frames_published += 1
             published = True
         return published
+
+
+def _compose(a_pos, a_quat, b_pos, b_quat):
+    return a_pos + quat_rotate(a_quat, b_pos), quat_mul(a_quat, b_quat)
+
+
+def _relative(a_pos, a_quat, b_pos, b_quat):
+    """``b`` in the frame of ``a``."""
+    inv = quat_conj(a_quat)
+    return quat_rotate(inv, b_pos - a_pos), quat_mul(inv, b_quat)
+
+
+class HeldPartTracker:
+    """Pose of one camera-tracked part, carried with the tool while the pads hold it.
+
+    A part at rest is where its last frame saw it. From the moment both pads press on it it moves
+    with the tool: its pose relative to the tool is fixed at the grasp (from the last estimate,
+    the part having rested until then) and refreshed by every frame captured while held (with the
+    tool's pose at that capture, :attr:`PoseCamera.reference`). At release it rests where the tool
+    held it at the last tactile frame that still felt it. Frames captured before the grasp but
+    published after it (the latency) are read as the part at rest. Only what a robot has is used:
+    camera frames, the pads' normal forces, its own kinematics.
+
+    Args:
+        camera: the :class:`PoseCamera` (with a ``reference_site``) that sees the part.
+        index: the part's index among the camera's targets.
+        hold_force: normal force (N) above which a pad counts as pressing.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchrl_test.envs.cell import AssemblyCell
+        >>> cell = AssemblyCell("square_table")
+        >>> cell.reset(np.random.default_rng(0))
+        >>> pos, quat = cell.leg_tracker.pose(cell.tcp_pos, cell.tcp_quat)
+        >>> bool(np.allclose(pos, cell.body_pose(cell.leg_body)[:3], atol=1e-3))
+        True
+    """
+
+    def __init__(self, camera: PoseCamera, index: int = 0, *, hold_force: float = 1.0):
+        if camera.reference_site_id is None:
+            raise ValueError("HeldPartTracker needs a PoseCamera built with a reference_site")
+        self.camera, self.index, self.hold_force = camera, int(index), float(hold_force)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the grasp; the part rests at the camera's current estimate."""
+        self.holding = False
+        self.grasp_time = -math.inf
+        self._frames_seen = self.camera.frames_published
+        self._rest = (self.camera.estimate[self.index, :3].copy(), self.camera.estimate[self.index, 3:].copy())
+        self._in_tool = self._tool = None
+
+    def pose(self, tool_pos, tool_quat) -> tuple[np.ndarray, np.ndarray]:
+        """(position, quaternion) of the part in the world, the tool being at ``tool_pos, tool_quat``."""
+        if not self.holding:
+            return self._rest
+        return _compose(np.asarray(tool_pos, float), np.asarray(tool_quat, float), *self._in_tool)
+
+    def update(self, pad_force, tool_pos, tool_quat, now: float) -> None:
+        """Take a tactile frame (the pads' normal forces), with the tool's pose and the time."""
+        cam, k = self.camera, self.index
+        tool = (np.asarray(tool_pos, float).copy(), np.asarray(tool_quat, float).copy())
+        if cam.frames_published != self._frames_seen:
+            self._frames_seen = cam.frames_published
+            if cam.visible[k]:
+                est = (cam.estimate[k, :3].copy(), cam.estimate[k, 3:].copy())
+                if not self.holding:
+                    self._rest = est
+                elif cam.frame_time >= self.grasp_time:
+                    self._in_tool = _relative(cam.reference[k, :3], cam.reference[k, 3:], *est)
+                else:  # seen at rest just before the grasp
+                    self._rest = est
+                    self._in_tool = _relative(*self._grasp_tool, *est)
+        holding = bool(np.all(np.asarray(pad_force) > self.hold_force))
+        if holding and not self.holding:
+            self.grasp_time, self._grasp_tool = now, tool
+            self._in_tool = _relative(*tool, *self._rest)
+        elif self.holding and not holding:
+            self._rest = _compose(*self._tool, *self._in_tool)
+        self.holding, self._tool = holding, tool

@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 
 ACTION_DIM = 7
 PROPRIO_DIM = 16
-VISION_DIM = 19
+VISION_DIM = 25
 
 
 @dataclass
@@ -291,9 +291,15 @@ class OneLegAssembly:
         # estimated pose and the furniture's CAD, as a tag-based pipeline derives it. The hole
         # relative to the tool (a calibrated camera's target in robot coordinates) spares a
         # network the subtraction of two standardized inputs: the reach's precision hangs on it.
+        # The leg as tracked while held (hidden tags and 50 ms of latency leave the raw estimate
+        # centimetres behind a moving leg), in the hole's frame: its tip's offset and its axis,
+        # the two things beta_reach judges, alike on every furniture.
         hole_pos, hole_quat = hole_pose_world(self.spec, cam.estimate[1])
+        leg_pos, leg_quat = cell.leg_tracker.pose(cell.tcp_pos, cell.tcp_quat)
+        to_hole = quat_conj(hole_quat)
         vision = np.concatenate([cam.estimate[0], hole_pos, hole_quat, cam.visible.astype(np.float64),
-                                 hole_pos - cell.tcp_pos])
+                                 hole_pos - cell.tcp_pos, quat_rotate(to_hole, leg_pos - hole_pos),
+                                 quat_rotate(to_hole, quat_rotate(leg_quat, [0.0, 0.0, 1.0]))])
         obs = {
             "proprio": proprio.astype(np.float32),
             "vision": vision.astype(np.float32),

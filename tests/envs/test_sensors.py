@@ -90,6 +90,8 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
     assert max(tracked) < 0.002
     assert max(raw) > 0.02
     assert vision[22:25] == pytest.approx([0.0, 0.0, 1.0], abs=0.02)  # assembled: along the hole axis
+    world_offset = quat_rotate(hole_quat, -vision[19:22])
+    assert vision[25:28] == pytest.approx(world_offset, abs=1e-6)
 
 
 def test_held_part_tracker_needs_a_reference_site():

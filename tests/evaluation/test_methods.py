@@ -148,6 +148,40 @@ def test_taxel_grids_are_standardized_per_channel(steps):
     torch.testing.assert_close(stats["tactile"]["scale"][0, 0, 0, 0], depth.std().clamp_min(1e-3))
 
 
+def test_squashed_entries_are_resolved_near_zero_and_travel_in_the_checkpoint(steps, tmp_path):
+    from torchrl_test.envs.task import VISION_TIP_OFFSET
+    from torchrl_test.evaluation.methods import DEFAULT_SQUASH, observation_stats
+
+    stats = observation_stats(steps, ["vision"], squash=DEFAULT_SQUASH)["vision"]
+    squash = stats["squash"]
+    assert (squash[VISION_TIP_OFFSET] == 0.01).all() and squash.sum() == pytest.approx(0.03)
+    x = steps["observation", "vision"]
+    squashed = torch.tanh(x[:, VISION_TIP_OFFSET] / 0.01)
+    torch.testing.assert_close(stats["loc"][VISION_TIP_OFFSET], squashed.mean(0))
+    torch.testing.assert_close(stats["loc"][:3], x[:, :3].mean(0))  # the other entries: plain statistics
+    # the default for every method; the policy applies the squash of its checkpoint
+    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
+    torch.testing.assert_close(read_checkpoint(path)["observation_stats"]["vision"]["squash"], squash)
+    normalizer = load_policy(path).actor
+    td = steps[:3].select(("observation", "vision")).clone()
+    expected = (squashed[:3] - stats["loc"][VISION_TIP_OFFSET]) / stats["scale"][VISION_TIP_OFFSET]
+    torch.testing.assert_close(normalizer.normalize(td)["observation", "vision"][:, VISION_TIP_OFFSET], expected)
+    plain = train_method("bc_gsa", steps, tmp_path / "plain.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
+                         squash=None)
+    assert "squash" not in read_checkpoint(plain)["observation_stats"]["vision"]
+
+
+def test_squash_refuses_bad_specifications(steps):
+    from torchrl_test.evaluation.methods import observation_stats
+
+    with pytest.raises(ValueError, match="squash scale must be > 0"):
+        observation_stats(steps, ["vision"], squash={"vision": [(slice(0, 3), 0.0)]})
+    with pytest.raises(ValueError, match="not among"):
+        observation_stats(steps, ["proprio"], squash={"pixels": [(slice(0, 3), 0.01)]})
+    with pytest.raises(ValueError, match="vector observations"):
+        observation_stats(steps, ["tactile"], squash={"tactile": [(slice(0, 3), 0.01)]})
+
+
 def test_checkpoint_records_the_beta_of_its_loss(steps, tmp_path):
     path = train_method("test", steps, tmp_path / "t.pt", num_batches=1, batch_size=4, context_length=5,
                         model=TINY["test"], beta=0.25)

@@ -62,8 +62,9 @@ FORMAT = "torchrl_test.offline_dataset"
 #: Bumped whenever what a key means changes. 2: ``("observation", "vision")`` holds the target
 #: hole's pose where version 1 held the top's (a model trained on one cannot act on the other).
 #: 3: ``vision`` ends with the hole's position relative to the tool (19 numbers, was 16).
-#: 4: then the held leg's tip and axis in the hole frame, its estimate carried with the tool (25).
-SCHEMA_VERSION = 4
+#: 4: then the tracked leg's tip and axis in the hole frame (25). 5: then the tracked tip's offset
+#: to the hole in the world frame (28).
+SCHEMA_VERSION = 5
 MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"

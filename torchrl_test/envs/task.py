@@ -43,13 +43,16 @@ from torchrl_test.envs.geometry import (
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
-__all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM"]
+__all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET"]
 
 log = logging.getLogger(__name__)
 
 ACTION_DIM = 7
 PROPRIO_DIM = 16
-VISION_DIM = 25
+VISION_DIM = 28
+#: The entries of ``vision`` that hold the tracked tip's offset to the hole (world frame, metres):
+#: the offset a reach must bring under 3 mm, from decimetres away.
+VISION_TIP_OFFSET = slice(25, 28)
 
 
 @dataclass
@@ -292,14 +295,15 @@ class OneLegAssembly:
         # relative to the tool (a calibrated camera's target in robot coordinates) spares a
         # network the subtraction of two standardized inputs: the reach's precision hangs on it.
         # The leg as tracked while held (hidden tags and 50 ms of latency leave the raw estimate
-        # centimetres behind a moving leg), in the hole's frame: its tip's offset and its axis,
-        # the two things beta_reach judges, alike on every furniture.
+        # centimetres behind a moving leg): its tip and axis in the hole's frame (what beta_reach
+        # judges, alike on every furniture), and the tip's offset to the hole in the world frame
+        # (the frame of the actions that correct it).
         hole_pos, hole_quat = hole_pose_world(self.spec, cam.estimate[1])
         leg_pos, leg_quat = cell.leg_tracker.pose(cell.tcp_pos, cell.tcp_quat)
         to_hole = quat_conj(hole_quat)
         vision = np.concatenate([cam.estimate[0], hole_pos, hole_quat, cam.visible.astype(np.float64),
                                  hole_pos - cell.tcp_pos, quat_rotate(to_hole, leg_pos - hole_pos),
-                                 quat_rotate(to_hole, quat_rotate(leg_quat, [0.0, 0.0, 1.0]))])
+                                 quat_rotate(to_hole, quat_rotate(leg_quat, [0.0, 0.0, 1.0])), hole_pos - leg_pos])
         obs = {
             "proprio": proprio.astype(np.float32),
             "vision": vision.astype(np.float32),

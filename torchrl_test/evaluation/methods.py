@@ -37,6 +37,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test._atomic import write_atomically
+from torchrl_test.envs.task import VISION_TIP_OFFSET
 from torchrl_test.evaluation.policy import HierarchicalPolicy
 from torchrl_test.modules import TESTModel
 from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation_shapes
@@ -45,7 +46,7 @@ from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, make_offline_trainer
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
-           "check_method", "observation_stats",
+           "check_method", "observation_stats", "DEFAULT_SQUASH",
            "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -72,16 +73,54 @@ class LayoutError(ValueError):
 _CHANNEL_DIM = {3: 0, 4: 1}
 
 
-def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation") -> dict:
+#: Per-element squashing ``tanh(x / scale)`` applied before standardization, by modality:
+#: ``{modality: [(slice of the feature vector, scale), ...]}``. The tracked tip's offset to the hole
+#: spans decimetres during a pick and must be resolved to a millimetre at the end of a reach;
+#: standardized by its spread, a millimetre is a hundredth of a unit. Squashed at 1 cm it is
+#: linear near the hole and saturates far from it (the raw offsets stay in the other entries).
+#: Probe (20 square-table episodes, seed 0): 16 past reach against 6 unsquashed.
+DEFAULT_SQUASH = {"vision": [(VISION_TIP_OFFSET, 0.01)]}
+
+
+def _squash_scales(x: torch.Tensor, spec) -> torch.Tensor | None:
+    """The per-element scale vector of ``spec`` for features ``x`` (0: not squashed), or None."""
+    if not spec:
+        return None
+    if x.ndim != 2:
+        raise ValueError(f"squash applies to vector observations, got per-step shape {tuple(x.shape[1:])}")
+    scales = torch.zeros(x.shape[-1])
+    for index, scale in spec:
+        if not float(scale) > 0:
+            raise ValueError(f"squash scale must be > 0, got {scale!r}")
+        scales[index] = float(scale)
+    return scales
+
+
+def _apply_squash(x: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    on = scales > 0
+    return torch.where(on, torch.tanh(x / torch.where(on, scales, 1.0)), x)
+
+
+def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation", *,
+                      squash: Mapping | None = None) -> dict:
     """Mean and standard deviation (floored at 1e-3) of each modality over flat ``[N]`` steps.
 
     Vectors get per-element statistics. Images and taxel grids get per-channel ones, broadcast
     over the other feature dimensions: a taxel that is almost always untouched would otherwise get
     a tiny scale, and its rare contacts would enter the network at dozens of standard deviations.
+    ``squash`` (see :data:`DEFAULT_SQUASH`) adds a per-element ``"squash"`` scale to a modality's
+    statistics; its statistics are those of the squashed features.
     """
+    squash = dict(squash or {})
+    unknown = set(squash) - set(modalities)
+    if unknown:
+        raise ValueError(f"squash names modalities {sorted(unknown)} that are not among {list(modalities)}")
     stats = {}
     for m in modalities:
         x = steps.get((observation_key, m)).float()
+        scales = _squash_scales(x, squash.get(m))
+        if scales is not None:
+            x = _apply_squash(x, scales)
         rank = x.ndim - 1
         if rank in _CHANNEL_DIM:
             keep = 1 + _CHANNEL_DIM[rank]
@@ -90,6 +129,8 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
         else:
             loc, scale = x.mean(0), x.std(0)
         stats[m] = {"loc": loc, "scale": scale.clamp_min(1e-3)}
+        if scales is not None:
+            stats[m]["squash"] = scales
     return stats
 
 
@@ -98,7 +139,8 @@ class ObservationNormalizer(TensorDictModuleBase):
 
     Every learned method trains on standardized observations (as Decision Transformer and
     robomimic do: raw positions in metres differ by millimetres); the statistics travel in the
-    checkpoint and this wrapper applies them at deployment. The input is not modified.
+    checkpoint and this wrapper applies them at deployment. Entries with a ``"squash"`` scale in
+    their statistics (:func:`observation_stats`) are squashed first. The input is not modified.
 
     Examples:
         >>> import torch
@@ -115,9 +157,12 @@ class ObservationNormalizer(TensorDictModuleBase):
         self.actor = actor
         self.observation_key = observation_key
         self.modalities = list(stats)
+        self._squashed = [m for m in self.modalities if stats[m].get("squash") is not None]
         for m in self.modalities:
             self.register_buffer(f"_loc_{m}", torch.as_tensor(stats[m]["loc"]).float())
             self.register_buffer(f"_scale_{m}", torch.as_tensor(stats[m]["scale"]).float())
+        for m in self._squashed:
+            self.register_buffer(f"_squash_{m}", torch.as_tensor(stats[m]["squash"]).float())
         self.in_keys = list(actor.in_keys)
         self.out_keys = list(actor.out_keys)
 
@@ -128,7 +173,10 @@ class ObservationNormalizer(TensorDictModuleBase):
             key = (self.observation_key, m)
             x = td.get(key, None)
             if x is not None:
-                td.set(key, (x.float() - getattr(self, f"_loc_{m}")) / getattr(self, f"_scale_{m}"))
+                x = x.float()
+                if m in self._squashed:
+                    x = _apply_squash(x, getattr(self, f"_squash_{m}"))
+                td.set(key, (x - getattr(self, f"_loc_{m}")) / getattr(self, f"_scale_{m}"))
         return td
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -187,7 +235,8 @@ def _build(method: str, example: TensorDictBase, build: Mapping, context_length:
 def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: int = 0, num_batches: int = 1000,
                  batch_size: int = 32, context_length: int = 10, lr: float = 3e-4, warmup_steps: int = 50,
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
-                 progress: bool = False, dataset_schema: int | None = None) -> Path:
+                 progress: bool = False, dataset_schema: int | None = None,
+                 squash: Mapping | None = DEFAULT_SQUASH) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
@@ -196,8 +245,10 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     :class:`~torchrl_test.objectives.TEPOLoss`: with the plain likelihood the cell's small, hard
     dimensions, such as the pick's sideways approach, are never fitted). ``dataset_schema`` (the
     dataset's schema version, recorded in the checkpoint) lets :func:`load_policy` refuse the
-    checkpoint once the cell's observations mean something else. Same ``seed``, same weights and
-    batches. Returns ``path``.
+    checkpoint once the cell's observations mean something else. ``squash``: per-element squashing
+    of observation entries before standardization (:data:`DEFAULT_SQUASH`, for every method
+    alike; None: none; modalities a method does not read are skipped). Same ``seed``, same weights
+    and batches. Returns ``path``.
     """
     check_method(method)
     if steps.batch_dims != 1:
@@ -208,7 +259,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         steps = steps.clone(False)
         steps.set("skill", torch.zeros_like(steps.get("skill")))
         steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
-    stats = observation_stats(steps, build["modalities"])
+    squash = {m: v for m, v in (squash or {}).items() if m in build["modalities"]}
+    stats = observation_stats(steps, build["modalities"], squash=squash)
     steps = ObservationNormalizer(_Identity(), stats).normalize(steps)
     torch.manual_seed(seed)
     net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed, beta)

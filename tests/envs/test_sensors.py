@@ -67,14 +67,16 @@ def test_occlusion_follows_the_line_of_sight():
 
 @pytest.mark.parametrize("furniture", ["square_table", "stool"])
 def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
-    """Vision's last six numbers (the tracked leg's tip and axis in the hole frame) stay on the
-    true leg through a whole heuristic assembly, grasps and releases included, where the raw
-    estimate falls centimetres behind (latency, the tag hidden by the gripper)."""
+    """Vision's tracked-leg entries (tip and axis in the hole frame, the tip's world-frame offset
+    to the hole) stay on the true leg through a whole heuristic assembly, grasps and releases
+    included, where the raw estimate falls centimetres behind (latency, the tag hidden by the
+    gripper)."""
     from torchrl_test.data.heuristics import HeuristicPolicy
     from torchrl_test.envs import FurnitureEnv
     from torchrl_test.envs.furniture import get_furniture
     from torchrl_test.envs.geometry import quat_conj, quat_rotate
     from torchrl_test.envs.scene import hole_pose_world
+    from torchrl_test.envs.task import VISION_TIP_OFFSET
 
     spec = get_furniture(furniture)
     rollout = FurnitureEnv(furniture, seed=0).rollout(80, HeuristicPolicy(furniture, seed=0), break_when_any_done=True)
@@ -91,7 +93,7 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
     assert max(raw) > 0.02
     assert vision[22:25] == pytest.approx([0.0, 0.0, 1.0], abs=0.02)  # assembled: along the hole axis
     world_offset = quat_rotate(hole_quat, -vision[19:22])
-    assert vision[25:28] == pytest.approx(world_offset, abs=1e-6)
+    assert vision[VISION_TIP_OFFSET] == pytest.approx(world_offset, abs=1e-6)
 
 
 def test_held_part_tracker_needs_a_reference_site():

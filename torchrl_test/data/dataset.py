@@ -14,7 +14,7 @@ committed rows into ``data/`` at their exact size, records their checksums and o
 the manifest ``"complete"``.
 
 Every step is one row. Keys (shapes are per step): ``("observation", "proprio" [16] | "vision"
-[19] | "tactile" [2, 4, 9, 7])`` and the same under ``"next"``; ``"action"`` [7];
+[28] | "tactile" [2, 4, 9, 7])`` and the same under ``"next"``; ``"action"`` [7];
 ``("state", "leg_pose" [7] | "top_pose" [7] | "thread_depth" [1] | "achieved" [16])`` and under
 ``"next"``; ``"skill"``, ``"next_skill"``, ``"segment"``, ``"episode"``, ``"timestep"``,
 ``"furniture"`` (int64 []); ``"goal"`` [16] (the segment's goal ``g_t``); ``"task_goal"`` [16];

@@ -288,7 +288,8 @@ class OneLegAssembly:
         cell = self.cell
         vel = np.zeros(6)
         mujoco.mj_objectVelocity(cell.model, cell.data, mujoco.mjtObj.mjOBJ_SITE, cell.tcp_site, vel, 0)
-        proprio = np.concatenate([cell.tcp_pos, cell.tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force])
+        tcp_pos, tcp_quat = cell.tcp_pos, cell.tcp_quat
+        proprio = np.concatenate([tcp_pos, tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force])
         cam = cell.camera
         # The camera tracks the parts' tags; the assembly target (the hole) follows from the top's
         # estimated pose and the furniture's CAD, as a tag-based pipeline derives it. The hole
@@ -299,10 +300,10 @@ class OneLegAssembly:
         # judges, alike on every furniture), and the tip's offset to the hole in the world frame
         # (the frame of the actions that correct it).
         hole_pos, hole_quat = hole_pose_world(self.spec, cam.estimate[1])
-        leg_pos, leg_quat = cell.leg_tracker.pose(cell.tcp_pos, cell.tcp_quat)
+        leg_pos, leg_quat = cell.leg_tracker.pose(tcp_pos, tcp_quat)
         to_hole = quat_conj(hole_quat)
         vision = np.concatenate([cam.estimate[0], hole_pos, hole_quat, cam.visible.astype(np.float64),
-                                 hole_pos - cell.tcp_pos, quat_rotate(to_hole, leg_pos - hole_pos),
+                                 hole_pos - tcp_pos, quat_rotate(to_hole, leg_pos - hole_pos),
                                  quat_rotate(to_hole, quat_rotate(leg_quat, [0.0, 0.0, 1.0])), hole_pos - leg_pos])
         obs = {
             "proprio": proprio.astype(np.float32),

@@ -54,6 +54,20 @@ def test_observations_never_hold_the_privileged_state():
     assert set(td["state"].keys()) == {"leg_pose", "top_pose", "thread_depth", "achieved"}
 
 
+@pytest.mark.parametrize("embodiment", ["floating", "jaco"])
+def test_proprio_ends_with_the_wrist_twist_that_a_turn_changes(embodiment):
+    env = FurnitureEnv("square_table", embodiment=embodiment, seed=0)
+    td = env.reset()
+    before = float(td["observation", "proprio"][-1])
+    assert before == pytest.approx(env.task.cell.wrist_twist, abs=1e-5)
+    action = torch.zeros(7)
+    action[5], action[6] = 0.2, -1.0  # turn 18 degrees about world z, gripper open
+    td = env.step(td.set("action", action).set("skill", torch.tensor(0)))
+    after = float(td["next", "observation", "proprio"][-1])
+    assert after == pytest.approx(env.task.cell.wrist_twist, abs=1e-5)
+    assert after - before == pytest.approx(np.radians(18), abs=np.radians(3))
+
+
 @pytest.mark.parametrize(
     "action, skill, match",
     [

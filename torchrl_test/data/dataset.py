@@ -13,7 +13,7 @@ possibly, rows of a partial batch that a resume overwrites. A finished collectio
 committed rows into ``data/`` at their exact size, records their checksums and only then marks
 the manifest ``"complete"``.
 
-Every step is one row. Keys (shapes are per step): ``("observation", "proprio" [16] | "vision"
+Every step is one row. Keys (shapes are per step): ``("observation", "proprio" [17] | "vision"
 [28] | "tactile" [2, 4, 9, 7])`` and the same under ``"next"``; ``"action"`` [7];
 ``("state", "leg_pose" [7] | "top_pose" [7] | "thread_depth" [1] | "achieved" [16])`` and under
 ``"next"``; ``"skill"``, ``"next_skill"``, ``"segment"``, ``"episode"``, ``"timestep"``,
@@ -63,8 +63,8 @@ FORMAT = "torchrl_test.offline_dataset"
 #: hole's pose where version 1 held the top's (a model trained on one cannot act on the other).
 #: 3: ``vision`` ends with the hole's position relative to the tool (19 numbers, was 16).
 #: 4: then the tracked leg's tip and axis in the hole frame (25). 5: then the tracked tip's offset
-#: to the hole in the world frame (28).
-SCHEMA_VERSION = 5
+#: to the hole in the world frame (28). 6: ``proprio`` ends with the wrist's twist (17, was 16).
+SCHEMA_VERSION = 6
 MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"

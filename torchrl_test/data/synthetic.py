@@ -24,7 +24,7 @@ from torchrl_test.skills import GOAL_DIM, GOAL_FIELDS, NUM_SKILLS, Skill, goal_r
 
 __all__ = ["synthetic_trajectories", "PROPRIO_DIM", "VISION_DIM", "TACTILE_SHAPE", "ACTION_DIM"]
 
-PROPRIO_DIM = 16
+PROPRIO_DIM = 17
 VISION_DIM = 28
 TACTILE_SHAPE = (2, 4, 9, 7)
 ACTION_DIM = 7

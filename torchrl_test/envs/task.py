@@ -48,7 +48,7 @@ __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_
 log = logging.getLogger(__name__)
 
 ACTION_DIM = 7
-PROPRIO_DIM = 16
+PROPRIO_DIM = 17
 VISION_DIM = 28
 #: The entries of ``vision`` that hold the tracked tip's offset to the hole (world frame, metres):
 #: the offset a reach must bring under 3 mm, from decimetres away.
@@ -289,7 +289,11 @@ class OneLegAssembly:
         vel = np.zeros(6)
         mujoco.mj_objectVelocity(cell.model, cell.data, mujoco.mjtObj.mjOBJ_SITE, cell.tcp_site, vel, 0)
         tcp_pos, tcp_quat = cell.tcp_pos, cell.tcp_quat
-        proprio = np.concatenate([tcp_pos, tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force])
+        # The wrist's twist is its joint angle, as a robot reports it: what is left of the joint's
+        # range decides when a screw must stop and how far an adjust turns back, and a network
+        # reads it from the tool quaternion only coarsely.
+        proprio = np.concatenate([tcp_pos, tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force,
+                                  [cell.wrist_twist]])
         cam = cell.camera
         # The camera tracks the parts' tags; the assembly target (the hole) follows from the top's
         # estimated pose and the furniture's CAD, as a tag-based pipeline derives it. The hole

@@ -128,12 +128,12 @@ def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_pa
     ckpt = read_checkpoint(path)
     stats = ckpt["observation_stats"]["proprio"]
     x = steps["observation", "proprio"]
-    assert torch.allclose(stats["loc"], x.mean(0)) and torch.allclose(stats["scale"], x.std(0).clamp_min(1e-3))
+    assert torch.allclose(stats["loc"], x.mean(0)) and torch.allclose(stats["scale"], x.std(0))
     policy = load_policy(path)
     assert isinstance(policy.actor, ObservationNormalizer)
     # the wrapped network sees standardized inputs: its GSA normalization was fitted on them
     net = policy.actor.actor.module[0]
-    assert net.input_mean[:16].abs().max() < 1e-4
+    assert net.input_mean[:17].abs().max() < 1e-4
 
 
 def test_taxel_grids_are_standardized_per_channel(steps):
@@ -141,11 +141,30 @@ def test_taxel_grids_are_standardized_per_channel(steps):
 
     stats = observation_stats(steps, ["proprio", "tactile"])
     tactile = steps["observation", "tactile"]  # [N, pads, channels, rows, cols]
-    assert stats["proprio"]["loc"].shape == (16,)
+    assert stats["proprio"]["loc"].shape == (17,)
     assert stats["tactile"]["loc"].shape == (1, tactile.shape[2], 1, 1)
     depth = tactile[:, :, 0]
     torch.testing.assert_close(stats["tactile"]["loc"][0, 0, 0, 0], depth.mean())
-    torch.testing.assert_close(stats["tactile"]["scale"][0, 0, 0, 0], depth.std().clamp_min(1e-3))
+    torch.testing.assert_close(stats["tactile"]["scale"][0, 0, 0, 0], depth.std())
+
+
+def test_features_the_data_holds_constant_enter_the_network_as_zero(steps):
+    # The square table's holes are all upright: the x and y parts of their quaternions never move
+    # in its data. Divided by a floor they would turn the stool's 8-degree tilt into dozens of
+    # standard deviations; with an infinite scale they are 0 everywhere.
+    from torchrl_test.evaluation.methods import ObservationNormalizer, _Identity, observation_stats
+
+    steps = steps.clone()
+    vision = steps["observation", "vision"]
+    vision[:, 11:13] = 0.0
+    vision[:, 13] = 1.0 + 1e-5 * torch.randn(len(steps))  # a spread under min_std: constant too
+    stats = observation_stats(steps, ["vision"], min_std=1e-3)["vision"]
+    assert torch.isinf(stats["scale"][11:14]).all() and torch.isfinite(stats["scale"][:11]).all()
+    deployed = steps[:3].clone()
+    deployed["observation", "vision"][:, 11:14] = torch.tensor([0.07, -0.05, 0.9])
+    z = ObservationNormalizer(_Identity(), {"vision": stats}).normalize(deployed)["observation", "vision"]
+    assert torch.equal(z[:, 11:14], torch.zeros(3, 3))
+    torch.testing.assert_close(z[:, :11], (deployed["observation", "vision"][:, :11] - stats["loc"][:11]) / stats["scale"][:11])
 
 
 def test_squashed_entries_are_resolved_near_zero_and_travel_in_the_checkpoint(steps, tmp_path):

@@ -102,14 +102,18 @@ def _apply_squash(x: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
 
 
 def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation", *,
-                      squash: Mapping | None = None) -> dict:
-    """Mean and standard deviation (floored at 1e-3) of each modality over flat ``[N]`` steps.
+                      squash: Mapping | None = None, min_std: float = 1e-3) -> dict:
+    """Mean and standard deviation of each modality over flat ``[N]`` steps.
 
     Vectors get per-element statistics. Images and taxel grids get per-channel ones, broadcast
     over the other feature dimensions: a taxel that is almost always untouched would otherwise get
     a tiny scale, and its rare contacts would enter the network at dozens of standard deviations.
-    ``squash`` (see :data:`DEFAULT_SQUASH`) adds a per-element ``"squash"`` scale to a modality's
-    statistics; its statistics are those of the squashed features.
+    A feature that the data holds (nearly) constant, spread under ``min_std``, gets an infinite
+    scale: it enters the network as 0 wherever it is deployed. It taught the network nothing, and
+    divided by its tiny spread any change of it on another furniture (the square table's holes
+    are all upright, the stool's tilted: their quaternions' x and y parts) would enter at dozens
+    of standard deviations. ``squash`` (see :data:`DEFAULT_SQUASH`) adds a per-element
+    ``"squash"`` scale to a modality's statistics; its statistics are those of the squashed features.
     """
     squash = dict(squash or {})
     unknown = set(squash) - set(modalities)
@@ -128,7 +132,7 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
             loc, scale = x.mean(dims, keepdim=True)[0], x.std(dims, keepdim=True)[0]
         else:
             loc, scale = x.mean(0), x.std(0)
-        stats[m] = {"loc": loc, "scale": scale.clamp_min(1e-3)}
+        stats[m] = {"loc": loc, "scale": torch.where(scale < min_std, torch.inf, scale)}
         if scales is not None:
             stats[m]["squash"] = scales
     return stats

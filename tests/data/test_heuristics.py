@@ -1,9 +1,15 @@
 """The heuristic skill policies and their state machine on a small fixed seed set."""
 
+import copy
+import dataclasses
+
 import pytest
 import torch
+from torchrl.envs.utils import step_mdp
 
 from torchrl_test.data.collect import EpisodeRunner
+from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
+from torchrl_test.envs import FurnitureEnv
 from torchrl_test.skills import Skill
 
 # The FSM's chain: pick -> reach -> insert -> screw -> (adjust -> screw)*, plus recoveries.
@@ -50,3 +56,53 @@ def test_approach_noise_puts_corrections_into_the_reach_and_still_assembles():
     assert sum(bool(r["next", "success"][-1]) for r in tilted) >= 2
     again = EpisodeRunner("square_table", seed=3, heuristic={"approach_noise": 0.0, "approach_angle_noise": 0.0})(0)
     assert torch.equal(again["action"], plain[0]["action"])
+
+
+
+def test_perturbations_kick_the_free_space_skills_and_spare_the_leg_in_the_hole():
+    # DART-style data: on a perturb_prob share of the pick, reach and adjust steps the executed
+    # (and recorded) action is kicked off the plan, never the gripper command; with the leg in the
+    # hole (insert, screw) only when perturb_in_hole is set. Along a plain assembly, the same
+    # state machine acts once more from a copy with perturbations switched on.
+    env, policy = FurnitureEnv("square_table", seed=0), HeuristicPolicy("square_table", seed=1)
+    td, seen = env.reset(), set()
+    while len(seen) < len(Skill):
+        before = copy.deepcopy(policy)
+        td = policy(td)
+        skill = Skill(int(td["skill"]))
+        if skill not in seen:
+            seen.add(skill)
+            kicked = {}
+            for in_hole in (False, True):
+                other = copy.deepcopy(before)
+                other.fsm.config = dataclasses.replace(other.fsm.config, perturb_prob=1.0, perturb_in_hole=in_hole)
+                kicked[in_hole] = other(td.clone())["action"]
+            spared = skill in (Skill.INSERT, Skill.SCREW)
+            assert torch.equal(kicked[False], td["action"]) == spared, skill
+            assert 0.0 < float((kicked[True] - td["action"])[:6].abs().max()) < 0.5, skill
+            assert kicked[True][6] == td["action"][6]
+        td = env.step(td)
+        assert not td["next", "done"], f"the plain assembly ended before {set(Skill) - seen}"
+        td = step_mdp(td)
+
+
+def test_perturbed_collection_still_assembles_and_zero_probability_changes_nothing():
+    kicked = [EpisodeRunner("square_table", seed=3, heuristic={"perturb_prob": 0.3, "perturb_noise": 0.004})(k)
+              for k in range(3)]
+    assert sum(bool(r["next", "success"][-1]) for r in kicked) >= 2
+    plain = EpisodeRunner("square_table", seed=3)(0)
+    again = EpisodeRunner("square_table", seed=3, heuristic={"perturb_prob": 0.0, "perturb_noise": 0.004})(0)
+    assert torch.equal(again["action"], plain["action"])
+    assert kicked[0].shape != plain.shape or not torch.equal(kicked[0]["action"], plain["action"])
+
+
+@pytest.mark.parametrize("fraction", [0.85, 1.0])
+def test_adjust_turns_the_wrist_back_to_the_configured_share_of_its_range(fraction):
+    # The regrasp's twist is drawn from [adjust_twist, adjust_twist + spread] of the wrist's range
+    # (proprio's last entry); 1.0 takes it to the joint's stop, where a learner that overturns lands.
+    limit = EpisodeRunner("square_table", seed=3).env.task.cell.config.wrist_limit
+    rows = EpisodeRunner("square_table", seed=3, heuristic={"adjust_twist": fraction, "adjust_twist_spread": 0.0})(0)
+    adjusted = (rows["skill"] == Skill.ADJUST) & rows["next", "skill_done"].reshape(-1)
+    twist = rows["next", "observation", "proprio"][adjusted][:, -1]
+    assert len(twist) >= 1
+    torch.testing.assert_close(twist, torch.full_like(twist, fraction * limit), atol=0.06, rtol=0.0)

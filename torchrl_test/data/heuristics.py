@@ -22,7 +22,10 @@ steps), pauses (4% of all steps), partial moves (20%: a random 50-100% of the st
 (an insertion that trips the safety monitor backs off and starts again, up to 4 times; a leg that
 is no longer held during reach or insert is picked up again). Opt-in (``approach_noise``,
 ``approach_angle_noise``): off-axis, tilted approach waypoints above the hole, so the reach data
-holds the corrections a drifting learner needs (the default reach never turns the leg).
+holds the corrections a drifting learner needs (the default reach never turns the leg);
+``perturb_prob``: a share of the pick, reach and adjust steps executes (and records) a kicked
+action, so the data holds the way back from where a learner's errors put the tool (DART's
+remedy for compounding errors); the leg in the hole is spared unless ``perturb_in_hole``.
 It fails the way such a script does: by running out of the 80-step budget after retries, or by
 a slip or a drop that the safety monitor reports.
 
@@ -79,11 +82,17 @@ class HeuristicConfig:
     align_noise: float = 0.0007
     approach_noise: float = 0.0
     approach_angle_noise: float = 0.0
+    perturb_prob: float = 0.0
+    perturb_noise: float = 0.003
+    perturb_angle_noise: float = math.radians(3)
+    perturb_in_hole: bool = False
     detour_prob: float = 0.08
     pause_prob: float = 0.04
     partial_prob: float = 0.2
     grip: float = 0.3
     hover: float = 0.06
+    adjust_twist: float = 0.85
+    adjust_twist_spread: float = 0.1
 
 
 @dataclass
@@ -225,7 +234,7 @@ class SkillFSM:
         # ADJUST: release, back off along the tool, turn the wrist back, come down, regrasp.
         tool_axis = quat_rotate(tcp_quat, [0, 0, 1.0])
         back = tcp_pos - tool_axis * 0.008
-        target_twist = self.cell_config.wrist_limit * (0.85 + 0.1 * self.rng.random())
+        target_twist = self.cell_config.wrist_limit * (c.adjust_twist + c.adjust_twist_spread * self.rng.random())
         turn = target_twist - _twist(tcp_quat)
         # Turn in pieces under half a turn each (so no waypoint is reached the short way round).
         pieces = max(2, math.ceil(abs(turn) / c.max_turn_open))
@@ -264,7 +273,21 @@ class SkillFSM:
             target_pos, target_quat = wp.pos, wp.quat
         fraction = self.rng.uniform(0.5, 1.0) if self.rng.random() < c.partial_prob else 1.0
         self.last_grip = wp.grip
-        return self._encode(obs, target_pos, target_quat, wp.grip, fraction), int(self.skill)
+        return self._perturb(self._encode(obs, target_pos, target_quat, wp.grip, fraction)), int(self.skill)
+
+    def _perturb(self, action: np.ndarray) -> np.ndarray:
+        """The executed (and recorded) action knocked off the plan on a ``perturb_prob`` share of
+        steps: the next steps' closed-loop corrections are the recoveries a drifting learner needs."""
+        c, t = self.config, self.task_config
+        if c.perturb_prob <= 0 or (self.skill in (Skill.INSERT, Skill.SCREW) and not c.perturb_in_hole):
+            return action
+        if self.rng.random() >= c.perturb_prob:
+            return action
+        kick = np.concatenate([self.rng.normal(0.0, c.perturb_noise, 3) / t.max_translation,
+                               self.rng.normal(0.0, c.perturb_angle_noise, 3) / t.max_rotation])
+        action = action.copy()
+        action[:6] = np.clip(action[:6] + kick, -1.0, 1.0)
+        return action
 
     def _encode(self, obs, pos, quat, grip, fraction):
         c, t = self.config, self.task_config

@@ -9,7 +9,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import CatFrames, Compose, RenameTransform, Reward2GoTransform, TransformedEnv
 
 from torchrl_test.data.samplers import ContextWindowSampler
-from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.data.synthetic import PROPRIO_DIM, synthetic_trajectories
 from torchrl_test.skills import goal_reward
 from torchrl_test.transforms import STRATEGIES, HindsightRelabel, suffix_sum
 
@@ -187,7 +187,7 @@ def test_compose_with_catframes_and_rename():
     )
     rb.extend(data)
     batch = rb.sample()
-    assert batch["proprio2"].shape == (8, 4, 32) and "return_to_go" not in batch.keys()
+    assert batch["proprio2"].shape == (8, 4, 2 * PROPRIO_DIM) and "return_to_go" not in batch.keys()
     torch.testing.assert_close(batch["rtg"].squeeze(-1), suffix_sum(batch["next", "reward"].squeeze(-1), 1) * batch["mask"])
 
 

@@ -101,7 +101,7 @@ class SkillTransformer(TensorDictModuleBase):
 
     Args:
         feature_shapes: modality name -> per-step feature shape, e.g.
-            ``{"proprio": (16,), "tactile": (2, 4, 9, 7)}``. Vectors get a linear tokenizer,
+            ``{"proprio": (17,), "tactile": (2, 4, 9, 7)}``. Vectors get a linear tokenizer,
             ``(C, H, W)`` images a small CNN, ``(pads, C, rows, cols)`` taxel grids the tactile CNN.
         action_dim: action size.
 

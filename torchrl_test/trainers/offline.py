@@ -470,8 +470,9 @@ def make_offline_trainer(
         >>> from tensordict.nn import TensorDictModule
         >>> from torchrl_test.objectives import STMLoss
         >>> from torchrl_test.trainers import ContextWindows
-        >>> from torchrl_test.data.synthetic import synthetic_trajectories
-        >>> net = TensorDictModule(torch.nn.Linear(16, 5), in_keys=[("observation", "proprio")], out_keys=["skill_logits"])
+        >>> from torchrl_test.data.synthetic import PROPRIO_DIM, synthetic_trajectories
+        >>> net = TensorDictModule(torch.nn.Linear(PROPRIO_DIM, 5), in_keys=[("observation", "proprio")],
+        ...                        out_keys=["skill_logits"])
         >>> buffer = ContextWindows(synthetic_trajectories(2), context_length=4, batch_size=8)
         >>> trainer = make_offline_trainer(STMLoss(net), buffer, num_batches=3, progress_bar=False, warmup_steps=1)
         >>> trainer.train()

@@ -8,8 +8,9 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from torchrl_test.data.collect import EpisodeRunner
-from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
+from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
+from torchrl_test.envs.cell import CellConfig
 from torchrl_test.skills import Skill
 
 # The FSM's chain: pick -> reach -> insert -> screw -> (adjust -> screw)*, plus recoveries.
@@ -58,7 +59,6 @@ def test_approach_noise_puts_corrections_into_the_reach_and_still_assembles():
     assert torch.equal(again["action"], plain[0]["action"])
 
 
-
 def test_perturbations_kick_the_free_space_skills_and_spare_the_leg_in_the_hole():
     # DART-style data: on a perturb_prob share of the pick, reach and adjust steps the executed
     # (and recorded) action is kicked off the plan, never the gripper command; with the leg in the
@@ -100,7 +100,7 @@ def test_perturbed_collection_still_assembles_and_zero_probability_changes_nothi
 def test_adjust_turns_the_wrist_back_to_the_configured_share_of_its_range(fraction):
     # The regrasp's twist is drawn from [adjust_twist, adjust_twist + spread] of the wrist's range
     # (proprio's last entry); 1.0 takes it to the joint's stop, where a learner that overturns lands.
-    limit = EpisodeRunner("square_table", seed=3).env.task.cell.config.wrist_limit
+    limit = CellConfig().wrist_limit
     rows = EpisodeRunner("square_table", seed=3, heuristic={"adjust_twist": fraction, "adjust_twist_spread": 0.0})(0)
     adjusted = (rows["skill"] == Skill.ADJUST) & rows["next", "skill_done"].reshape(-1)
     twist = rows["next", "observation", "proprio"][adjusted][:, -1]

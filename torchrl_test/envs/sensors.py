@@ -229,7 +229,8 @@ class HeldPartTracker:
     tool's pose at that capture, :attr:`PoseCamera.reference`). At release it rests where the tool
     held it at the last tactile frame that still felt it. Frames captured before the grasp but
     published after it (the latency) are read as the part at rest. Only what a robot has is used:
-    camera frames, the pads' normal forces, its own kinematics.
+    camera frames, the pads' normal forces, its own kinematics. The grasp is taken as rigid: a
+    part that shifts in the grip is not followed until a frame sees its tag again.
 
     Args:
         camera: the :class:`PoseCamera` (with a ``reference_site``) that sees the part.

@@ -7,7 +7,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_test.evaluation import aggregate, episode_metrics, mean_ci, normalized_return
+from torchrl_test.data.synthetic import PROPRIO_DIM, VISION_DIM
+from torchrl_test.evaluation import (
+    aggregate,
+    episode_metrics,
+    mean_ci,
+    normalized_return,
+    tracked_tip_error,
+)
 from torchrl_test.evaluation.report import (
     markdown_table1,
     markdown_table2,
@@ -38,6 +45,39 @@ def test_failure_counts_at_the_cap():
     assert episode_metrics(_episode([0] * 5, [-1.0] * 5, False), max_steps=10)["steps"] == 10.0
 
 
+def test_tracked_tip_error_by_hand():
+    # Three steps; the pads hold the leg in the last two, where the tracked tip (hole estimate less
+    # the tip's offset to it) is 3 mm and then 4 mm (0, 4, 0) off the true tip.
+    vision = torch.zeros(3, VISION_DIM)
+    vision[:, 7:10] = torch.tensor([0.1, 0.2, 0.05])  # estimated hole position
+    vision[:, 25:28] = torch.tensor([[0.0, 0.0, 0.10], [0.0, 0.0, 0.10], [0.0, 0.0, 0.10]])
+    true = vision[:, 7:10] - vision[:, 25:28]
+    true[1] += torch.tensor([0.003, 0.0, 0.0])
+    true[2] += torch.tensor([0.0, 0.004, 0.0])
+    true[0] += torch.tensor([0.0, 0.0, 0.5])  # not held: ignored
+    proprio = torch.zeros(3, PROPRIO_DIM)
+    proprio[1:, 14:16] = 5.0
+    proprio[0, 14] = 5.0  # one pad only
+    ep = TensorDict({("next", "observation", "vision"): vision, ("next", "observation", "proprio"): proprio,
+                     ("next", "state", "leg_pose"): torch.cat([true, torch.zeros(3, 4)], -1)}, batch_size=[3])
+    out = tracked_tip_error(ep)
+    assert out["held_steps"] == 2
+    assert out["tracked_tip_error"] == pytest.approx(0.003, abs=1e-6)  # torch's median: the lower middle
+    assert out["tracked_tip_error_max"] == pytest.approx(0.004, abs=1e-6)
+    proprio[:, 14:16] = 0.0
+    assert tracked_tip_error(ep) == {"tracked_tip_error": None, "tracked_tip_error_max": None, "held_steps": 0}
+
+
+def test_the_tracked_tip_follows_the_heuristics_leg_within_a_millimetre():
+    from torchrl_test.data.heuristics import HeuristicPolicy
+    from torchrl_test.evaluation import evaluate_policy, initial_state_list
+
+    for furniture in ("square_table", "stool"):
+        (ep,) = evaluate_policy(HeuristicPolicy(furniture), furniture, initial_state_list(furniture, 1, 1234),
+                                progress=False)
+        assert ep["held_steps"] > 20 and ep["tracked_tip_error_max"] < 2e-3, (furniture, ep)
+
+
 def test_normalized_return():
     assert normalized_return(6.0, 4.0) == pytest.approx(1.5)  # the paper's ratio for positive returns
     assert normalized_return(-4.0, -8.0) == pytest.approx(1.5)  # half the loss: better than the heuristic
@@ -66,6 +106,10 @@ def test_aggregate_by_hand():
     # AR per episode: 1 + (R + 4) / 4 = 1.5, 0.5, -0.5
     assert agg["AR"][0] == pytest.approx(0.5)
     assert agg["episodes"] == 3
+    # a metric an episode does not define (None: the leg was never held) is averaged over the others
+    for e, err in zip(eps, (None, 0.002, 0.004)):
+        e["tracked_tip_error"] = err
+    assert aggregate(eps)["tracked_tip_error"][0] == pytest.approx(0.003)
 
 
 def test_tables(tmp_path):

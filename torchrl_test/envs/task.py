@@ -43,7 +43,8 @@ from torchrl_test.envs.geometry import (
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
-__all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET"]
+__all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
+           "VISION_HOLE_POS", "PROPRIO_PAD_FORCE"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,9 @@ VISION_DIM = 28
 #: The entries of ``vision`` that hold the tracked tip's offset to the hole (world frame, metres):
 #: the offset a reach must bring under 3 mm, from decimetres away.
 VISION_TIP_OFFSET = slice(25, 28)
+#: The hole's estimated position in ``vision`` (world frame) and the pads' normal forces in ``proprio``.
+VISION_HOLE_POS = slice(7, 10)
+PROPRIO_PAD_FORCE = slice(14, 16)
 
 
 @dataclass

@@ -32,6 +32,7 @@ from torchrl_test.evaluation.metrics import (
     episode_metrics,
     mean_ci,
     normalized_return,
+    tracked_tip_error,
 )
 from torchrl_test.evaluation.policy import SKILL_CHAIN, HierarchicalPolicy, make_eval_env
 
@@ -56,5 +57,6 @@ __all__ = [
     "normalized_return",
     "read_checkpoint",
     "rollout_evaluator",
+    "tracked_tip_error",
     "train_method",
 ]

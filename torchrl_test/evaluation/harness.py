@@ -6,8 +6,8 @@ Examples:
     >>> states == initial_state_list("square_table", 2, seed=0)
     True
     >>> eps = evaluate_policy(HeuristicPolicy("square_table"), "square_table", states[:1], progress=False)
-    >>> sorted(eps[0])[:3], eps[0]["episode"]
-    (['episode', 'episode_steps', 'return'], 0)
+    >>> sorted(eps[0])[:4], eps[0]["episode"]
+    (['episode', 'episode_steps', 'held_steps', 'return'], 0)
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import step_mdp
 
-from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics
+from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics, tracked_tip_error
 from torchrl_test.evaluation.policy import make_eval_env
 from torchrl_test.skills import Skill
 
@@ -63,6 +63,8 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
     The env (sensor noise seeded ``seed``) replays the states in order; a policy with ``reseed``
     (the heuristic) is reseeded ``seed + episode`` before each episode. ``on_episode(i, rollout)``
     sees every rollout; ``keep_keys`` entries of each rollout are stored under ``"rollout"``.
+    Besides :func:`~torchrl_test.evaluation.episode_metrics` and ``safety_events``, each record
+    holds the privileged diagnosis :func:`~torchrl_test.evaluation.tracked_tip_error`.
     """
     check_furniture(furniture)
     env = make_eval_env(furniture, initial_states=list(initial_states), vision_noise=vision_noise, seed=seed,
@@ -84,6 +86,7 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
         record = {"episode": i, **episode_metrics(rollout, max_steps=max_steps)}
         record["safety_events"] = float((rollout.get(("next", "safety")) > 0).sum())
+        record.update(tracked_tip_error(rollout))
         if keep_keys:
             record["rollout"] = rollout.select(*keep_keys).clone()
         if on_episode is not None:

@@ -7,6 +7,9 @@ Per episode (:func:`episode_metrics`, from an ``env.rollout`` of one episode):
 - ``return``: the sum of the cell's rewards;
 - ``steps_<skill>``: policy steps announced with each skill.
 
+A privileged diagnosis, never a score (:func:`tracked_tip_error`): how far the tracked leg tip
+the policy was told about was from the true one while the pads held the leg.
+
 AR normalizes returns by the heuristic's mean return ``R_h`` on the same initial states. The
 cell's returns are often negative (time penalty and goal distances outweigh the arrival
 bonuses), where the paper's ratio ``R / R_h`` would rank a worse method higher, so we use
@@ -34,9 +37,10 @@ from collections.abc import Iterable, Mapping, Sequence
 import torch
 from tensordict import NestedKey, TensorDictBase
 
+from torchrl_test.envs.task import PROPRIO_PAD_FORCE, VISION_HOLE_POS, VISION_TIP_OFFSET
 from torchrl_test.skills import SKILL_NAMES
 
-__all__ = ["MAX_STEPS", "aggregate", "episode_metrics", "mean_ci", "normalized_return"]
+__all__ = ["MAX_STEPS", "aggregate", "episode_metrics", "mean_ci", "normalized_return", "tracked_tip_error"]
 
 MAX_STEPS = 80
 
@@ -62,6 +66,29 @@ def episode_metrics(rollout: TensorDictBase, *, max_steps: int = MAX_STEPS, skil
     for i, name in enumerate(SKILL_NAMES):
         out[f"steps_{name}"] = float(counts[i])
     return out
+
+
+def tracked_tip_error(rollout: TensorDictBase, *, hold_force: float = 1.0,
+                      observation_key: NestedKey = ("next", "observation"),
+                      state_key: NestedKey = ("next", "state")) -> dict:
+    """Median and largest distance (m) of the tracked leg tip from the true one over the held steps.
+
+    The tracked tip is what the policy read: the hole's estimated position less the tip's offset
+    to it (``vision``); the true tip is the privileged ``leg_pose``. A step counts as held when
+    both pads press harder than ``hold_force`` (N, ``proprio``'s pad forces), as the cell's
+    :class:`~torchrl_test.envs.sensors.HeldPartTracker` judges. Errors are ``None`` when the leg
+    was never held.
+    """
+    obs, state = rollout.get(observation_key), rollout.get(state_key)
+    vision, proprio = obs.get("vision").reshape(-1, obs.get("vision").shape[-1]), obs.get("proprio")
+    tracked = vision[:, VISION_HOLE_POS] - vision[:, VISION_TIP_OFFSET]
+    true = state.get("leg_pose").reshape(len(tracked), -1)[:, :3]
+    held = (proprio.reshape(len(tracked), -1)[:, PROPRIO_PAD_FORCE] > hold_force).all(-1)
+    error = (tracked - true)[held].norm(dim=-1)
+    if error.numel() == 0:
+        return {"tracked_tip_error": None, "tracked_tip_error_max": None, "held_steps": 0}
+    return {"tracked_tip_error": float(error.median()), "tracked_tip_error_max": float(error.max()),
+            "held_steps": int(error.numel())}
 
 
 def normalized_return(value, reference: float):
@@ -93,7 +120,8 @@ def mean_ci(values: Sequence[float], confidence: float = 0.95) -> tuple[float, f
 
 
 def aggregate(episodes: Iterable[Mapping[str, float]], *, reference_return: float | None = None) -> dict:
-    """Mean and 95% CI of every metric over ``episodes`` (pooled over training seeds).
+    """Mean and 95% CI of every metric over ``episodes`` (pooled over training seeds), each over
+    the episodes that define it (a ``None`` is left out).
 
     Adds ``AR`` (per-episode :func:`normalized_return` against ``reference_return``), ``ASR`` and
     ``AS`` as aliases of ``success`` and ``steps``. Returns ``{name: (mean, half_width)}`` and
@@ -111,7 +139,7 @@ def aggregate(episodes: Iterable[Mapping[str, float]], *, reference_return: floa
     names = sorted({k for e in episodes for k, v in e.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
     out: dict = {"episodes": len(episodes)}
     for name in names:
-        out[name] = mean_ci([e[name] for e in episodes if name in e])
+        out[name] = mean_ci([e[name] for e in episodes if e.get(name) is not None])
     out["ASR"], out["AS"] = out["success"], out["steps"]
     if reference_return is not None:
         out["AR"] = mean_ci([normalized_return(e["return"], reference_return) for e in episodes])

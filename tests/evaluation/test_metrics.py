@@ -107,7 +107,7 @@ def test_aggregate_by_hand():
     assert agg["AR"][0] == pytest.approx(0.5)
     assert agg["episodes"] == 3
     # a metric an episode does not define (None: the leg was never held) is averaged over the others
-    for e, err in zip(eps, (None, 0.002, 0.004)):
+    for e, err in zip(eps, (None, 0.002, 0.004), strict=True):
         e["tracked_tip_error"] = err
     assert aggregate(eps)["tracked_tip_error"][0] == pytest.approx(0.003)
 

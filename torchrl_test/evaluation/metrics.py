@@ -80,10 +80,11 @@ def tracked_tip_error(rollout: TensorDictBase, *, hold_force: float = 1.0,
     was never held.
     """
     obs, state = rollout.get(observation_key), rollout.get(state_key)
-    vision, proprio = obs.get("vision").reshape(-1, obs.get("vision").shape[-1]), obs.get("proprio")
+    n = rollout.numel()
+    vision, proprio = obs.get("vision").reshape(n, -1), obs.get("proprio").reshape(n, -1)
     tracked = vision[:, VISION_HOLE_POS] - vision[:, VISION_TIP_OFFSET]
-    true = state.get("leg_pose").reshape(len(tracked), -1)[:, :3]
-    held = (proprio.reshape(len(tracked), -1)[:, PROPRIO_PAD_FORCE] > hold_force).all(-1)
+    true = state.get("leg_pose").reshape(n, -1)[:, :3]
+    held = (proprio[:, PROPRIO_PAD_FORCE] > hold_force).all(-1)
     error = (tracked - true)[held].norm(dim=-1)
     if error.numel() == 0:
         return {"tracked_tip_error": None, "tracked_tip_error_max": None, "held_steps": 0}

@@ -56,21 +56,33 @@ def test_out_of_range_noise_is_rejected():
 def test_occlusion_follows_the_line_of_sight():
     cell = AssemblyCell("square_table")
     cell.reset(np.random.default_rng(0))
-    assert cell.camera.is_visible(cell.data, 0)  # the leg's tag, seen from the camera
+    end_tag = cell.camera.tag_sites[0][0]
+    assert cell.camera.tag_visible(cell.data, end_tag)  # the tag on the leg's far end
     # Put the palm (5.45 cm above the tool centre point, which lies between open fingers) between
-    # the camera and the leg's tag.
-    tag = cell.data.site_xpos[cell.camera._tags[0]]
+    # the camera and that tag.
+    tag = cell.data.site_xpos[end_tag]
     between = tag + 0.25 * (cell.camera.camera_pos - tag)
     cell.move(between - [0, 0, 0.0545], cell.tcp_quat, -1.0)
-    assert not cell.camera.is_visible(cell.data, 0)
+    assert not cell.camera.tag_visible(cell.data, end_tag)
+
+
+def test_tags_facing_away_are_not_seen():
+    """The camera looks along -x at the upright leg: of the side tags it sees the +x face's only."""
+    cell = AssemblyCell("square_table")
+    cell.reset(np.random.default_rng(0), leg_yaw=0.0)
+    sides = cell.camera.tag_sites[0][1:]
+    normals = [cell.data.site_xmat[s].reshape(3, 3)[:, 2] for s in sides]
+    seen = [cell.camera.tag_visible(cell.data, s) for s in sides]
+    facing = [float(n @ (cell.camera.camera_pos - cell.data.site_xpos[s])) > 0.3 for n, s in zip(normals, sides)]
+    assert seen == facing and sum(seen) == 1
 
 
 @pytest.mark.parametrize("furniture", ["square_table", "stool"])
 def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
     """Vision's tracked-leg entries (tip and axis in the hole frame, the tip's world-frame offset
     to the hole) stay on the true leg through a whole heuristic assembly, grasps and releases
-    included, where the raw estimate falls centimetres behind (latency, the tag hidden by the
-    gripper)."""
+    included, where the raw estimate falls a centimetre and more behind (50 ms of latency, and no
+    frame while the gripper hides every tag)."""
     from torchrl_test.data.heuristics import HeuristicPolicy
     from torchrl_test.envs import FurnitureEnv
     from torchrl_test.envs.furniture import get_furniture
@@ -90,7 +102,7 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
         tracked.append(np.linalg.norm(vision[19:22] - true_tip))
         raw.append(np.linalg.norm(quat_rotate(to_hole, vision[0:3] - hole_pos) - true_tip))
     assert max(tracked) < 0.002
-    assert max(raw) > 0.02
+    assert max(raw) > 0.01
     assert vision[22:25] == pytest.approx([0.0, 0.0, 1.0], abs=0.02)  # assembled: along the hole axis
     world_offset = quat_rotate(hole_quat, -vision[19:22])
     assert vision[VISION_TIP_OFFSET] == pytest.approx(world_offset, abs=1e-6)
@@ -105,3 +117,37 @@ def test_held_part_tracker_needs_a_reference_site():
         HeldPartTracker(camera)
     with pytest.raises(ValueError, match="'nowhere' is not a site"):
         PoseCamera(cell.model, [0.0, 0.0, 1.0], {"leg": (cell.names.leg, cell.names.leg_tag)}, reference_site="nowhere")
+
+
+def test_held_leg_tracker_follows_a_leg_turned_in_the_grip():
+    """A leg turned in the grip shows the camera a side tag below the pads; the tracker's
+    in-tool pose follows it within a few frames."""
+    import mujoco
+    from torchrl.envs.utils import step_mdp
+
+    from torchrl_test.data.heuristics import HeuristicPolicy
+    from torchrl_test.envs import FurnitureEnv
+    from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate
+
+    env, policy = FurnitureEnv("square_table", seed=0), HeuristicPolicy("square_table", seed=0)
+    cell = env.task.cell
+    td = env.reset()
+    while not (cell.leg_tracker.holding and cell.gripper_width < 0.031):
+        td = step_mdp(env.step(policy(td)))
+    # Turn the leg 12 degrees about the closing axis, around the tool centre point, as a slip would.
+    turn = axis_angle_quat(np.radians(12.0) * quat_rotate(cell.tcp_quat, [0.0, 1.0, 0.0]))
+    qadr, tcp = cell.leg_qadr, cell.tcp_pos
+    cell.data.qpos[qadr : qadr + 3] = tcp + quat_rotate(turn, cell.data.qpos[qadr : qadr + 3] - tcp)
+    cell.data.qpos[qadr + 3 : qadr + 7] = quat_mul(turn, cell.data.qpos[qadr + 3 : qadr + 7])
+    mujoco.mj_forward(cell.model, cell.data)
+
+    def tip_error():
+        tracked, _ = cell.leg_tracker.pose(cell.tcp_pos, cell.tcp_quat)
+        return float(np.linalg.norm(tracked - cell.body_pose(cell.leg_body)[:3]))
+
+    assert tip_error() > 0.008
+    start = cell.data.time
+    while cell.data.time < start + 0.6:  # about nine frames; each hold returns once settled
+        cell.move(cell.tcp_pos, cell.tcp_quat, 1.0)
+    assert cell.leg_tracker.holding
+    assert tip_error() < 0.001

@@ -144,7 +144,7 @@ class AssemblyCell:
         self._is_leg_geom = m.geom_bodyid == self.leg_body
         self.tactile = TactilePads(m, n.tactile_sensors, n.pads, n.tactile_geoms)
         self.camera = PoseCamera(
-            m, CAMERA_POS, {"leg": (n.leg, n.leg_tag), "top": (n.top, n.top_tag)},
+            m, CAMERA_POS, {"leg": (n.leg, n.leg_tags), "top": (n.top, n.top_tag)},
             rate_hz=self.config.vision_hz, latency_s=self.config.vision_latency,
             noise_std=self.config.vision_noise, rotation_noise_std=self.config.vision_rotation_noise,
             reference_site=n.tcp,

@@ -28,6 +28,7 @@ import numpy as np
 from dm_control import mjcf
 
 from torchrl_test.envs.furniture import FurnitureSpec, Hole, get_furniture
+from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate
 
 __all__ = ["build_scene", "SceneNames", "hole_frame", "leg_geometry", "CAMERA_POS", "CAMERA_TARGET"]
 
@@ -55,6 +56,11 @@ class SceneNames:
     camera: str = "front"
     leg_tag: str = "leg_tag"
     top_tag: str = "top_tag"
+
+    @property
+    def leg_tags(self) -> tuple[str, ...]:
+        """The leg's tags: the one on its far end, then one on each side face below the grasp."""
+        return (self.leg_tag, *(f"{self.leg_tag}_side{k}" for k in range(4)))
 
     @property
     def tcp(self) -> str:
@@ -101,17 +107,26 @@ def leg_geometry(spec: FurnitureSpec) -> dict:
     """Frames of the leg in its body frame (origin at the stub tip, +z along the stub).
 
     Returns the bar's centre and quaternion, the grasp point (upper part of the bar), the tag
-    on the bar's far end, and the bar axis.
+    on the bar's far end, the bar axis, and ``side_tags``: the (position, quaternion) of a tag on
+    each of the bar's four side faces, a quarter of the way up from the stub (below the pads, so
+    the camera can still see a held leg), each site's z axis along the face's outward normal.
     """
     slant = _quat_from_axis_angle([1, 0, 0], math.radians(spec.leg_slant))
     axis = np.array([0.0, -math.sin(math.radians(spec.leg_slant)), math.cos(math.radians(spec.leg_slant))])
     stub_top = np.array([0.0, 0.0, spec.thread_length])
+    low = stub_top + axis * spec.leg_length / 4
+    side_tags = []
+    # Quarter turns carrying z onto the bar frame's +x, -x, +y, -y.
+    for axis_of_turn, sign in (([0, 1, 0], 1), ([0, 1, 0], -1), ([1, 0, 0], -1), ([1, 0, 0], 1)):
+        quat = quat_mul(slant, _quat_from_axis_angle(axis_of_turn, sign * math.pi / 2))
+        side_tags.append((low + quat_rotate(quat, [0.0, 0.0, spec.leg_width / 2 + 0.0005]), quat))
     return {
         "bar_pos": stub_top + axis * spec.leg_length / 2,
         "bar_quat": slant,
         "bar_axis": axis,
         "grasp_pos": stub_top + axis * (spec.leg_length - 0.018),
         "tag_pos": stub_top + axis * spec.leg_length,
+        "side_tags": side_tags,
     }
 
 
@@ -204,6 +219,8 @@ def _add_leg(world, spec: FurnitureSpec, names: SceneNames):
     leg.add("site", name="leg_grasp", pos=geo["grasp_pos"], quat=geo["bar_quat"], size=[0.003], group=4)
     leg.add("site", name=names.leg_tag, pos=geo["tag_pos"], quat=geo["bar_quat"], type="box",
             size=[0.01, 0.01, 0.0005], rgba=[0.1, 0.1, 0.1, 1])
+    for name, (pos, quat) in zip(names.leg_tags[1:], geo["side_tags"], strict=True):
+        leg.add("site", name=name, pos=pos, quat=quat, type="box", size=[0.01, 0.01, 0.0005], rgba=[0.1, 0.1, 0.1, 1])
 
 
 def _add_rack(world, spec: FurnitureSpec, names: SceneNames):
@@ -293,8 +310,6 @@ def build_scene(
 
 def hole_pose_world(spec: FurnitureSpec, top_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World position and quaternion of the target hole for a top at ``top_pose`` (pos, quat)."""
-    from torchrl_test.envs.geometry import quat_mul, quat_rotate
-
     local_pos, local_quat = hole_frame(spec.hole, spec.top_size[2])
     top_pos, top_quat = np.asarray(top_pose[:3], float), np.asarray(top_pose[3:7], float)
     return top_pos + quat_rotate(top_quat, local_pos), quat_mul(top_quat, local_quat)
@@ -303,8 +318,6 @@ def hole_pose_world(spec: FurnitureSpec, top_pose: np.ndarray) -> tuple[np.ndarr
 def grasp_candidates(spec: FurnitureSpec, leg_pose: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     """Grasp point of the leg at ``leg_pose`` and the four tool orientations that grasp it
     (tool axis down the bar, closing across a pair of faces; one every 90 degrees of twist)."""
-    from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate
-
     geo = leg_geometry(spec)
     leg_pos, leg_quat = np.asarray(leg_pose[:3], float), np.asarray(leg_pose[3:7], float)
     grasp = leg_pos + quat_rotate(leg_quat, geo["grasp_pos"])

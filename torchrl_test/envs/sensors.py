@@ -7,9 +7,9 @@ unsigned tangential slip speeds) and the pad contact forces (signed shear, from
 y (mm) and slip speed (mm/s).
 
 :class:`PoseCamera` estimates the 6D pose of the leg and the top from a fixed camera, as an
-AprilTag tracker would: a part is visible only when the camera's line of sight to its tag is
-clear (a ray cast through the scene), frames come at a fixed rate with a latency, and positions
-carry Gaussian noise of a configurable standard deviation. With a ``reference_site`` (the tool),
+AprilTag tracker would: a part is visible only when one of its tags faces the camera and the
+line of sight to it is clear (a ray cast through the scene), frames come at a fixed rate with a
+latency, and positions carry Gaussian noise of a configurable standard deviation. With a ``reference_site`` (the tool),
 each frame also records the robot's own pose of that site at the capture (exact, from the
 kinematics, as a time-stamped robot state is), and :class:`HeldPartTracker` carries a held
 part's estimate with the tool between frames and while its tag is hidden.
@@ -121,17 +121,21 @@ class PoseCamera:
     Args:
         model: the compiled model.
         camera_pos: camera position in the world (ray origin).
-        targets: ``{name: (body_name, tag_site_name)}`` of the parts to track.
+        targets: ``{name: (body_name, tag_sites)}`` of the parts to track; ``tag_sites`` is a site
+            name or a sequence of them (a part seen through any one of its tags). A tag's normal
+            is its site's z axis.
         rate_hz: frame rate.
         latency_s: delay between a frame's capture and its availability.
         noise_std: standard deviation of the position noise, metres (per axis).
         rotation_noise_std: standard deviation of the rotation noise, radians.
         reference_site: name of a site (the tool's) whose pose each frame records, in
             :attr:`reference`; needed by :class:`HeldPartTracker`.
+        max_view_angle: degrees between a tag's normal and its line of sight to the camera
+            beyond which the tag is too oblique to detect.
     """
 
     def __init__(self, model, camera_pos, targets, *, rate_hz=15.0, latency_s=0.05, noise_std=0.0,
-                 rotation_noise_std=0.0, reference_site: str | None = None):
+                 rotation_noise_std=0.0, reference_site: str | None = None, max_view_angle: float = 75.0):
         if not (isinstance(noise_std, (int, float)) and math.isfinite(noise_std) and 0 <= noise_std <= 0.05):
             raise ValueError(f"vision noise_std must be a number in [0, 0.05] m, got {noise_std!r}")
         if rate_hz <= 0 or latency_s < 0:
@@ -144,7 +148,13 @@ class PoseCamera:
         self.rotation_noise_std = float(rotation_noise_std)
         self.names = list(targets)
         self._bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b, _ in targets.values()]
-        self._tags = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for _, s in targets.values()]
+        self.tag_sites = []
+        for name, (_, tags) in targets.items():
+            ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, t) for t in ([tags] if isinstance(tags, str) else tags)]
+            if not ids or min(ids) < 0:
+                raise ValueError(f"PoseCamera target {name!r}: tag sites {tags!r} are not all sites of the model")
+            self.tag_sites.append(ids)
+        self._min_facing = math.cos(math.radians(max_view_angle))
         self._geomid = np.zeros(1, dtype=np.int32)
         self._group = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)
         self.reference_site_id = None
@@ -170,10 +180,18 @@ class PoseCamera:
             self.update(data, data.time)
 
     def is_visible(self, data, k: int) -> bool:
-        tag = data.site_xpos[self._tags[k]]
-        vec = tag - self.camera_pos
+        """Whether target ``k`` shows the camera one of its tags."""
+        return any(self.tag_visible(data, site) for site in self.tag_sites[k])
+
+    def tag_visible(self, data, site: int) -> bool:
+        """Whether the tag at site id ``site`` faces the camera with a clear line of sight."""
+        vec = data.site_xpos[site] - self.camera_pos
         dist = float(np.linalg.norm(vec))
-        hit = mujoco.mj_ray(self.model, data, self.camera_pos, vec / dist, self._group, 1, self._bodies[k], self._geomid)
+        normal = data.site_xmat[site].reshape(3, 3)[:, 2]
+        if -float(normal @ vec) < self._min_facing * dist:
+            return False
+        body = int(self.model.site_bodyid[site])
+        hit = mujoco.mj_ray(self.model, data, self.camera_pos, vec / dist, self._group, 1, body, self._geomid)
         return hit < 0 or hit > dist - 1e-3
 
     def _capture(self, data):
@@ -220,22 +238,32 @@ def _relative(a_pos, a_quat, b_pos, b_quat):
     return quat_rotate(inv, b_pos - a_pos), quat_mul(inv, b_quat)
 
 
+def _blend(a, b, gain):
+    """The pose a fraction ``gain`` of the way from ``a`` to ``b`` (lerp and normalised quaternion lerp)."""
+    b_quat = b[1] if float(a[1] @ b[1]) >= 0.0 else -b[1]
+    quat = (1.0 - gain) * a[1] + gain * b_quat
+    return (1.0 - gain) * a[0] + gain * b[0], quat / np.linalg.norm(quat)
+
+
 class HeldPartTracker:
     """Pose of one camera-tracked part, carried with the tool while the pads hold it.
 
     A part at rest is where its last frame saw it. From the moment both pads press on it it moves
     with the tool: its pose relative to the tool is fixed at the grasp (from the last estimate,
-    the part having rested until then) and refreshed by every frame captured while held (with the
-    tool's pose at that capture, :attr:`PoseCamera.reference`). At release it rests where the tool
-    held it at the last tactile frame that still felt it. Frames captured before the grasp but
-    published after it (the latency) are read as the part at rest. Only what a robot has is used:
-    camera frames, the pads' normal forces, its own kinematics. The grasp is taken as rigid: a
-    part that shifts in the grip is not followed until a frame sees its tag again.
+    the part having rested until then) and corrected by every frame captured while held (with the
+    tool's pose at that capture, :attr:`PoseCamera.reference`): the in-tool pose moves a fraction
+    ``held_gain`` of the way to what the frame saw, so a part that turns or slips in the grip is
+    followed within a few frames while frame noise is averaged. At release it rests where the
+    tool held it at the last tactile frame that still felt it. Frames captured before the grasp
+    but published after it (the latency) are read as the part at rest. Only what a robot has is
+    used: camera frames, the pads' normal forces, its own kinematics. While no tag is in sight
+    the grasp is taken as rigid.
 
     Args:
         camera: the :class:`PoseCamera` (with a ``reference_site``) that sees the part.
         index: the part's index among the camera's targets.
         hold_force: normal force (N) above which a pad counts as pressing.
+        held_gain: weight in (0, 1] of each frame captured while held (1: the latest frame wins).
 
     Examples:
         >>> import numpy as np
@@ -247,10 +275,13 @@ class HeldPartTracker:
         True
     """
 
-    def __init__(self, camera: PoseCamera, index: int = 0, *, hold_force: float = 1.0):
+    def __init__(self, camera: PoseCamera, index: int = 0, *, hold_force: float = 1.0, held_gain: float = 0.5):
         if camera.reference_site_id is None:
             raise ValueError("HeldPartTracker needs a PoseCamera built with a reference_site")
+        if not 0.0 < held_gain <= 1.0:
+            raise ValueError(f"HeldPartTracker held_gain must be in (0, 1], got {held_gain!r}")
         self.camera, self.index, self.hold_force = camera, int(index), float(hold_force)
+        self.held_gain = float(held_gain)
         self.reset()
 
     def reset(self) -> None:
@@ -278,7 +309,8 @@ class HeldPartTracker:
                 if not self.holding:
                     self._rest = est
                 elif cam.frame_time >= self.grasp_time:
-                    self._in_tool = _relative(cam.reference[k, :3], cam.reference[k, 3:], *est)
+                    seen = _relative(cam.reference[k, :3], cam.reference[k, 3:], *est)
+                    self._in_tool = _blend(self._in_tool, seen, self.held_gain)
                 else:  # seen at rest just before the grasp
                     self._rest = est
                     self._in_tool = _relative(*self._grasp_tool, *est)

@@ -70,11 +70,8 @@ def test_tags_facing_away_are_not_seen():
     """The camera looks along -x at the upright leg: of the side tags it sees the +x face's only."""
     cell = AssemblyCell("square_table")
     cell.reset(np.random.default_rng(0), leg_yaw=0.0)
-    sides = cell.camera.tag_sites[0][1:]
-    normals = [cell.data.site_xmat[s].reshape(3, 3)[:, 2] for s in sides]
-    seen = [cell.camera.tag_visible(cell.data, s) for s in sides]
-    facing = [float(n @ (cell.camera.camera_pos - cell.data.site_xpos[s])) > 0.3 for n, s in zip(normals, sides)]
-    assert seen == facing and sum(seen) == 1
+    sides = cell.camera.tag_sites[0][1:]  # on the bar's +x, -x, +y, -y faces
+    assert [cell.camera.tag_visible(cell.data, s) for s in sides] == [True, False, False, False]
 
 
 @pytest.mark.parametrize("furniture", ["square_table", "stool"])

@@ -106,3 +106,20 @@ def test_adjust_turns_the_wrist_back_to_the_configured_share_of_its_range(fracti
     twist = rows["next", "observation", "proprio"][adjusted][:, -1]
     assert len(twist) >= 1
     torch.testing.assert_close(twist, torch.full_like(twist, fraction * limit), atol=0.06, rtol=0.0)
+
+
+@pytest.mark.parametrize("furniture", ["square_table", "stool"])
+def test_adjust_ends_with_open_fingers_around_the_bar_and_screw_closes_them(furniture):
+    # The regrasp's close is screw's first step, where every step closes the gripper, rather
+    # than one closing step at the end of an adjust that opens on all the others.
+    from torchrl_test.envs.furniture import get_furniture
+
+    rows = EpisodeRunner(furniture, seed=3)(0)
+    width = rows["next", "observation", "proprio"][:, 13]
+    ends = torch.nonzero((rows["skill"] == Skill.ADJUST) & rows["next", "skill_done"].reshape(-1)).squeeze(-1)
+    assert len(ends) >= 1 and bool(rows["next", "success"][-1])
+    assert (width[ends] > get_furniture(furniture).leg_width + 0.005).all()
+    assert (rows["skill"][ends + 1] == Skill.SCREW).all()
+    adjust = rows["action"][rows["skill"] == Skill.ADJUST]
+    assert (adjust[adjust[:, 6] > 0, :6] == 0).all()  # closed only in a pause, keeping screw's grip
+    assert (rows["action"][rows["skill"] == Skill.SCREW][:, 6] > 0).all()

@@ -64,7 +64,9 @@ FORMAT = "torchrl_test.offline_dataset"
 #: 3: ``vision`` ends with the hole's position relative to the tool (19 numbers, was 16).
 #: 4: then the tracked leg's tip and axis in the hole frame (25). 5: then the tracked tip's offset
 #: to the hole in the world frame (28). 6: ``proprio`` ends with the wrist's twist (17, was 16).
-SCHEMA_VERSION = 6
+#: 7: an adjust ends with the open fingers back around the bar; the regrasp's close is screw's
+#: first step (``skill`` and ``skill_done`` labels), and the leg carries side tags (``vision``).
+SCHEMA_VERSION = 7
 MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"

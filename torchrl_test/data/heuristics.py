@@ -222,6 +222,8 @@ class SkillFSM:
             tip = obs["leg_pose"][:3]
             room = _twist(tcp_quat) + self.cell_config.wrist_limit - math.radians(8)
             plan, pos, quat, turned = [], tcp_pos.copy(), tcp_quat.copy(), 0.0
+            if not obs["closing"]:  # after an adjust: close on the bar first
+                plan.append(_Waypoint(pos.copy(), quat.copy(), grip, 0.004))
             while turned < room - 1e-6:
                 step = min(c.max_turn * self.step_scale, room - turned)
                 rot = axis_angle_quat(-axis * step)
@@ -231,7 +233,7 @@ class SkillFSM:
                 turned += step
                 plan.append(_Waypoint(pos.copy(), quat.copy(), grip, 0.004))
             return plan
-        # ADJUST: release, back off along the tool, turn the wrist back, come down, regrasp.
+        # ADJUST: release, back off along the tool, turn the wrist back, come down (screw regrasps).
         tool_axis = quat_rotate(tcp_quat, [0, 0, 1.0])
         back = tcp_pos - tool_axis * 0.008
         target_twist = self.cell_config.wrist_limit * (c.adjust_twist + c.adjust_twist_spread * self.rng.random())
@@ -241,7 +243,7 @@ class SkillFSM:
         turns = [quat_mul(axis_angle_quat([0, 0, turn * k / pieces]), tcp_quat) for k in range(1, pieces + 1)]
         ready = turns[-1]
         return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
-                _Waypoint(tcp_pos.copy(), ready, -1.0), _Waypoint(tcp_pos.copy(), ready, grip)]
+                _Waypoint(tcp_pos.copy(), ready, -1.0)]
 
     # -- acting --------------------------------------------------------------------------
     def act(self, obs: dict) -> tuple[np.ndarray, int]:

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from torchrl_test.envs.cell import AssemblyCell, CellConfig
-from torchrl_test.envs.furniture import FurnitureSpec
+from torchrl_test.envs.furniture import GRIPPER_MAX_OPENING, FurnitureSpec
 from torchrl_test.envs.geometry import (
     align_axis,
     angle_between,
@@ -40,7 +40,7 @@ from torchrl_test.envs.geometry import (
     quat_rotate,
     rotvec_of,
 )
-from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
+from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geometry
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
@@ -101,6 +101,7 @@ class OneLegAssembly:
         self.config = config or TaskConfig()
         self.cell = AssemblyCell(furniture, embodiment, self.config.cell)
         self.spec = self.cell.spec
+        self._leg_geometry = leg_geometry(self.spec)
         self.pixels = pixels
         self.pixels_size = tuple(pixels_size)
         self._grasp_offset = None
@@ -232,7 +233,7 @@ class OneLegAssembly:
         elif skill == Skill.ADJUST:
             ready = quat_mul(axis_angle_quat([0, 0, cell.config.wrist_limit * 0.9 - cell.wrist_twist]), cell.tcp_quat)
             g[3:7] = _to_frame(top_pos, top_quat, cell.tcp_pos, ready)[1]
-            g[15] = spec.leg_width
+            g[15] = GRIPPER_MAX_OPENING
         return g
 
     # -- termination, reward, success --------------------------------------------------
@@ -254,8 +255,20 @@ class OneLegAssembly:
         if skill == Skill.SCREW:
             out_of_room = cell.grasped and cell.wrist_twist < -cell.config.wrist_limit + math.radians(15)
             return self.thread_complete() or (cell.engaged and out_of_room)
-        # ADJUST: a fresh grasp with room to twist.
-        return cell.grasped and cell.wrist_twist > cell.config.wrist_limit - math.radians(25)
+        # ADJUST: the open fingers back around the bar with room to twist (screw closes them).
+        return (not cell.grasped and cell.gripper_width > spec.leg_width + 0.005
+                and cell.wrist_twist > cell.config.wrist_limit - math.radians(25) and self.tool_around_bar())
+
+    def tool_around_bar(self) -> bool:
+        """Whether closing the fingers now would grasp the bar: the tool centre point within 5 mm
+        of the bar's axis and at least 12 mm below its far end (the pads on the bar; an adjust
+        backs off to 10 mm)."""
+        cell = self.cell
+        leg = cell.body_pose(cell.leg_body)
+        bar_axis = quat_rotate(leg[3:], self._leg_geometry["bar_axis"])
+        from_end = cell.tcp_pos - (leg[:3] + quat_rotate(leg[3:], self._leg_geometry["tag_pos"]))
+        along = -float(from_end @ bar_axis)
+        return along >= 0.012 and float(np.linalg.norm(from_end + along * bar_axis)) < 0.005
 
     def thread_complete(self) -> bool:
         return self.cell.engaged and self.cell.thread_depth >= self.spec.thread_travel - self.config.depth_tolerance

@@ -9,10 +9,11 @@ y (mm) and slip speed (mm/s).
 :class:`PoseCamera` estimates the 6D pose of the leg and the top from a fixed camera, as an
 AprilTag tracker would: a part is visible only when one of its tags faces the camera and the
 line of sight to it is clear (a ray cast through the scene), frames come at a fixed rate with a
-latency, and positions carry Gaussian noise of a configurable standard deviation. With a ``reference_site`` (the tool),
-each frame also records the robot's own pose of that site at the capture (exact, from the
-kinematics, as a time-stamped robot state is), and :class:`HeldPartTracker` carries a held
-part's estimate with the tool between frames and while its tag is hidden.
+latency, and positions carry Gaussian noise of a configurable standard deviation. With a
+``reference_site`` (the tool), each frame also records the robot's own pose of that site at the
+capture (exact, from the kinematics, as a time-stamped robot state is), and
+:class:`HeldPartTracker` carries a held part's estimate with the tool between frames and while
+its tags are hidden.
 """
 
 from __future__ import annotations

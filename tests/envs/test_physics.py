@@ -9,7 +9,7 @@ import torch
 from tests.envs.conftest import grasp_leg, leg_above_hole, noise_free_heuristic
 from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv, SafetyRule
-from torchrl_test.envs.geometry import axis_angle_quat, quat_mul
+from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate
 
 
 def engage(cell):
@@ -162,3 +162,31 @@ def test_reach_is_done_above_the_hole_and_still_done_once_the_leg_is_in_it():
     cell.move(pos, quat, 0.3)
     assert cell.engaged and task.tip_in_hole()[2] < 0
     assert task.skill_done(Skill.REACH)
+
+
+def test_adjust_is_done_with_the_bar_between_the_open_fingers():
+    # beta_adjust asks for the open fingers around the bar, pads overlapping it by 5 mm, at least
+    # 12 mm below its end, with room to twist: a regrasp off the bar's centre counts, an adjust's
+    # back-off (10 mm) or a pad beside the bar does not.
+    from torchrl_test.envs.scene import grasp_candidates
+    from torchrl_test.skills import Skill
+
+    task = FurnitureEnv("square_table", seed=0).task
+    task.reset(np.random.default_rng(0))
+    cell = task.cell
+    grasp, candidates = grasp_candidates(cell.spec, cell.body_pose(cell.leg_body))
+    quat = min(candidates, key=lambda q: abs(cell.driver.twist_of(q)))
+    assert cell.move(grasp + [0, 0, 0.06], quat, -1.0).reason == "reached"
+
+    def around_at(offset_in_tool, q=quat):
+        assert cell.move(grasp + quat_rotate(q, offset_in_tool), q, -1.0).reason == "reached"
+        return task.tool_around_bar()
+
+    assert around_at([0.0, 0.0, 0.0]) and not task.skill_done(Skill.ADJUST)  # no room to twist
+    assert around_at([0.012, 0.0, 0.0])
+    assert not around_at([0.0, 0.0, -0.008])  # backed off along the tool
+    assert not around_at([0.022, 0.0, 0.0])  # 3 mm of pad on the bar
+    # Turned about the tool's axis to 90 degrees of twist (the bar fits the open fingers at any angle).
+    turns = [quat_mul(quat, axis_angle_quat([0.0, 0.0, a])) for a in np.radians(np.arange(-180, 180, 5))]
+    ready = min(turns, key=lambda q: abs(cell.driver.twist_of(q) - math.radians(90)))
+    assert around_at([0.0, 0.0, 0.0], ready) and task.skill_done(Skill.ADJUST)

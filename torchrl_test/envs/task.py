@@ -260,15 +260,21 @@ class OneLegAssembly:
                 and cell.wrist_twist > cell.config.wrist_limit - math.radians(25) and self.tool_around_bar())
 
     def tool_around_bar(self) -> bool:
-        """Whether closing the fingers now would grasp the bar: the tool centre point within 5 mm
-        of the bar's axis and at least 12 mm below its far end (the pads on the bar; an adjust
-        backs off to 10 mm)."""
+        """Whether closing the fingers now would grasp the bar: the bar's axis between the open
+        fingers, overlapping the pads' width by at least 5 mm, and the tool centre point at least
+        12 mm below the bar's far end (the pads on the bar; an adjust backs off to 10 mm).
+        A learned grasp off the bar's centre regrasps as far off it as it held."""
         cell = self.cell
         leg = cell.body_pose(cell.leg_body)
         bar_axis = quat_rotate(leg[3:], self._leg_geometry["bar_axis"])
         from_end = cell.tcp_pos - (leg[:3] + quat_rotate(leg[3:], self._leg_geometry["tag_pos"]))
         along = -float(from_end @ bar_axis)
-        return along >= 0.012 and float(np.linalg.norm(from_end + along * bar_axis)) < 0.005
+        # The bar axis's point level with the tool centre point, in the tool frame.
+        offset = quat_rotate(quat_conj(cell.tcp_quat), -(from_end + along * bar_axis))
+        pad_half_width = float(cell.model.geom_size[cell.tactile.pad_geoms[0], 0])
+        half_width = self.spec.leg_width / 2
+        return (along >= 0.012 and abs(offset[1]) + half_width < cell.gripper_width / 2
+                and abs(offset[0]) < pad_half_width + half_width - 0.005)
 
     def thread_complete(self) -> bool:
         return self.cell.engaged and self.cell.thread_depth >= self.spec.thread_travel - self.config.depth_tolerance

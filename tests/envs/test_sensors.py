@@ -114,6 +114,10 @@ def test_held_part_tracker_needs_a_reference_site():
         HeldPartTracker(camera)
     with pytest.raises(ValueError, match="'nowhere' is not a site"):
         PoseCamera(cell.model, [0.0, 0.0, 1.0], {"leg": (cell.names.leg, cell.names.leg_tag)}, reference_site="nowhere")
+    with pytest.raises(ValueError, match="'leg': tag sites"):
+        PoseCamera(cell.model, [0.0, 0.0, 1.0], {"leg": (cell.names.leg, [cell.names.leg_tag, "no_tag"])})
+    with pytest.raises(ValueError, match="held_gain"):
+        HeldPartTracker(cell.camera, held_gain=0.0)
 
 
 def test_held_leg_tracker_follows_a_leg_turned_in_the_grip():

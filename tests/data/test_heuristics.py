@@ -113,9 +113,10 @@ def test_adjust_ends_with_open_fingers_around_the_bar_and_screw_closes_them(furn
     # The regrasp's close is screw's first step, where every step closes the gripper, rather
     # than one closing step at the end of an adjust that opens on all the others.
     from torchrl_test.envs.furniture import get_furniture
+    from torchrl_test.envs.task import PROPRIO_GRIPPER_WIDTH
 
     rows = EpisodeRunner(furniture, seed=3)(0)
-    width = rows["next", "observation", "proprio"][:, 13]
+    width = rows["next", "observation", "proprio"][:, PROPRIO_GRIPPER_WIDTH]
     ends = torch.nonzero((rows["skill"] == Skill.ADJUST) & rows["next", "skill_done"].reshape(-1)).squeeze(-1)
     assert len(ends) >= 1 and bool(rows["next", "success"][-1])
     assert (width[ends] > get_furniture(furniture).leg_width + 0.005).all()

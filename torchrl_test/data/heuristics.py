@@ -61,7 +61,7 @@ from torchrl_test.envs.geometry import (
     rotvec_of,
 )
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
-from torchrl_test.envs.task import TaskConfig
+from torchrl_test.envs.task import PROPRIO_GRIPPER_WIDTH, TaskConfig
 from torchrl_test.skills import Skill
 
 __all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy"]
@@ -335,7 +335,7 @@ class HeuristicPolicy(TensorDictModuleBase):
             self._closing = False
         obs = {
             "tcp_pos": proprio[0:3], "tcp_quat": proprio[3:7] / np.linalg.norm(proprio[3:7]),
-            "gripper_width": float(proprio[13]),
+            "gripper_width": float(proprio[PROPRIO_GRIPPER_WIDTH]),
             "leg_pose": tensordict.get(("state", "leg_pose")).double().numpy(),
             "top_pose": tensordict.get(("state", "top_pose")).double().numpy(),
             "thread_depth": float(tensordict.get(("state", "thread_depth"))),

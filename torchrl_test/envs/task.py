@@ -44,7 +44,7 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geome
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
-           "VISION_HOLE_POS", "PROPRIO_PAD_FORCE"]
+           "VISION_HOLE_POS", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,8 @@ VISION_TIP_OFFSET = slice(25, 28)
 #: The hole's estimated position in ``vision`` (world frame) and the pads' normal forces in ``proprio``.
 VISION_HOLE_POS = slice(7, 10)
 PROPRIO_PAD_FORCE = slice(14, 16)
+#: The entry of ``proprio`` that holds the gripper's opening (metres).
+PROPRIO_GRIPPER_WIDTH = 13
 
 
 @dataclass

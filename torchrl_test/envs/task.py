@@ -269,6 +269,7 @@ class OneLegAssembly:
         cell = self.cell
         leg = cell.body_pose(cell.leg_body)
         bar_axis = quat_rotate(leg[3:], self._leg_geometry["bar_axis"])
+        # The end tag sits at the middle of the bar's far end.
         from_end = cell.tcp_pos - (leg[:3] + quat_rotate(leg[3:], self._leg_geometry["tag_pos"]))
         along = -float(from_end @ bar_axis)
         # The bar axis's point level with the tool centre point, in the tool frame.

@@ -76,8 +76,8 @@ def test_tags_facing_away_are_not_seen():
 
 @pytest.mark.parametrize("furniture", ["square_table", "stool"])
 def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
-    """Vision's tracked-leg entries (tip and axis in the hole frame, the tip's world-frame offset
-    to the hole) stay on the true leg through a whole heuristic assembly, grasps and releases
+    """Vision's tracked-leg entries (tip in the hole frame, the tip's world-frame offset to the
+    hole and the turn onto its axis) stay on the true leg through a whole heuristic assembly, grasps and releases
     included, where the raw estimate falls a centimetre and more behind (50 ms of latency, and no
     frame while the gripper hides every tag)."""
     from torchrl_test.data.heuristics import HeuristicPolicy
@@ -85,7 +85,12 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
     from torchrl_test.envs.furniture import get_furniture
     from torchrl_test.envs.geometry import quat_conj, quat_rotate
     from torchrl_test.envs.scene import hole_pose_world
-    from torchrl_test.envs.task import VISION_TIP_OFFSET
+    from torchrl_test.envs.task import (
+        PROPRIO_TCP_POS,
+        VISION_AXIS_TURN,
+        VISION_LEG_FROM_TOOL,
+        VISION_TIP_OFFSET,
+    )
 
     spec = get_furniture(furniture)
     rollout = FurnitureEnv(furniture, seed=0).rollout(80, HeuristicPolicy(furniture, seed=0), break_when_any_done=True)
@@ -97,10 +102,11 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
         to_hole = quat_conj(hole_quat)
         true_tip = quat_rotate(to_hole, rollout["state", "leg_pose"][t].double().numpy()[:3] - hole_pos)
         tracked.append(np.linalg.norm(vision[19:22] - true_tip))
-        raw.append(np.linalg.norm(quat_rotate(to_hole, vision[0:3] - hole_pos) - true_tip))
+        raw_leg = vision[VISION_LEG_FROM_TOOL] + rollout["observation", "proprio"][t].double().numpy()[PROPRIO_TCP_POS]
+        raw.append(np.linalg.norm(quat_rotate(to_hole, raw_leg - hole_pos) - true_tip))
     assert max(tracked) < 0.002
     assert max(raw) > 0.01
-    assert vision[22:25] == pytest.approx([0.0, 0.0, 1.0], abs=0.02)  # assembled: along the hole axis
+    assert vision[VISION_AXIS_TURN] == pytest.approx([0.0, 0.0, 0.0], abs=0.02)  # assembled: no turn left
     world_offset = quat_rotate(hole_quat, -vision[19:22])
     assert vision[VISION_TIP_OFFSET] == pytest.approx(world_offset, abs=1e-6)
 

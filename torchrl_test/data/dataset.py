@@ -66,7 +66,10 @@ FORMAT = "torchrl_test.offline_dataset"
 #: to the hole in the world frame (28). 6: ``proprio`` ends with the wrist's twist (17, was 16).
 #: 7: an adjust ends with the open fingers back around the bar; the regrasp's close is screw's
 #: first step (``skill`` and ``skill_done`` labels), and the leg carries side tags (``vision``).
-SCHEMA_VERSION = 7
+#: 8: ``vision`` starts with the leg's estimated position relative to the tool (was the world's),
+#: and its entries 22-25 hold the world-frame turn of the tracked leg's axis onto the hole's
+#: (were the axis in the hole frame).
+SCHEMA_VERSION = 8
 MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"

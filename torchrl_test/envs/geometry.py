@@ -7,7 +7,7 @@ import math
 import mujoco
 import numpy as np
 
-__all__ = ["align_axis", "quat_mul", "quat_conj", "quat_rotate", "axis_angle_quat", "rotvec_of", "quat_to_mat", "yaw_of_tool",
+__all__ = ["align_axis", "shortest_rotation", "quat_mul", "quat_conj", "quat_rotate", "axis_angle_quat", "rotvec_of", "quat_to_mat", "yaw_of_tool",
            "angle_between", "normalize"]
 
 
@@ -68,10 +68,19 @@ def yaw_of_tool(q: np.ndarray) -> float:
     return math.atan2(y_axis[1], y_axis[0])
 
 
-def align_axis(quat: np.ndarray, axis: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``quat`` turned by the shortest rotation that carries unit vector ``axis`` onto ``target``."""
+def shortest_rotation(axis: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+    """Rotation vector of the shortest rotation that carries unit vector ``axis`` onto ``target``
+    (None when they are parallel or opposite: no single shortest one)."""
     cross = np.cross(axis, target)
     norm = float(np.linalg.norm(cross))
     if norm < 1e-9:
+        return None
+    return cross / norm * angle_between(axis, target)
+
+
+def align_axis(quat: np.ndarray, axis: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``quat`` turned by the shortest rotation that carries unit vector ``axis`` onto ``target``."""
+    rotvec = shortest_rotation(axis, target)
+    if rotvec is None:
         return np.asarray(quat, float).copy()
-    return quat_mul(axis_angle_quat(cross / norm * angle_between(axis, target)), quat)
+    return quat_mul(axis_angle_quat(rotvec), quat)

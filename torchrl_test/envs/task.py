@@ -39,12 +39,13 @@ from torchrl_test.envs.geometry import (
     quat_mul,
     quat_rotate,
     rotvec_of,
+    shortest_rotation,
 )
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geometry
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
-           "VISION_HOLE_POS", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
+           "VISION_HOLE_POS", "VISION_LEG_FROM_TOOL", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +58,13 @@ VISION_TIP_OFFSET = slice(25, 28)
 #: The hole's estimated position in ``vision`` (world frame) and the pads' normal forces in ``proprio``.
 VISION_HOLE_POS = slice(7, 10)
 PROPRIO_PAD_FORCE = slice(14, 16)
+#: The leg's estimated position relative to the tool centre point in ``vision`` (world axes).
+VISION_LEG_FROM_TOOL = slice(0, 3)
+#: The rotation vector (world frame, radians) that turns the tracked leg's axis onto the hole's.
+VISION_AXIS_TURN = slice(22, 25)
+#: The tool centre point's position in ``proprio`` (world frame): with the hole's, the only
+#: positions in the observations that say where in the cell things are rather than how far apart.
+PROPRIO_TCP_POS = slice(0, 3)
 #: The entry of ``proprio`` that holds the gripper's opening (metres).
 PROPRIO_GRIPPER_WIDTH = 13
 
@@ -326,15 +334,20 @@ class OneLegAssembly:
         # relative to the tool (a calibrated camera's target in robot coordinates) spares a
         # network the subtraction of two standardized inputs: the reach's precision hangs on it.
         # The leg as tracked while held (hidden tags and 50 ms of latency leave the raw estimate
-        # centimetres behind a moving leg): its tip and axis in the hole's frame (what beta_reach
-        # judges, alike on every furniture), and the tip's offset to the hole in the world frame
-        # (the frame of the actions that correct it).
+        # centimetres behind a moving leg): its tip in the hole's frame (what beta_reach judges,
+        # alike on every furniture), then the tip's offset to the hole and the turn that puts the
+        # leg's axis onto the hole's, both in the world frame: the frame of the actions that
+        # correct them, so that a tilted hole asks for the turn it needs and not for a reading
+        # of the axis the square table's upright holes never gave. The leg's raw estimate enters
+        # relative to the tool: where in the cell the parts stand is another furniture's business.
         hole_pos, hole_quat = hole_pose_world(self.spec, cam.estimate[1])
         leg_pos, leg_quat = cell.leg_tracker.pose(tcp_pos, tcp_quat)
-        to_hole = quat_conj(hole_quat)
-        vision = np.concatenate([cam.estimate[0], hole_pos, hole_quat, cam.visible.astype(np.float64),
-                                 hole_pos - tcp_pos, quat_rotate(to_hole, leg_pos - hole_pos),
-                                 quat_rotate(to_hole, quat_rotate(leg_quat, [0.0, 0.0, 1.0])), hole_pos - leg_pos])
+        axis_turn = shortest_rotation(quat_rotate(leg_quat, [0.0, 0.0, 1.0]), quat_rotate(hole_quat, [0.0, 0.0, 1.0]))
+        leg_estimate = cam.estimate[0]
+        vision = np.concatenate([leg_estimate[:3] - tcp_pos, leg_estimate[3:], hole_pos, hole_quat,
+                                 cam.visible.astype(np.float64),
+                                 hole_pos - tcp_pos, quat_rotate(quat_conj(hole_quat), leg_pos - hole_pos),
+                                 np.zeros(3) if axis_turn is None else axis_turn, hole_pos - leg_pos])
         obs = {
             "proprio": proprio.astype(np.float32),
             "vision": vision.astype(np.float32),

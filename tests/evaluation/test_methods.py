@@ -128,7 +128,8 @@ def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_pa
     ckpt = read_checkpoint(path)
     stats = ckpt["observation_stats"]["proprio"]
     x = steps["observation", "proprio"]
-    assert torch.allclose(stats["loc"], x.mean(0)) and torch.allclose(stats["scale"], x.std(0))
+    assert torch.allclose(stats["loc"], x.mean(0)) and torch.allclose(stats["scale"][3:], x.std(0)[3:])
+    assert torch.isinf(stats["scale"][:3]).all()  # the tool's position in the cell: DEFAULT_IGNORE
     policy = load_policy(path)
     assert isinstance(policy.actor, ObservationNormalizer)
     # the wrapped network sees standardized inputs: its GSA normalization was fitted on them
@@ -188,6 +189,34 @@ def test_squashed_entries_are_resolved_near_zero_and_travel_in_the_checkpoint(st
     plain = train_method("bc_gsa", steps, tmp_path / "plain.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
                          squash=None)
     assert "squash" not in read_checkpoint(plain)["observation_stats"]["vision"]
+
+
+def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
+    # Trained where the square table's holes stand, a policy that read the tool's or the hole's
+    # position would head there on the stool; by default they enter as 0, the offsets between
+    # the parts as they are.
+    from torchrl_test.envs.task import PROPRIO_TCP_POS, VISION_HOLE_POS
+    from torchrl_test.evaluation.methods import DEFAULT_IGNORE, observation_stats
+
+    stats = observation_stats(steps, ["proprio", "vision"], ignore=DEFAULT_IGNORE)
+    assert torch.isinf(stats["proprio"]["scale"][PROPRIO_TCP_POS]).all()
+    assert torch.isinf(stats["vision"]["scale"][VISION_HOLE_POS]).all()
+    kept = torch.ones(stats["vision"]["scale"].shape[0], dtype=torch.bool)
+    kept[VISION_HOLE_POS] = False
+    plain = observation_stats(steps, ["vision"])["vision"]["scale"]
+    assert torch.equal(stats["vision"]["scale"][kept], plain[kept]) and torch.isfinite(plain[VISION_HOLE_POS]).all()
+    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
+    td = steps[:3].select(("observation", "vision"), ("observation", "proprio")).clone()
+    moved = td.clone()
+    moved["observation", "vision"][:, VISION_HOLE_POS] += 0.05
+    moved["observation", "proprio"][:, PROPRIO_TCP_POS] += 0.05
+    normalizer = load_policy(path).actor
+    for m in ("vision", "proprio"):
+        torch.testing.assert_close(normalizer.normalize(moved)["observation", m], normalizer.normalize(td)["observation", m])
+    with pytest.raises(ValueError, match="ignore names modalities"):
+        observation_stats(steps, ["proprio"], ignore={"vision": [VISION_HOLE_POS]})
+    with pytest.raises(ValueError, match="vector observations"):
+        observation_stats(steps, ["tactile"], ignore={"tactile": [slice(0, 1)]})
 
 
 def test_squash_refuses_bad_specifications(steps):

@@ -37,7 +37,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test._atomic import write_atomically
-from torchrl_test.envs.task import VISION_TIP_OFFSET
+from torchrl_test.envs.task import PROPRIO_TCP_POS, VISION_HOLE_POS, VISION_TIP_OFFSET
 from torchrl_test.evaluation.policy import HierarchicalPolicy
 from torchrl_test.modules import TESTModel
 from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation_shapes
@@ -46,7 +46,7 @@ from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, make_offline_trainer
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
-           "check_method", "observation_stats", "DEFAULT_SQUASH",
+           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_IGNORE",
            "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -81,6 +81,13 @@ _CHANNEL_DIM = {3: 0, 4: 1}
 #: Probe (20 square-table episodes, seed 0): 16 past reach against 6 unsquashed.
 DEFAULT_SQUASH = {"vision": [(VISION_TIP_OFFSET, 0.01)]}
 
+#: Observation entries the learned methods never read, by modality: ``{modality: [slice, ...]}``.
+#: They enter the network as 0, like a feature the data holds constant (:func:`observation_stats`).
+#: The tool's and the hole's positions in the cell: every reach in the data goes to where the
+#: square table's holes stand, and a policy that reads where it is rather than how far it has to
+#: go heads there on the stool too (its holes sit 5 cm closer to the cell's centre).
+DEFAULT_IGNORE = {"proprio": [PROPRIO_TCP_POS], "vision": [VISION_HOLE_POS]}
+
 
 def _squash_scales(x: torch.Tensor, spec) -> torch.Tensor | None:
     """The per-element scale vector of ``spec`` for features ``x`` (0: not squashed), or None."""
@@ -102,7 +109,7 @@ def _apply_squash(x: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
 
 
 def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation", *,
-                      squash: Mapping | None = None, min_std: float = 1e-3) -> dict:
+                      squash: Mapping | None = None, ignore: Mapping | None = None, min_std: float = 1e-3) -> dict:
     """Mean and standard deviation of each modality over flat ``[N]`` steps.
 
     Vectors get per-element statistics. Images and taxel grids get per-channel ones, broadcast
@@ -114,11 +121,13 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
     are all upright, the stool's tilted: their quaternions' x and y parts) would enter at dozens
     of standard deviations. ``squash`` (see :data:`DEFAULT_SQUASH`) adds a per-element
     ``"squash"`` scale to a modality's statistics; its statistics are those of the squashed features.
+    ``ignore`` (see :data:`DEFAULT_IGNORE`) gives the vector entries that get an infinite scale too.
     """
-    squash = dict(squash or {})
-    unknown = set(squash) - set(modalities)
-    if unknown:
-        raise ValueError(f"squash names modalities {sorted(unknown)} that are not among {list(modalities)}")
+    squash, ignore = dict(squash or {}), dict(ignore or {})
+    for name, spec in (("squash", squash), ("ignore", ignore)):
+        unknown = set(spec) - set(modalities)
+        if unknown:
+            raise ValueError(f"{name} names modalities {sorted(unknown)} that are not among {list(modalities)}")
     stats = {}
     for m in modalities:
         x = steps.get((observation_key, m)).float()
@@ -132,7 +141,12 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
             loc, scale = x.mean(dims, keepdim=True)[0], x.std(dims, keepdim=True)[0]
         else:
             loc, scale = x.mean(0), x.std(0)
-        stats[m] = {"loc": loc, "scale": torch.where(scale < min_std, torch.inf, scale)}
+        scale = torch.where(scale < min_std, torch.inf, scale)
+        for index in ignore.get(m, ()):
+            if rank != 1:
+                raise ValueError(f"ignore applies to vector observations; {m!r} has per-step shape {tuple(x.shape[1:])}")
+            scale[index] = torch.inf
+        stats[m] = {"loc": loc, "scale": scale}
         if scales is not None:
             stats[m]["squash"] = scales
     return stats
@@ -240,7 +254,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
                  batch_size: int = 32, context_length: int = 10, lr: float = 3e-4, warmup_steps: int = 50,
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
                  progress: bool = False, dataset_schema: int | None = None,
-                 squash: Mapping | None = DEFAULT_SQUASH) -> Path:
+                 squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
@@ -251,7 +265,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     dataset's schema version, recorded in the checkpoint) lets :func:`load_policy` refuse the
     checkpoint once the cell's observations mean something else. ``squash``: per-element squashing
     of observation entries before standardization (:data:`DEFAULT_SQUASH`, for every method
-    alike; None: none; modalities a method does not read are skipped). Same ``seed``, same weights
+    alike; None: none; modalities a method does not read are skipped); ``ignore``: the entries no
+    method reads (:data:`DEFAULT_IGNORE`; None: none). Same ``seed``, same weights
     and batches. Returns ``path``.
     """
     check_method(method)
@@ -264,7 +279,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         steps.set("skill", torch.zeros_like(steps.get("skill")))
         steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
     squash = {m: v for m, v in (squash or {}).items() if m in build["modalities"]}
-    stats = observation_stats(steps, build["modalities"], squash=squash)
+    ignore = {m: v for m, v in (ignore or {}).items() if m in build["modalities"]}
+    stats = observation_stats(steps, build["modalities"], squash=squash, ignore=ignore)
     steps = ObservationNormalizer(_Identity(), stats).normalize(steps)
     torch.manual_seed(seed)
     net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed, beta)

@@ -2,13 +2,14 @@
 
 import copy
 import dataclasses
+import math
 
 import pytest
 import torch
 from torchrl.envs.utils import step_mdp
 
 from torchrl_test.data.collect import EpisodeRunner
-from torchrl_test.data.heuristics import HeuristicPolicy
+from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.cell import CellConfig
 from torchrl_test.skills import Skill
@@ -57,6 +58,54 @@ def test_approach_noise_puts_corrections_into_the_reach_and_still_assembles():
     assert sum(bool(r["next", "success"][-1]) for r in tilted) >= 2
     again = EpisodeRunner("square_table", seed=3, heuristic={"approach_noise": 0.0, "approach_angle_noise": 0.0})(0)
     assert torch.equal(again["action"], plain[0]["action"])
+
+
+def test_grasp_tilt_holds_the_bar_at_a_slant_in_the_pads_and_still_assembles():
+    # The stool's slanted bars sit in the pads at an angle to the tool; a tilted grasp of the
+    # square table's upright bar puts that into the data (the leg's axis, not the tool's, is
+    # what a reach aligns). The default draws nothing: the data stays as it was.
+    from torchrl_test.envs.geometry import angle_between, quat_rotate
+
+    def tool_to_leg_angles(heuristic):
+        env = FurnitureEnv("square_table", seed=4)
+        policy = HeuristicPolicy("square_table", seed=4, config=HeuristicConfig(**heuristic))
+        td, angles = env.reset(), []
+        for _ in range(80):
+            td = env.step(policy(td))
+            cell = env.task.cell
+            if int(td["skill"]) in (Skill.REACH, Skill.INSERT):
+                tool_axis = quat_rotate(cell.tcp_quat, [0.0, 0.0, 1.0])
+                angles.append(math.degrees(angle_between(tool_axis, -cell.leg_axis())))
+            if bool(td["next", "done"]):
+                break
+            td = step_mdp(td)
+        return angles, bool(td["next", "success"])
+
+    tilted, success = tool_to_leg_angles({"grasp_tilt": 0.12})
+    assert success and 2.0 < min(tilted) and max(tilted) < 7.5
+    plain, _ = tool_to_leg_angles({})
+    assert max(plain) < 1.5
+    again, _ = tool_to_leg_angles({"grasp_tilt": 0.0})
+    assert again == plain
+
+
+def test_approach_height_spread_varies_where_the_reach_turns_downwards():
+    # With one approach height, the height the leg has risen to tells a learner when to descend,
+    # as well as the offset to the hole does; on a furniture whose holes lie farther away the
+    # height comes first. A spread leaves only the offset.
+    def approach_heights(heuristic, episodes=4):
+        heights = []
+        for k in range(episodes):
+            rows = EpisodeRunner("square_table", seed=8, heuristic=heuristic)(k)
+            reach = rows[rows["skill"] == Skill.REACH]
+            tip_above_hole = -reach["next", "observation", "vision"][:, 27]  # hole minus tip, z
+            heights.append(float(tip_above_hole.max()))
+        return heights
+
+    fixed = approach_heights({})
+    assert max(fixed) - min(fixed) < 0.01 and all(0.04 < h < 0.065 for h in fixed)
+    spread = approach_heights({"approach_height": 0.035, "approach_height_spread": 0.055})
+    assert max(spread) - min(spread) > 0.015 and all(0.025 < h < 0.1 for h in spread)
 
 
 def test_perturbations_kick_the_free_space_skills_and_spare_the_leg_in_the_hole():

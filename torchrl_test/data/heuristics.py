@@ -23,6 +23,10 @@ steps), pauses (4% of all steps), partial moves (20%: a random 50-100% of the st
 is no longer held during reach or insert is picked up again). Opt-in (``approach_noise``,
 ``approach_angle_noise``): off-axis, tilted approach waypoints above the hole, so the reach data
 holds the corrections a drifting learner needs (the default reach never turns the leg);
+``approach_height_spread``: the approach waypoints at a random height above the hole (from
+``approach_height`` up to this much higher), so the height a reach has risen to does not tell
+when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a random slant in the pads' plane (uniform, up to this many
+radians), so the held leg is not always coaxial with the tool (as a stool's slanted bar is);
 ``perturb_prob``: a share of the pick, reach and adjust steps executes (and records) a kicked
 action, so the data holds the way back from where a learner's errors put the tool (DART's
 remedy for compounding errors); the leg in the hole is spared unless ``perturb_in_hole``.
@@ -53,7 +57,7 @@ from torchrl_test.envs.cell import CellConfig
 from torchrl_test.envs.embodiment import clip_tool_twist, tool_twist
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.geometry import (
-    angle_between,
+    align_axis,
     axis_angle_quat,
     quat_conj,
     quat_mul,
@@ -82,6 +86,9 @@ class HeuristicConfig:
     align_noise: float = 0.0007
     approach_noise: float = 0.0
     approach_angle_noise: float = 0.0
+    grasp_tilt: float = 0.0
+    approach_height: float = 0.05
+    approach_height_spread: float = 0.0
     perturb_prob: float = 0.0
     perturb_noise: float = 0.003
     perturb_angle_noise: float = math.radians(3)
@@ -167,12 +174,8 @@ class SkillFSM:
         return tip + quat_rotate(leg_quat, rel_pos), quat_mul(leg_quat, rel_quat)
 
     def _aligned_leg_quat(self, obs, axis):
-        leg_axis = quat_rotate(obs["leg_pose"][3:], [0, 0, 1.0])
-        cross = np.cross(leg_axis, axis)
-        norm = np.linalg.norm(cross)
-        if norm < 1e-9:
-            return obs["leg_pose"][3:].copy()
-        return quat_mul(axis_angle_quat(cross / norm * angle_between(leg_axis, axis)), obs["leg_pose"][3:])
+        leg_quat = obs["leg_pose"][3:]
+        return align_axis(leg_quat, quat_rotate(leg_quat, [0, 0, 1.0]), axis)
 
     def _plan(self, obs) -> list[_Waypoint]:
         c, spec = self.config, self.spec
@@ -184,6 +187,8 @@ class SkillFSM:
             grasp, candidates = grasp_candidates(spec, obs["leg_pose"])
             # Grasp at the largest twist below +90 degrees: the most thread per grasp.
             quat = max((q for q in candidates if _twist(q) <= math.pi / 2 + 1e-6), key=_twist)
+            if c.grasp_tilt > 0:  # the bar held at a slant in the pads' plane (about the closing axis)
+                quat = quat_mul(quat, axis_angle_quat([0.0, self.rng.uniform(-c.grasp_tilt, c.grasp_tilt), 0.0]))
             up = np.array([0, 0, c.hover])
             plan = []
             if obs["gripper_width"] < 0.9 * 0.07:  # holding or closed: open and back off first
@@ -196,7 +201,10 @@ class SkillFSM:
             leg_quat = self._aligned_leg_quat(obs, axis)
             extra = c.insert_noise if self.rng.random() < c.insert_noise_prob else 0.0
             noise = (self.rng.normal(0, c.target_noise, 3) + self.rng.normal(0, extra, 3)) * [1, 1, 0.5]
-            above = hole_pos + axis * 0.05
+            height = c.approach_height
+            if c.approach_height_spread > 0:  # no height at which every reach turns downwards
+                height += c.approach_height_spread * float(self.rng.random())
+            above = hole_pos + axis * height
             q1 = q2 = leg_quat
             if c.approach_angle_noise > 0:
                 q1 = quat_mul(axis_angle_quat(self.rng.normal(0.0, c.approach_angle_noise, 3)), leg_quat)

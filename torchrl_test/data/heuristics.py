@@ -25,8 +25,9 @@ is no longer held during reach or insert is picked up again). Opt-in (``approach
 holds the corrections a drifting learner needs (the default reach never turns the leg);
 ``approach_height_spread``: the approach waypoints at a random height above the hole (from
 ``approach_height`` up to this much higher), so the height a reach has risen to does not tell
-when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a random slant in the pads' plane (uniform, up to this many
-radians), so the held leg is not always coaxial with the tool (as a stool's slanted bar is);
+when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a
+random slant in the pads' plane (uniform, up to this many radians), so the held leg is not
+always coaxial with the tool (as a stool's slanted bar is);
 ``perturb_prob``: a share of the pick, reach and adjust steps executes (and records) a kicked
 action, so the data holds the way back from where a learner's errors put the tool (DART's
 remedy for compounding errors); the leg in the hole is spared unless ``perturb_in_hole``.

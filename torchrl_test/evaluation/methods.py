@@ -85,7 +85,7 @@ DEFAULT_SQUASH = {"vision": [(VISION_TIP_OFFSET, 0.01)]}
 #: They enter the network as 0, like a feature the data holds constant (:func:`observation_stats`).
 #: The tool's and the hole's positions in the cell: every reach in the data goes to where the
 #: square table's holes stand, and a policy that reads where it is rather than how far it has to
-#: go heads there on the stool too (its holes sit 5 cm closer to the cell's centre).
+#: go heads there on the stool too (its holes sit 5 cm farther from the leg's rack).
 DEFAULT_IGNORE = {"proprio": [PROPRIO_TCP_POS], "vision": [VISION_HOLE_POS]}
 
 

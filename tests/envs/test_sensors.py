@@ -77,9 +77,9 @@ def test_tags_facing_away_are_not_seen():
 @pytest.mark.parametrize("furniture", ["square_table", "stool"])
 def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
     """Vision's tracked-leg entries (tip in the hole frame, the tip's world-frame offset to the
-    hole and the turn onto its axis) stay on the true leg through a whole heuristic assembly, grasps and releases
-    included, where the raw estimate falls a centimetre and more behind (50 ms of latency, and no
-    frame while the gripper hides every tag)."""
+    hole and the turn onto its axis) stay on the true leg through a whole heuristic assembly,
+    grasps and releases included, where the raw estimate falls a centimetre and more behind
+    (50 ms of latency, and no frame while the gripper hides every tag)."""
     from torchrl_test.data.heuristics import HeuristicPolicy
     from torchrl_test.envs import FurnitureEnv
     from torchrl_test.envs.furniture import get_furniture
@@ -158,3 +158,30 @@ def test_held_leg_tracker_follows_a_leg_turned_in_the_grip():
         cell.move(cell.tcp_pos, cell.tcp_quat, 1.0)
     assert cell.leg_tracker.holding
     assert tip_error() < 0.001
+
+
+@pytest.mark.parametrize("furniture", ["square_table", "stool"])
+def test_vision_gives_the_turn_that_puts_the_leg_on_the_hole_axis(furniture):
+    """The axis-turn entries, applied to the leg's axis, give the hole's: the stool's tilted holes
+    ask for their 8 degrees (and the legs' 6 of slant), the square table's upright ones for none.
+    The leg's raw estimate enters relative to the tool."""
+    from torchrl_test.envs.geometry import angle_between, axis_angle_quat, quat_rotate
+    from torchrl_test.envs.task import (
+        PROPRIO_TCP_POS,
+        VISION_AXIS_TURN,
+        VISION_LEG_FROM_TOOL,
+        OneLegAssembly,
+    )
+
+    task = OneLegAssembly(furniture)
+    task.reset(np.random.default_rng(3))
+    task.cell.move(task.cell.tcp_pos, task.cell.tcp_quat, -1.0)  # a few camera frames
+    obs = task.observation()
+    turn = obs["vision"][VISION_AXIS_TURN].astype(np.float64)
+    leg_axis, hole_axis = task.cell.leg_axis(), task.hole_axis()
+    assert np.linalg.norm(turn) == pytest.approx(angle_between(leg_axis, hole_axis), abs=np.radians(0.5))
+    assert angle_between(quat_rotate(axis_angle_quat(turn), leg_axis), hole_axis) < np.radians(0.5)
+    assert np.degrees(np.linalg.norm(turn)) > (5.0 if furniture == "stool" else -1.0)
+    assert np.degrees(np.linalg.norm(turn)) < (15.0 if furniture == "stool" else 1.0)
+    leg_from_tool = obs["vision"][VISION_LEG_FROM_TOOL] + obs["proprio"][PROPRIO_TCP_POS]
+    assert leg_from_tool == pytest.approx(task.cell.data.xpos[task.cell.leg_body], abs=0.003)

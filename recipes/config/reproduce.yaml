@@ -15,8 +15,7 @@ dataset:
   num_workers: 1
   heuristic:                     # HeuristicConfig overrides: corrective approach data (docs/heuristics.rst)
     approach_noise: 0.006
-    approach_angle_noise: 0.12
-    grasp_tilt: 0.12
+    approach_angle_noise: 0.052    # 0.12 with grasp_tilt 0.12 (results/reproduce_v13) lost square-table reaches
 methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]
 furniture: [square_table, stool]  # the stool is never in the training data (zero-shot)
 seeds: [0, 1, 2]                  # training seeds (the heuristic: policy seeds)

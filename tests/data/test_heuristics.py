@@ -93,12 +93,14 @@ def test_approach_height_spread_varies_where_the_reach_turns_downwards():
     # With one approach height, the height the leg has risen to tells a learner when to descend,
     # as well as the offset to the hole does; on a furniture whose holes lie farther away the
     # height comes first. A spread leaves only the offset.
+    from torchrl_test.envs.task import VISION_TIP_OFFSET
+
     def approach_heights(heuristic, episodes=4):
         heights = []
         for k in range(episodes):
             rows = EpisodeRunner("square_table", seed=8, heuristic=heuristic)(k)
             reach = rows[rows["skill"] == Skill.REACH]
-            tip_above_hole = -reach["next", "observation", "vision"][:, 27]  # hole minus tip, z
+            tip_above_hole = -reach["next", "observation", "vision"][:, VISION_TIP_OFFSET][:, 2]  # hole minus tip, z
             heights.append(float(tip_above_hole.max()))
         return heights
 

@@ -181,7 +181,9 @@ def test_vision_gives_the_turn_that_puts_the_leg_on_the_hole_axis(furniture):
     leg_axis, hole_axis = task.cell.leg_axis(), task.hole_axis()
     assert np.linalg.norm(turn) == pytest.approx(angle_between(leg_axis, hole_axis), abs=np.radians(0.5))
     assert angle_between(quat_rotate(axis_angle_quat(turn), leg_axis), hole_axis) < np.radians(0.5)
-    assert np.degrees(np.linalg.norm(turn)) > (5.0 if furniture == "stool" else -1.0)
-    assert np.degrees(np.linalg.norm(turn)) < (15.0 if furniture == "stool" else 1.0)
+    if furniture == "stool":
+        assert 5.0 < np.degrees(np.linalg.norm(turn)) < 15.0
+    else:
+        assert np.degrees(np.linalg.norm(turn)) < 1.0
     leg_from_tool = obs["vision"][VISION_LEG_FROM_TOOL] + obs["proprio"][PROPRIO_TCP_POS]
     assert leg_from_tool == pytest.approx(task.cell.data.xpos[task.cell.leg_body], abs=0.003)

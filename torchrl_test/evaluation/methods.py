@@ -278,8 +278,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         steps = steps.clone(False)
         steps.set("skill", torch.zeros_like(steps.get("skill")))
         steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
-    squash = {m: v for m, v in (squash or {}).items() if m in build["modalities"]}
-    ignore = {m: v for m, v in (ignore or {}).items() if m in build["modalities"]}
+    squash, ignore = ({m: v for m, v in (spec or {}).items() if m in build["modalities"]} for spec in (squash, ignore))
     stats = observation_stats(steps, build["modalities"], squash=squash, ignore=ignore)
     steps = ObservationNormalizer(_Identity(), stats).normalize(steps)
     torch.manual_seed(seed)

@@ -147,6 +147,24 @@ def test_perturbed_collection_still_assembles_and_zero_probability_changes_nothi
     assert kicked[0].shape != plain.shape or not torch.equal(kicked[0]["action"], plain["action"])
 
 
+def test_planned_labels_record_the_plan_and_keep_the_executed_episode():
+    # DART's label: the same seeded episode as with executed labels (the env ran the same kicked
+    # actions), but "action" is what the plan asked for and the kick stays in "executed_action".
+    kick = {"perturb_prob": 0.3, "perturb_noise": 0.004}
+    executed = EpisodeRunner("square_table", seed=3, heuristic=kick)(0)
+    planned = EpisodeRunner("square_table", seed=3, heuristic={**kick, "perturb_label": "planned"})(0)
+    assert "executed_action" not in executed.keys() and "planned_action" not in planned.keys()
+    assert torch.equal(planned["executed_action"], executed["action"])
+    assert torch.equal(planned["next", "observation", "proprio"], executed["next", "observation", "proprio"])
+    moved = (planned["action"] != planned["executed_action"]).any(-1)
+    assert 0.1 < float(moved.float().mean()) < 0.5  # the kicked share of the pick, reach and adjust steps
+    diff = planned["action"][moved] - planned["executed_action"][moved]
+    assert torch.equal(diff[:, 6], torch.zeros_like(diff[:, 6])) and float(diff[:, :6].abs().max()) < 0.5
+    assert not bool(moved[planned["skill"] == Skill.INSERT].any())
+    with pytest.raises(ValueError, match="perturb_label"):
+        HeuristicConfig(perturb_label="kicked")
+
+
 @pytest.mark.parametrize("fraction", [0.85, 1.0])
 def test_adjust_turns_the_wrist_back_to_the_configured_share_of_its_range(fraction):
     # The regrasp's twist is drawn from [adjust_twist, adjust_twist + spread] of the wrist's range

@@ -104,7 +104,10 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
     ``-r_penalty - d_z(s', g) + alpha * beta_z(s')`` with that goal) and ``"return_to_go"`` (sum of
     the rewards from the step to the episode's end). The env's own goal and reward (the task's
     goal for the current skill) are kept as ``"task_goal"`` and ``("next", "task_reward")``;
-    the root copies of the previous step's flags are dropped.
+    the root copies of the previous step's flags are dropped. A rollout whose policy wrote a
+    ``"planned_action"`` (:class:`~torchrl_test.data.heuristics.HeuristicConfig`'s
+    ``perturb_label="planned"``) records it as ``"action"`` and the action the env executed as
+    ``"executed_action"``.
 
     Examples:
         >>> from torchrl_test.envs import FurnitureEnv
@@ -122,6 +125,9 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
         if key not in rollout.keys(True):
             raise KeyError(f"label_episode: the rollout has no {key!r} entry")
     td = rollout.exclude(*_ROOT_FLAGS).clone()
+    if "planned_action" in td.keys():  # DART's label: record what the plan asked for
+        td.rename_key_("action", "executed_action")
+        td.rename_key_("planned_action", "action")
     n = td.shape[0]
     for old, new in (("goal", "task_goal"), (("next", "goal"), ("next", "task_goal")),
                      (("next", "reward"), ("next", "task_reward"))):

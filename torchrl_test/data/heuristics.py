@@ -28,9 +28,11 @@ holds the corrections a drifting learner needs (the default reach never turns th
 when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a
 random slant in the pads' plane (uniform, up to this many radians), so the held leg is not
 always coaxial with the tool (as a stool's slanted bar is);
-``perturb_prob``: a share of the pick, reach and adjust steps executes (and records) a kicked
-action, so the data holds the way back from where a learner's errors put the tool (DART's
-remedy for compounding errors); the leg in the hole is spared unless ``perturb_in_hole``.
+``perturb_prob``: a share of the pick, reach and adjust steps executes a kicked action, so the
+data holds the way back from where a learner's errors put the tool (DART's remedy for
+compounding errors); the leg in the hole is spared unless ``perturb_in_hole``. The kicked action
+is what the data records as ``"action"`` unless ``perturb_label="planned"``: then it records the
+planned one, DART's label, and the kicked one as ``"executed_action"``.
 It fails the way such a script does: by running out of the 80-step budget after retries, or by
 a slip or a drop that the safety monitor reports.
 
@@ -69,7 +71,11 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.envs.task import PROPRIO_GRIPPER_WIDTH, TaskConfig
 from torchrl_test.skills import Skill
 
-__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy"]
+__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PERTURB_LABELS"]
+
+#: What a perturbed step records as its ``"action"``: the kicked action it executed, or the
+#: action the plan asked for (DART's label; the executed one then goes to ``"executed_action"``).
+PERTURB_LABELS = ("executed", "planned")
 
 
 @dataclass
@@ -94,6 +100,7 @@ class HeuristicConfig:
     perturb_noise: float = 0.003
     perturb_angle_noise: float = math.radians(3)
     perturb_in_hole: bool = False
+    perturb_label: str = "executed"
     detour_prob: float = 0.08
     pause_prob: float = 0.04
     partial_prob: float = 0.2
@@ -101,6 +108,10 @@ class HeuristicConfig:
     hover: float = 0.06
     adjust_twist: float = 0.85
     adjust_twist_spread: float = 0.1
+
+    def __post_init__(self):
+        if self.perturb_label not in PERTURB_LABELS:
+            raise ValueError(f"HeuristicConfig.perturb_label must be one of {PERTURB_LABELS}, got {self.perturb_label!r}")
 
 
 @dataclass
@@ -120,7 +131,8 @@ class SkillFSM:
 
     ``act(obs)`` takes the tool pose, gripper width, the parts' pose estimates, the thread depth,
     and whether the previous step finished the skill it executed; it returns the normalized
-    action and the skill it belongs to.
+    action to execute and the skill it belongs to. ``planned_action`` is the action the plan
+    asked for on that step (the executed one before a ``perturb_prob`` kick).
     """
 
     def __init__(self, furniture: str | FurnitureSpec, config: HeuristicConfig | None = None,
@@ -137,6 +149,7 @@ class SkillFSM:
         self.plan: list[_Waypoint] = []
         self.attempts = 0
         self.last_grip = -1.0
+        self.planned_action: np.ndarray | None = None
         self.step_scale = 1.0 - self.config.step_jitter * float(rng.random())
 
     # -- FSM -----------------------------------------------------------------------------
@@ -276,7 +289,8 @@ class SkillFSM:
         wp = self.plan[0]
         target_pos, target_quat = (self._tool_for_leg(obs, wp.pos, wp.quat) if wp.leg_frame else (wp.pos, wp.quat))
         if self.rng.random() < c.pause_prob:
-            return self._encode(obs, obs["tcp_pos"], obs["tcp_quat"], self.last_grip, 1.0), int(self.skill)
+            self.planned_action = self._encode(obs, obs["tcp_pos"], obs["tcp_quat"], self.last_grip, 1.0)
+            return self.planned_action, int(self.skill)
         if self.rng.random() < c.detour_prob and wp.grip == -1.0 and self.skill == Skill.PICK:
             detour = obs["tcp_pos"] + self.rng.normal(0, 0.01, 3) + [0, 0, 0.01]
             self.plan.insert(0, _Waypoint(detour, obs["tcp_quat"], wp.grip, 0.004))
@@ -284,11 +298,12 @@ class SkillFSM:
             target_pos, target_quat = wp.pos, wp.quat
         fraction = self.rng.uniform(0.5, 1.0) if self.rng.random() < c.partial_prob else 1.0
         self.last_grip = wp.grip
-        return self._perturb(self._encode(obs, target_pos, target_quat, wp.grip, fraction)), int(self.skill)
+        self.planned_action = self._encode(obs, target_pos, target_quat, wp.grip, fraction)
+        return self._perturb(self.planned_action), int(self.skill)
 
     def _perturb(self, action: np.ndarray) -> np.ndarray:
-        """The executed (and recorded) action knocked off the plan on a ``perturb_prob`` share of
-        steps: the next steps' closed-loop corrections are the recoveries a drifting learner needs."""
+        """The executed action knocked off the plan on a ``perturb_prob`` share of steps: the next
+        steps' closed-loop corrections are the recoveries a drifting learner needs."""
         c, t = self.config, self.task_config
         if c.perturb_prob <= 0 or (self.skill in (Skill.INSERT, Skill.SCREW) and not c.perturb_in_hole):
             return action
@@ -316,7 +331,9 @@ class HeuristicPolicy(TensorDictModuleBase):
     """The FSM of heuristic skill policies as a TorchRL policy (unbatched envs).
 
     Reads ``("observation", "proprio")``, ``("state", "leg_pose" | "top_pose" | "thread_depth")``,
-    ``"skill_done"`` and ``"safety"``; writes ``"action"`` and ``"skill"``. A ``"done"`` or a
+    ``"skill_done"`` and ``"safety"``; writes ``"action"`` (the action to execute) and
+    ``"skill"``, and with ``perturb_label="planned"`` also ``"planned_action"`` (the recorded
+    label: :func:`~torchrl_test.data.collect.label_episode` swaps it in). A ``"done"`` or a
     ``"timestep"`` of 0 in the input resets the state machine.
     """
 
@@ -329,6 +346,8 @@ class HeuristicPolicy(TensorDictModuleBase):
         super().__init__()
         self.fsm = SkillFSM(furniture, config, task_config, np.random.default_rng(seed))
         self._closing = False
+        if self.fsm.config.perturb_label == "planned":
+            self.out_keys = [*self.out_keys, "planned_action"]
 
     def reseed(self, seed: int) -> None:
         """Restart the state machine with a fresh random generator seeded ``seed``."""
@@ -356,4 +375,6 @@ class HeuristicPolicy(TensorDictModuleBase):
         self._closing = action[6] > 0
         tensordict.set("action", torch.as_tensor(action, dtype=torch.float32))
         tensordict.set("skill", torch.tensor(skill, dtype=torch.int64))
+        if self.fsm.config.perturb_label == "planned":
+            tensordict.set("planned_action", torch.as_tensor(self.fsm.planned_action, dtype=torch.float32))
         return tensordict

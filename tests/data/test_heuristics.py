@@ -113,8 +113,9 @@ def test_approach_height_spread_varies_where_the_reach_turns_downwards():
 def test_perturbations_kick_the_free_space_skills_and_spare_the_leg_in_the_hole():
     # DART-style data: on a perturb_prob share of the pick, reach and adjust steps the executed
     # (and recorded) action is kicked off the plan, never the gripper command; with the leg in the
-    # hole (insert, screw) only when perturb_in_hole is set. Along a plain assembly, the same
-    # state machine acts once more from a copy with perturbations switched on.
+    # hole (insert, screw) only when perturb_in_hole is set, scaled by perturb_in_hole_scale.
+    # Along a plain assembly, the same state machine acts once more from a copy with
+    # perturbations switched on.
     env, policy = FurnitureEnv("square_table", seed=0), HeuristicPolicy("square_table", seed=1)
     td, seen = env.reset(), set()
     while len(seen) < len(Skill):
@@ -124,14 +125,19 @@ def test_perturbations_kick_the_free_space_skills_and_spare_the_leg_in_the_hole(
         if skill not in seen:
             seen.add(skill)
             kicked = {}
-            for in_hole in (False, True):
+            for in_hole, scale in ((False, 1.0), (True, 1.0), (True, 0.25)):
                 other = copy.deepcopy(before)
-                other.fsm.config = dataclasses.replace(other.fsm.config, perturb_prob=1.0, perturb_in_hole=in_hole)
-                kicked[in_hole] = other(td.clone())["action"]
+                other.fsm.config = dataclasses.replace(other.fsm.config, perturb_prob=1.0, perturb_in_hole=in_hole,
+                                                       perturb_in_hole_scale=scale)
+                kicked[in_hole, scale] = other(td.clone())["action"]
             spared = skill in (Skill.INSERT, Skill.SCREW)
-            assert torch.equal(kicked[False], td["action"]) == spared, skill
-            assert 0.0 < float((kicked[True] - td["action"])[:6].abs().max()) < 0.5, skill
-            assert kicked[True][6] == td["action"][6]
+            assert torch.equal(kicked[False, 1.0], td["action"]) == spared, skill
+            full = kicked[True, 1.0] - td["action"]
+            assert 0.0 < float(full[:6].abs().max()) < 0.5, skill
+            assert kicked[True, 1.0][6] == td["action"][6]
+            # perturb_in_hole_scale shrinks the kicks of the leg in the hole only
+            torch.testing.assert_close(kicked[True, 0.25] - td["action"], full * (0.25 if spared else 1.0),
+                                       atol=1e-6, rtol=0.0)
         td = env.step(td)
         assert not td["next", "done"], f"the plain assembly ended before {set(Skill) - seen}"
         td = step_mdp(td)

@@ -30,7 +30,8 @@ random slant in the pads' plane (uniform, up to this many radians), so the held 
 always coaxial with the tool (as a stool's slanted bar is);
 ``perturb_prob``: a share of the pick, reach and adjust steps executes a kicked action, so the
 data holds the way back from where a learner's errors put the tool (DART's remedy for
-compounding errors); the leg in the hole is spared unless ``perturb_in_hole``. The kicked action
+compounding errors); the leg in the hole is spared unless ``perturb_in_hole`` (its kicks then
+scaled by ``perturb_in_hole_scale``: a millimetre-sized kick can jam the leg). The kicked action
 is what the data records as ``"action"`` unless ``perturb_label="planned"``: then it records the
 planned one, DART's label, and the kicked one as ``"executed_action"``.
 It fails the way such a script does: by running out of the 80-step budget after retries, or by
@@ -100,6 +101,7 @@ class HeuristicConfig:
     perturb_noise: float = 0.003
     perturb_angle_noise: float = math.radians(3)
     perturb_in_hole: bool = False
+    perturb_in_hole_scale: float = 1.0
     perturb_label: str = "executed"
     detour_prob: float = 0.08
     pause_prob: float = 0.04
@@ -309,8 +311,9 @@ class SkillFSM:
             return action
         if self.rng.random() >= c.perturb_prob:
             return action
-        kick = np.concatenate([self.rng.normal(0.0, c.perturb_noise, 3) / t.max_translation,
-                               self.rng.normal(0.0, c.perturb_angle_noise, 3) / t.max_rotation])
+        scale = c.perturb_in_hole_scale if self.skill in (Skill.INSERT, Skill.SCREW) else 1.0
+        kick = scale * np.concatenate([self.rng.normal(0.0, c.perturb_noise, 3) / t.max_translation,
+                                       self.rng.normal(0.0, c.perturb_angle_noise, 3) / t.max_rotation])
         action = action.copy()
         action[:6] = np.clip(action[:6] + kick, -1.0, 1.0)
         return action

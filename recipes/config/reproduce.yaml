@@ -13,9 +13,13 @@ dataset:
   num_episodes: null
   seed: 0
   num_workers: 1
-  heuristic:                     # HeuristicConfig overrides: corrective approach data (docs/heuristics.rst)
+  heuristic:                     # HeuristicConfig overrides: corrective approach and recovery data (docs/heuristics.rst)
     approach_noise: 0.006
     approach_angle_noise: 0.052    # 0.12 with grasp_tilt 0.12 (results/reproduce_v13) lost square-table reaches
+    perturb_prob: 0.3              # DART: kicked executions, the planned actions as labels
+    perturb_noise: 0.006
+    perturb_angle_noise: 0.05
+    perturb_label: planned
 methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]
 furniture: [square_table, stool]  # the stool is never in the training data (zero-shot)
 seeds: [0, 1, 2]                  # training seeds (the heuristic: policy seeds)

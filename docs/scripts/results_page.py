@@ -74,8 +74,8 @@ Figures
 .. figure:: _static/results/tsne_skills.png
    :width: 70%
 
-   t-SNE of TEST's skill-token embeddings along its own rollouts on both furniture, coloured by
-   the skill it executed (circles: square table, triangles: stool).
+   t-SNE of TEST's skill-token embeddings along the heuristic's rollouts (circles: square table,
+   triangles: stool) and TEST's own (crosses) on both furniture, coloured by the skill executed.
 
 Evaluation videos (GIF or MP4) are written to ``{cfg["results_dir"]}/videos/``.
 

@@ -169,6 +169,8 @@ def test_planned_labels_record_the_plan_and_keep_the_executed_episode():
     assert not bool(moved[planned["skill"] == Skill.INSERT].any())
     with pytest.raises(ValueError, match="perturb_label"):
         HeuristicConfig(perturb_label="kicked")
+    with pytest.raises(ValueError, match="perturb_in_hole_scale"):
+        HeuristicConfig(perturb_in_hole_scale=-0.5)
 
 
 @pytest.mark.parametrize("fraction", [0.85, 1.0])

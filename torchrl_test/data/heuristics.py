@@ -114,6 +114,8 @@ class HeuristicConfig:
     def __post_init__(self):
         if self.perturb_label not in PERTURB_LABELS:
             raise ValueError(f"HeuristicConfig.perturb_label must be one of {PERTURB_LABELS}, got {self.perturb_label!r}")
+        if self.perturb_in_hole_scale < 0:
+            raise ValueError(f"HeuristicConfig.perturb_in_hole_scale must be >= 0, got {self.perturb_in_hole_scale}")
 
 
 @dataclass

@@ -309,11 +309,12 @@ class SkillFSM:
         """The executed action knocked off the plan on a ``perturb_prob`` share of steps: the next
         steps' closed-loop corrections are the recoveries a drifting learner needs."""
         c, t = self.config, self.task_config
-        if c.perturb_prob <= 0 or (self.skill in (Skill.INSERT, Skill.SCREW) and not c.perturb_in_hole):
+        in_hole = self.skill in (Skill.INSERT, Skill.SCREW)
+        if c.perturb_prob <= 0 or (in_hole and not c.perturb_in_hole):
             return action
         if self.rng.random() >= c.perturb_prob:
             return action
-        scale = c.perturb_in_hole_scale if self.skill in (Skill.INSERT, Skill.SCREW) else 1.0
+        scale = c.perturb_in_hole_scale if in_hole else 1.0
         kick = scale * np.concatenate([self.rng.normal(0.0, c.perturb_noise, 3) / t.max_translation,
                                        self.rng.normal(0.0, c.perturb_angle_noise, 3) / t.max_rotation])
         action = action.copy()

@@ -9,7 +9,7 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from torchrl_test.data.collect import EpisodeRunner
-from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
+from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.cell import CellConfig
 from torchrl_test.skills import Skill
@@ -169,6 +169,11 @@ def test_planned_labels_record_the_plan_and_keep_the_executed_episode():
     assert not bool(moved[planned["skill"] == Skill.INSERT].any())
     with pytest.raises(ValueError, match="perturb_label"):
         HeuristicConfig(perturb_label="kicked")
+    # the policy's out_keys follow the config it acts with, also one set after construction
+    policy = HeuristicPolicy("square_table")
+    assert PLANNED_ACTION_KEY not in policy.out_keys
+    policy.fsm.config = HeuristicConfig(perturb_label="planned")
+    assert policy.out_keys == ["action", "skill", PLANNED_ACTION_KEY]
     with pytest.raises(ValueError, match="perturb_in_hole_scale"):
         HeuristicConfig(perturb_in_hole_scale=-0.5)
 

@@ -50,7 +50,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
 from torchrl_test.data.dataset import DatasetWriter, furniture_id
-from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
+from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.task import TaskConfig
 from torchrl_test.skills import goal_reward
@@ -125,9 +125,9 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
         if key not in rollout.keys(True):
             raise KeyError(f"label_episode: the rollout has no {key!r} entry")
     td = rollout.exclude(*_ROOT_FLAGS).clone()
-    if "planned_action" in td.keys():  # DART's label: record what the plan asked for
+    if PLANNED_ACTION_KEY in td.keys():  # DART's label: record what the plan asked for
         td.rename_key_("action", "executed_action")
-        td.rename_key_("planned_action", "action")
+        td.rename_key_(PLANNED_ACTION_KEY, "action")
     n = td.shape[0]
     for old, new in (("goal", "task_goal"), (("next", "goal"), ("next", "task_goal")),
                      (("next", "reward"), ("next", "task_reward"))):

@@ -72,11 +72,13 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.envs.task import PROPRIO_GRIPPER_WIDTH, TaskConfig
 from torchrl_test.skills import Skill
 
-__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PERTURB_LABELS"]
+__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PERTURB_LABELS", "PLANNED_ACTION_KEY"]
 
 #: What a perturbed step records as its ``"action"``: the kicked action it executed, or the
 #: action the plan asked for (DART's label; the executed one then goes to ``"executed_action"``).
 PERTURB_LABELS = ("executed", "planned")
+#: Entry in which :class:`HeuristicPolicy` writes the planned action (``perturb_label="planned"``).
+PLANNED_ACTION_KEY = "planned_action"
 
 
 @dataclass
@@ -345,15 +347,18 @@ class HeuristicPolicy(TensorDictModuleBase):
 
     in_keys = [("observation", "proprio"), ("state", "leg_pose"), ("state", "top_pose"),
                ("state", "thread_depth"), "skill_done", "safety", "timestep"]
-    out_keys = ["action", "skill"]
 
     def __init__(self, furniture: str | FurnitureSpec, *, seed: int = 0, config: HeuristicConfig | None = None,
                  task_config: TaskConfig | None = None):
         super().__init__()
         self.fsm = SkillFSM(furniture, config, task_config, np.random.default_rng(seed))
         self._closing = False
-        if self.fsm.config.perturb_label == "planned":
-            self.out_keys = [*self.out_keys, "planned_action"]
+
+    @property
+    def out_keys(self) -> list[str]:
+        """``"action"`` and ``"skill"``, and the planned action while the FSM's config asks for it."""
+        planned = [PLANNED_ACTION_KEY] if self.fsm.config.perturb_label == "planned" else []
+        return ["action", "skill", *planned]
 
     def reseed(self, seed: int) -> None:
         """Restart the state machine with a fresh random generator seeded ``seed``."""
@@ -381,6 +386,6 @@ class HeuristicPolicy(TensorDictModuleBase):
         self._closing = action[6] > 0
         tensordict.set("action", torch.as_tensor(action, dtype=torch.float32))
         tensordict.set("skill", torch.tensor(skill, dtype=torch.int64))
-        if self.fsm.config.perturb_label == "planned":
-            tensordict.set("planned_action", torch.as_tensor(self.fsm.planned_action, dtype=torch.float32))
+        if PLANNED_ACTION_KEY in self.out_keys:
+            tensordict.set(PLANNED_ACTION_KEY, torch.as_tensor(self.fsm.planned_action, dtype=torch.float32))
         return tensordict

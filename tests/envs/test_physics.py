@@ -9,7 +9,7 @@ import torch
 from tests.envs.conftest import grasp_leg, leg_above_hole, noise_free_heuristic
 from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv, SafetyRule
-from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate
+from torchrl_test.envs.geometry import axis_angle_quat, quat_conj, quat_mul, quat_rotate
 
 
 def engage(cell):
@@ -101,6 +101,48 @@ def test_misaligned_insertion_does_not_engage(table_cell):
     cell.move(pos, quat, 0.3)
     assert not cell.engaged
     assert cell.thread_depth == pytest.approx(0.0, abs=1e-6)
+
+
+def _tip_in_hole(cell):
+    hole_pos, hole_quat = cell.hole_pose
+    return quat_rotate(quat_conj(hole_quat), cell.data.xpos[cell.leg_body] - hole_pos)
+
+
+@pytest.mark.parametrize("tolerance", [None, 0.0015])
+def test_a_stub_seated_in_a_corner_of_the_socket_engages(tolerance):
+    # The square socket lets a seated stub sit up to clearance * sqrt(2) off the axis; a 1.5 mm
+    # tolerance (the clearance) left a stub pressed into a corner on the ledge for good.
+    from torchrl_test.envs.cell import AssemblyCell, CellConfig
+
+    cell = AssemblyCell("square_table", config=CellConfig(engage_lateral_tolerance=tolerance))
+    cell.reset(np.random.default_rng(0))
+    assert cell.engage_lateral_tolerance == pytest.approx(tolerance or 0.0015 * math.sqrt(2) + 1e-4)
+    grasp_leg(cell)
+    corner = (0.0014, 0.0014)
+    cell.move(*leg_above_hole(cell, lateral=corner, height=0.01), 0.3)
+    cell.move(*leg_above_hole(cell, lateral=corner, height=-(cell.spec.entry_depth + 0.0025)), 0.3)
+    tip = _tip_in_hole(cell)
+    assert 0.0016 < math.hypot(tip[0], tip[1]) < 0.0021 and -tip[2] > cell.spec.entry_depth
+    assert cell.engaged == (tolerance is None)
+
+
+def test_a_stub_pushed_hard_stays_on_the_ledge(table_cell):
+    # Unengaged (no tolerance), the stub is driven 2 cm past the ledge again and again: it stays on
+    # its face (a soft 2 mm ledge once let it sink through to the socket's floor).
+    from torchrl_test.envs.cell import AssemblyCell, CellConfig
+
+    cell = AssemblyCell("square_table", config=CellConfig(engage_lateral_tolerance=0.0))
+    cell.reset(np.random.default_rng(0))
+    grasp_leg(cell)
+    cell.move(*leg_above_hole(cell, height=0.01), 0.3)
+    depths = []
+    for _ in range(6):
+        cell.move(*leg_above_hole(cell, height=-0.03), 0.3)
+        depths.append(-_tip_in_hole(cell)[2])
+    assert not cell.engaged
+    assert cell.spec.entry_depth < min(depths) and max(depths) < cell.spec.entry_depth + 0.0015, depths
+    with pytest.raises(ValueError, match="engage_lateral_tolerance"):
+        AssemblyCell("square_table", config=CellConfig(engage_lateral_tolerance=-0.001))
 
 
 def test_pressing_registers_depth_on_the_pressing_pad_only(table_cell):

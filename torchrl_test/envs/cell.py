@@ -62,6 +62,11 @@ class CellConfig:
     ``thread_friction`` is the friction coefficient of the engaged thread: the hinge's friction
     torque grows by ``thread_friction * thread_radius`` per newton of axial load, which must beat
     the lead (``pitch / 2 pi`` per newton) for the thread to be self-locking.
+
+    ``engage_lateral_tolerance``: how far off the hole axis (m) a stub tip at the entry depth
+    engages; None takes the farthest a stub seated in the square socket can sit from the axis
+    (in a corner: ``hole_clearance * sqrt(2)``) plus 0.1 mm of contact give, so that every seated,
+    aligned stub engages, as a thread's lead-in catches it.
     """
 
     control_dt: float = 0.01
@@ -80,7 +85,7 @@ class CellConfig:
     wrist_limit: float = math.radians(100.0)
     reach_tolerance: float = 0.002
     reach_angle_tolerance: float = math.radians(3.0)
-    engage_lateral_tolerance: float = 0.0015
+    engage_lateral_tolerance: float | None = None
     engage_angle_tolerance: float = math.radians(5.0)
     thread_friction: float = 0.3
     safety: dict = field(default_factory=dict)
@@ -137,6 +142,11 @@ class AssemblyCell:
         if self.config.thread_friction * self.spec.thread_radius <= self.spec.thread_pitch / (2 * math.pi):
             raise ValueError(f"thread_friction={self.config.thread_friction} does not lock a thread of pitch "
                              f"{self.spec.thread_pitch} m and radius {self.spec.thread_radius} m")
+        if self.config.engage_lateral_tolerance is not None and self.config.engage_lateral_tolerance < 0:
+            raise ValueError(f"CellConfig.engage_lateral_tolerance must be >= 0 m, got {self.config.engage_lateral_tolerance}")
+        self.engage_lateral_tolerance = (self.spec.hole_clearance * math.sqrt(2) + 1e-4
+                                         if self.config.engage_lateral_tolerance is None
+                                         else float(self.config.engage_lateral_tolerance))
         self.leg_qadr = int(m.jnt_qposadr[joint("leg_free")])
         self.finger_qadr = [int(m.jnt_qposadr[joint(j)]) for j in n.finger_joints]
         self.finger_act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in n.finger_actuators]
@@ -319,7 +329,7 @@ class AssemblyCell:
         if -rel[2] < self.spec.entry_depth:
             return
         cfg = self.config
-        if (math.hypot(rel[0], rel[1]) <= cfg.engage_lateral_tolerance
+        if (math.hypot(rel[0], rel[1]) <= self.engage_lateral_tolerance
                 and angle_between(self.leg_axis(), self._hole_axis) <= cfg.engage_angle_tolerance):
             self._engage()
 

@@ -8,8 +8,8 @@ are prefixed (``gripper/tcp``); :class:`SceneNames` records every name the cell 
 The thread of the target hole is a ``thread`` body under the hole's socket with a slide and a
 hinge joint along the hole axis, coupled by an equality ``joint`` constraint
 (slide = pitch / 2 pi * hinge), and an inactive weld between it and the leg that the cell
-switches on when the leg is aligned in the hole. A ledge at the entry depth stops an unengaged
-stub; the cell disables it on engagement.
+switches on when the leg is aligned in the hole. A ledge filling the socket below the entry depth
+stops an unengaged stub; the cell disables it on engagement.
 
 Examples:
     >>> from torchrl_test.envs.scene import build_scene
@@ -183,9 +183,14 @@ def _add_furniture_top(world, spec: FurnitureSpec, names: SceneNames):
         _add_socket_walls(socket, f"socket{i}", spec.socket_half_width, depth, [0.5, 0.5, 0.5, 1])
         if not target:
             continue
+        # The ledge fills the socket from just below the entry depth to its floor, with a stiff
+        # contact that takes priority over the leg's: with the default soft contact a pushed stub
+        # sank millimetres into a 2 mm plate and, past half its thickness, was pushed out below.
+        ledge_top, half = -spec.entry_depth - 0.0005, (depth - spec.entry_depth - 0.0005) / 2
         socket.add(
-            "geom", name=names.ledge, type="box", pos=[0, 0, -spec.entry_depth - 0.0015],
-            size=[spec.socket_half_width, spec.socket_half_width, 0.001], rgba=[0.8, 0.2, 0.2, 1],
+            "geom", name=names.ledge, type="box", pos=[0, 0, ledge_top - half],
+            size=[spec.socket_half_width, spec.socket_half_width, half], rgba=[0.8, 0.2, 0.2, 1],
+            priority=1, solref=[0.004, 1.0], solimp=[0.99, 0.999, 0.0005, 0.5, 2],
         )
         thread = socket.add("body", name=names.thread, gravcomp="1")
         thread.add("inertial", pos=[0, 0, 0], mass=0.01, diaginertia=[1e-6, 1e-6, 1e-6])

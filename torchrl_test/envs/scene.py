@@ -87,12 +87,6 @@ class SceneNames:
     tactile_geoms = tactile_sensors
 
 
-def _quat_from_axis_angle(axis, angle: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=float)
-    axis = axis / np.linalg.norm(axis)
-    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
-
-
 def hole_frame(hole: Hole, top_thickness: float) -> tuple[np.ndarray, np.ndarray]:
     """Position and quaternion of a hole's frame in the top's frame (origin on the upper face,
     +z out of the hole along its axis)."""
@@ -100,7 +94,7 @@ def hole_frame(hole: Hole, top_thickness: float) -> tuple[np.ndarray, np.ndarray
     direction = math.radians(hole.tilt_direction)
     # Tilting the axis towards `direction` is a rotation about the in-plane perpendicular.
     axis = np.array([-math.sin(direction), math.cos(direction), 0.0])
-    return pos, _quat_from_axis_angle(axis, math.radians(hole.tilt))
+    return pos, axis_angle_quat(axis * math.radians(hole.tilt))
 
 
 def leg_geometry(spec: FurnitureSpec) -> dict:
@@ -111,14 +105,14 @@ def leg_geometry(spec: FurnitureSpec) -> dict:
     each of the bar's four side faces, a quarter of the way up from the stub (below the pads, so
     the camera can still see a held leg), each site's z axis along the face's outward normal.
     """
-    slant = _quat_from_axis_angle([1, 0, 0], math.radians(spec.leg_slant))
+    slant = axis_angle_quat([math.radians(spec.leg_slant), 0.0, 0.0])
     axis = np.array([0.0, -math.sin(math.radians(spec.leg_slant)), math.cos(math.radians(spec.leg_slant))])
     stub_top = np.array([0.0, 0.0, spec.thread_length])
     low = stub_top + axis * spec.leg_length / 4
     side_tags = []
     # Quarter turns carrying z onto the bar frame's +x, -x, +y, -y.
     for axis_of_turn, sign in (([0, 1, 0], 1), ([0, 1, 0], -1), ([1, 0, 0], -1), ([1, 0, 0], 1)):
-        quat = quat_mul(slant, _quat_from_axis_angle(axis_of_turn, sign * math.pi / 2))
+        quat = quat_mul(slant, axis_angle_quat(np.asarray(axis_of_turn, float) * sign * math.pi / 2))
         side_tags.append((low + quat_rotate(quat, [0.0, 0.0, spec.leg_width / 2 + 0.0005]), quat))
     return {
         "bar_pos": stub_top + axis * spec.leg_length / 2,

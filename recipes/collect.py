@@ -31,6 +31,7 @@ def collect(cfg: DictConfig):
         heuristic=OmegaConf.to_container(cfg.heuristic),
         max_steps=cfg.max_steps,
         vision_noise=cfg.vision_noise,
+        task=OmegaConf.to_container(OmegaConf.select(cfg, "task", default={})),
         flush_every=cfg.flush_every,
         overwrite=cfg.overwrite,
         progress=cfg.progress,

@@ -23,6 +23,7 @@ summary: true                # print the dataset summary at the end
 max_steps: null              # episode cap (null: the task's 80 policy steps)
 vision_noise: null           # camera noise override, metres (null: the cell's default)
 heuristic: {}                # HeuristicConfig overrides, e.g. +heuristic.max_step=0.02
+task: {}                     # TaskConfig overrides, e.g. '+task.top_y=[-0.16,-0.06]' (initial-state ranges)
 
 hydra:
   run:

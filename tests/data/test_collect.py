@@ -19,7 +19,7 @@ from torchrl_test.data import (
     load_dataset,
     read_manifest,
 )
-from torchrl_test.data.collect import EpisodeRunner, segment_ids
+from torchrl_test.data.collect import EpisodeRunner, segment_ids, task_config
 from torchrl_test.skills import GOAL_DIM, Skill, goal_distance
 
 REPO = Path(__file__).resolve().parents[2]
@@ -130,6 +130,24 @@ def test_segment_target_stops_at_the_first_episode_reaching_it(tmp_path):
     td = rb[:]
     assert len(td["segment"].unique()) >= 9
     assert len(td["segment"][td["episode"] < td["episode"].max()].unique()) < 9
+
+
+def test_task_overrides_set_the_initial_states_and_are_recorded(tmp_path):
+    # The top placed in a narrow band far from the default range: every episode starts there, the
+    # manifest records the override, and a list from a Hydra or JSON config is taken as a tuple.
+    band = [-0.15, -0.149]
+    rb = collect_dataset(tmp_path / "far", num_episodes=2, seed=0, progress=False, max_steps=3, task={"top_y": band})
+    top_y = rb[:]["state", "top_pose"][:, 1]
+    assert bool(((top_y >= band[0] - 1e-6) & (top_y <= band[1] + 1e-6)).all())
+    task = read_manifest(tmp_path / "far")["config"]["task"]
+    assert task["top_y"] == band and task["max_steps"] == 3
+    assert task_config({"top_y": band, "cell": {"vision_noise": 0.002}}).cell.vision_noise == 0.002
+    with pytest.raises(ValueError, match="'top_z'"):
+        task_config({"top_z": band})
+    with pytest.raises(ValueError, match="'noise'"):
+        task_config({"cell": {"noise": 0.1}})
+    with pytest.raises(FileExistsError):  # another configuration in the same directory is refused
+        collect_dataset(tmp_path / "far", num_episodes=2, seed=0, progress=False, max_steps=3)
 
 
 def test_bad_collection_arguments(tmp_path):

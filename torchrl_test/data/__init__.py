@@ -1,6 +1,6 @@
 """Demonstrations, the offline dataset and its samplers."""
 
-from torchrl_test.data.collect import EpisodeRunner, collect_dataset, label_episode  # noqa: E402, F401
+from torchrl_test.data.collect import EpisodeRunner, collect_dataset, label_episode, task_config  # noqa: E402, F401
 from torchrl_test.data.dataset import (  # noqa: E402, F401
     DatasetError,
     DatasetWriter,

@@ -34,6 +34,7 @@ Examples:
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import dataclasses
 import multiprocessing as mp
@@ -52,10 +53,11 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl_test.data.dataset import DatasetWriter, furniture_id
 from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
+from torchrl_test.envs.cell import CellConfig
 from torchrl_test.envs.task import TaskConfig
 from torchrl_test.skills import goal_reward
 
-__all__ = ["episode_seed", "segment_ids", "label_episode", "EpisodeRunner", "collect_dataset"]
+__all__ = ["episode_seed", "segment_ids", "label_episode", "task_config", "EpisodeRunner", "collect_dataset"]
 
 # Flags the env also writes at the root (copies of the previous step's "next" flags): not stored.
 _ROOT_FLAGS = ("skill_done", "success", "diverged", "safety", "done", "terminated", "truncated")
@@ -156,6 +158,45 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
     return td
 
 
+def task_config(task: TaskConfig | dict | None = None, *, max_steps: int | None = None,
+                vision_noise: float | None = None) -> TaskConfig:
+    """A :class:`~torchrl_test.envs.task.TaskConfig` from a config or a dict of field overrides.
+
+    A dict names TaskConfig fields (``"cell"``: a dict of
+    :class:`~torchrl_test.envs.cell.CellConfig` fields); lists become tuples, as a Hydra config or
+    a JSON manifest hands them over. An unknown field raises a ``ValueError`` naming it.
+    ``max_steps`` and ``vision_noise`` override last.
+
+    Examples:
+        >>> task_config({"top_y": [-0.16, -0.06]}, max_steps=40).top_y
+        (-0.16, -0.06)
+    """
+    if task is None or isinstance(task, dict):
+        fields = {f.name for f in dataclasses.fields(TaskConfig)}
+        overrides = dict(task or {})
+        unknown = sorted(set(overrides) - fields)
+        if unknown:
+            raise ValueError(f"task config: no TaskConfig field {unknown[0]!r} (fields: {sorted(fields)})")
+        cell = overrides.pop("cell", None)
+        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+        task = TaskConfig(**overrides)
+        if cell is not None:
+            cell_fields = {f.name for f in dataclasses.fields(CellConfig)}
+            unknown = sorted(set(cell) - cell_fields)
+            if unknown:
+                raise ValueError(f"task config: no CellConfig field {unknown[0]!r} under 'cell'")
+            task.cell = CellConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cell.items()})
+    else:
+        task = copy.deepcopy(task)
+    if max_steps is not None:
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        task.max_steps = int(max_steps)
+    if vision_noise is not None:
+        task.cell.vision_noise = vision_noise
+    return task
+
+
 class EpisodeRunner:
     """An env and its heuristic policy that roll out episodes by index, reproducibly.
 
@@ -165,6 +206,7 @@ class EpisodeRunner:
         heuristic: :class:`~torchrl_test.data.heuristics.HeuristicConfig` (or a dict of its fields).
         max_steps: episode cap (defaults to the task's 80 steps).
         vision_noise: camera noise override (metres).
+        task: :class:`~torchrl_test.envs.task.TaskConfig` overrides (see :func:`task_config`).
 
     Examples:
         >>> runner = EpisodeRunner("square_table", seed=0)
@@ -175,11 +217,11 @@ class EpisodeRunner:
 
     def __init__(self, furniture: str = "square_table", *, seed: int = 0,
                  heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
-                 vision_noise: float | None = None):
+                 vision_noise: float | None = None, task: TaskConfig | dict | None = None):
         if isinstance(heuristic, dict):
             heuristic = HeuristicConfig(**heuristic)
         self.furniture, self.seed = furniture, int(seed)
-        self.env = FurnitureEnv(furniture, max_steps=max_steps, vision_noise=vision_noise)
+        self.env = FurnitureEnv(furniture, task_config=task_config(task, max_steps=max_steps, vision_noise=vision_noise))
         self.policy = HeuristicPolicy(furniture, seed=0, config=heuristic, task_config=self.env.task.config)
         self.max_steps = self.env.task.config.max_steps
         self.task_config: TaskConfig = self.env.task.config
@@ -269,7 +311,8 @@ class _EpisodeStream:
 def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_segments: int | None = None,
                     num_episodes: int | None = None, seed: int = 0, num_workers: int = 1,
                     heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
-                    vision_noise: float | None = None, flush_every: int = 8, overwrite: bool = False,
+                    vision_noise: float | None = None, task: TaskConfig | dict | None = None,
+                    flush_every: int = 8, overwrite: bool = False,
                     progress: bool = True, start_method: str | None = None, backend: str = "local",
                     ray_address: str | None = None, ray_init: dict | None = None) -> TensorDictReplayBuffer:
     """Collect heuristic demonstrations into a dataset directory and return its replay buffer.
@@ -292,6 +335,9 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
             with ``backend="ray"``.
         heuristic: heuristic policy configuration.
         max_steps: episode cap; vision_noise: camera noise (see :class:`FurnitureEnv`).
+        task: :class:`~torchrl_test.envs.task.TaskConfig` overrides, e.g. the initial-state ranges
+            ``{"top_y": (-0.16, -0.06)}`` (see :func:`task_config`); ``max_steps`` and
+            ``vision_noise`` apply on top. Recorded in the manifest with the rest.
         flush_every: episodes per commit.
         overwrite: replace an existing dataset or a collection with another configuration.
         progress: show a progress bar (episodes/s and success so far).
@@ -332,17 +378,13 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
     if isinstance(heuristic, dict):
         heuristic = HeuristicConfig(**heuristic)
     heuristic = heuristic or HeuristicConfig()
+    task = task_config(task, max_steps=max_steps, vision_noise=vision_noise)
     runner_kwargs = dict(furniture=furniture, seed=seed, heuristic=dataclasses.asdict(heuristic),
-                         max_steps=max_steps, vision_noise=vision_noise)
-    task_config = TaskConfig()
-    if max_steps is not None:
-        task_config.max_steps = max_steps
-    if vision_noise is not None:
-        task_config.cell.vision_noise = vision_noise
+                         max_steps=task.max_steps, task=dataclasses.asdict(task))
     config = dict(furniture=furniture, seed=int(seed), num_segments=num_segments, num_episodes=num_episodes,
-                  heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task_config))
+                  heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task))
     # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
-    capacity = int(target) * task_config.max_steps
+    capacity = int(target) * task.max_steps
     defaults = dict(heuristic=dataclasses.asdict(HeuristicConfig()), task=dataclasses.asdict(TaskConfig()))
     writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite,
                            defaults=defaults)

@@ -65,7 +65,8 @@ __all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddin
 _DEFAULTS = {
     "results_dir": "results/reproduce",
     "dataset": {"path": "datasets/square_table", "num_segments": 8000, "num_episodes": None, "seed": 0,
-                "num_workers": 1, "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052}},
+                "num_workers": 1, "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052},
+                "task": {}},
     "methods": list(METHODS),
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
@@ -135,7 +136,7 @@ def _dataset_steps(cfg: Mapping):
         _log(f"collecting the dataset into {path}")
     kwargs = {"num_segments": d.get("num_segments")} if d.get("num_episodes") is None else {"num_episodes": d["num_episodes"]}
     rb = collect_dataset(path, seed=d["seed"], num_workers=d["num_workers"], progress=cfg["progress"],
-                         heuristic=dict(d.get("heuristic") or {}), **kwargs)
+                         heuristic=dict(d.get("heuristic") or {}), task=dict(d.get("task") or {}), **kwargs)
     return rb[:]
 
 

@@ -158,6 +158,15 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
     return td
 
 
+def _from_fields(cls, overrides: dict, where: str):
+    """``cls(**overrides)`` with lists as tuples; an unknown field raises a ValueError naming it."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"task config: no {cls.__name__} field {unknown[0]!r}{where} (fields: {sorted(fields)})")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+
+
 def task_config(task: TaskConfig | dict | None = None, *, max_steps: int | None = None,
                 vision_noise: float | None = None) -> TaskConfig:
     """A :class:`~torchrl_test.envs.task.TaskConfig` from a config or a dict of field overrides.
@@ -172,20 +181,11 @@ def task_config(task: TaskConfig | dict | None = None, *, max_steps: int | None 
         (-0.16, -0.06)
     """
     if task is None or isinstance(task, dict):
-        fields = {f.name for f in dataclasses.fields(TaskConfig)}
         overrides = dict(task or {})
-        unknown = sorted(set(overrides) - fields)
-        if unknown:
-            raise ValueError(f"task config: no TaskConfig field {unknown[0]!r} (fields: {sorted(fields)})")
         cell = overrides.pop("cell", None)
-        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
-        task = TaskConfig(**overrides)
+        task = _from_fields(TaskConfig, overrides, "")
         if cell is not None:
-            cell_fields = {f.name for f in dataclasses.fields(CellConfig)}
-            unknown = sorted(set(cell) - cell_fields)
-            if unknown:
-                raise ValueError(f"task config: no CellConfig field {unknown[0]!r} under 'cell'")
-            task.cell = CellConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cell.items()})
+            task.cell = _from_fields(CellConfig, dict(cell), " under 'cell'")
     else:
         task = copy.deepcopy(task)
     if max_steps is not None:

@@ -1,10 +1,19 @@
 """The reproduction pipeline: bad input, resumption, and the quickstart end to end (slow)."""
 
 import json
+from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 from torchrl_test.evaluation.pipeline import default_config, run_pipeline, write_report
+
+
+def test_recipe_config_holds_the_pipeline_defaults():
+    # recipes.reproduce and the pipeline's callers (the demo, the tests) run the same reproduction
+    recipe = OmegaConf.to_container(OmegaConf.load(Path(__file__).parents[2] / "recipes/config/reproduce.yaml"))
+    recipe.pop("hydra"), recipe.pop("report_only")
+    assert recipe == default_config()
 
 
 def test_missing_results_folder(tmp_path):

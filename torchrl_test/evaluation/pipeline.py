@@ -65,8 +65,11 @@ __all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddin
 _DEFAULTS = {
     "results_dir": "results/reproduce",
     "dataset": {"path": "datasets/square_table", "num_segments": 8000, "num_episodes": None, "seed": 0,
-                "num_workers": 1, "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052},
-                "task": {}},
+                "num_workers": 1,
+                # corrective approaches and DART recovery data (docs/heuristics.rst)
+                "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052, "perturb_prob": 0.3,
+                              "perturb_noise": 0.006, "perturb_angle_noise": 0.05, "perturb_label": "planned"},
+                "task": {"top_y": [-0.16, -0.06]}},
     "methods": list(METHODS),
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
@@ -97,7 +100,7 @@ def _merge(base: dict, override: Mapping) -> dict:
 
 
 def default_config(**overrides) -> dict:
-    """The reproduction's configuration (``recipes/config/reproduce.yaml`` mirrors it), overridden."""
+    """The reproduction's configuration, overridden (``recipes/config/reproduce.yaml`` holds the same values)."""
     return _merge(copy.deepcopy(_DEFAULTS), overrides)
 
 

@@ -20,9 +20,8 @@ dataset:
     perturb_noise: 0.006
     perturb_angle_noise: 0.05
     perturb_label: planned
-  task:                          # TaskConfig overrides for the collection (the evaluation keeps the defaults)
-    top_x: [-0.06, 0.03]         # the top placed up to 3 cm farther to the side and
-    top_y: [-0.16, -0.06]        # up to 6 cm farther from the rack: holes where the stool's lie
+  task: {}                       # TaskConfig overrides for the collection, e.g. '+dataset.task.top_y=[-0.16,-0.06]'
+                                 # (the evaluation keeps the defaults; a wider placement: docs/results.rst)
 methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]
 furniture: [square_table, stool]  # the stool is never in the training data (zero-shot)
 seeds: [0, 1, 2]                  # training seeds (the heuristic: policy seeds)

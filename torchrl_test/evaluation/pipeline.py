@@ -69,7 +69,7 @@ _DEFAULTS = {
                 # corrective approaches and DART recovery data (docs/heuristics.rst)
                 "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052, "perturb_prob": 0.3,
                               "perturb_noise": 0.006, "perturb_angle_noise": 0.05, "perturb_label": "planned"},
-                "task": {"top_x": [-0.06, 0.03], "top_y": [-0.16, -0.06]}},
+                "task": {}},
     "methods": list(METHODS),
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],

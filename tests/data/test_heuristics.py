@@ -110,6 +110,40 @@ def test_approach_height_spread_varies_where_the_reach_turns_downwards():
     assert max(spread) - min(spread) > 0.015 and all(0.025 < h < 0.1 for h in spread)
 
 
+def test_reach_miss_sets_the_leg_on_the_face_beside_the_hole_and_still_assembles():
+    # A learner that descends before the offset is closed ends with the leg against the top's
+    # face; reach_miss_prob puts that state, and the lift and slide out of it, into the data.
+    from torchrl_test.envs.furniture import get_furniture
+    from torchrl_test.envs.geometry import quat_conj, quat_rotate
+    from torchrl_test.envs.scene import hole_pose_world
+
+    spec = get_furniture("square_table")
+
+    def tip_in_hole(rows):  # true tip of the reach steps in the hole frame: (off-axis, height), metres
+        out = []
+        for top, leg in zip(rows["next", "state", "top_pose"].double().numpy(),
+                            rows["next", "state", "leg_pose"].double().numpy()):
+            hole_pos, hole_quat = hole_pose_world(spec, top)
+            tip = quat_rotate(quat_conj(hole_quat), leg[:3] - hole_pos)
+            out.append((math.hypot(tip[0], tip[1]), tip[2]))
+        return out
+
+    missed = [EpisodeRunner("square_table", seed=3, heuristic={"reach_miss_prob": 1.0})(k) for k in range(3)]
+    for rows in missed:
+        assert bool(rows["next", "success"][-1])
+    def beside(rows, height):  # a reach step with the tip 4-20 mm off the axis, lower than ``height`` above the face
+        return any(0.004 <= off < 0.02 and abs(h) < height for off, h in tip_in_hole(rows[rows["skill"] == Skill.REACH]))
+
+    touched = [beside(r, 0.002) for r in missed]
+    assert sum(touched) >= 2, touched
+    plain = EpisodeRunner("square_table", seed=3)(0)
+    assert not beside(plain, 0.008)
+    again = EpisodeRunner("square_table", seed=3, heuristic={"reach_miss_prob": 0.0})(0)
+    assert torch.equal(again["action"], plain["action"])
+    with pytest.raises(ValueError, match="reach_miss_radius"):
+        HeuristicConfig(reach_miss_radius=0.003)
+
+
 def test_perturbations_kick_the_free_space_skills_and_spare_the_leg_in_the_hole():
     # DART-style data: on a perturb_prob share of the pick, reach and adjust steps the executed
     # (and recorded) action is kicked off the plan, never the gripper command; with the leg in the

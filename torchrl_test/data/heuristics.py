@@ -28,6 +28,10 @@ holds the corrections a drifting learner needs (the default reach never turns th
 when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a
 random slant in the pads' plane (uniform, up to this many radians), so the held leg is not
 always coaxial with the tool (as a stool's slanted bar is);
+``reach_miss_prob``: a share of the reaches comes down beside the hole first (``reach_miss_radius``
+off its axis, 5 mm at least), sets the leg's tip on the top's face, lifts it and slides it over
+the hole: the way back from the descent a learner starts before the offset is closed (without it
+the data never shows the leg against the face, where such a learner stalls);
 ``perturb_prob``: a share of the pick, reach and adjust steps executes a kicked action, so the
 data holds the way back from where a learner's errors put the tool (DART's remedy for
 compounding errors); the leg in the hole is spared unless ``perturb_in_hole`` (its kicks then
@@ -79,6 +83,8 @@ __all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PERTURB_LABELS", "
 PERTURB_LABELS = ("executed", "planned")
 #: Entry in which :class:`HeuristicPolicy` writes the planned action (``perturb_label="planned"``).
 PLANNED_ACTION_KEY = "planned_action"
+#: The nearest a missed descent (``reach_miss_prob``) comes down to the hole's axis, metres.
+MIN_MISS_RADIUS = 0.005
 
 
 @dataclass
@@ -99,6 +105,8 @@ class HeuristicConfig:
     grasp_tilt: float = 0.0
     approach_height: float = 0.05
     approach_height_spread: float = 0.0
+    reach_miss_prob: float = 0.0
+    reach_miss_radius: float = 0.012
     perturb_prob: float = 0.0
     perturb_noise: float = 0.003
     perturb_angle_noise: float = math.radians(3)
@@ -118,6 +126,9 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.perturb_label must be one of {PERTURB_LABELS}, got {self.perturb_label!r}")
         if self.perturb_in_hole_scale < 0:
             raise ValueError(f"HeuristicConfig.perturb_in_hole_scale must be >= 0, got {self.perturb_in_hole_scale}")
+        if self.reach_miss_radius < MIN_MISS_RADIUS:
+            raise ValueError(f"HeuristicConfig.reach_miss_radius must be >= {MIN_MISS_RADIUS} m (a miss closer "
+                             f"than that passes the reach's 3 mm test), got {self.reach_miss_radius}")
 
 
 @dataclass
@@ -127,6 +138,8 @@ class _Waypoint:
     grip: float
     tolerance: float = 0.002
     leg_frame: bool = False  # pos/quat are a target for the held leg's tip, servoed every step
+    patience: int = 0  # steps after which the waypoint counts as reached (0: never): a target behind a contact
+    steps: int = 0
 
 
 _twist = tool_twist
@@ -232,6 +245,10 @@ class SkillFSM:
             if c.approach_noise > 0:  # descend to the hover point from off the axis: corrective data
                 above = above + self.rng.normal(0, c.approach_noise, 3) * [1, 1, 0]
             hover = hole_pos + axis * 0.012 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
+            if c.reach_miss_prob > 0 and self.rng.random() < c.reach_miss_prob:
+                return [_Waypoint(above + noise, q1, grip, 0.004, True),
+                        *self._missed_descent(hole_pos, axis, leg_quat, grip),
+                        _Waypoint(hover, leg_quat, grip, 0.0015, True)]
             return [_Waypoint(above + noise, q1, grip, 0.004, True),
                     _Waypoint(above, q2, grip, 0.003, True),
                     _Waypoint(hover, leg_quat, grip, 0.0015, True)]
@@ -273,6 +290,16 @@ class SkillFSM:
         return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
                 _Waypoint(tcp_pos.copy(), ready, -1.0)]
 
+    def _missed_descent(self, hole_pos, axis, leg_quat, grip) -> list[_Waypoint]:
+        """Down onto the top's face beside the hole (pressing 2 mm into it, so the face stops the
+        tip) and 8 mm up again, off the axis by ``reach_miss_radius`` at most, in any direction."""
+        direction = self.rng.normal(size=3)
+        direction -= (direction @ axis) * axis
+        direction /= np.linalg.norm(direction)
+        beside = hole_pos + direction * self.rng.uniform(MIN_MISS_RADIUS, self.config.reach_miss_radius)
+        return [_Waypoint(beside - axis * 0.002, leg_quat, grip, 0.003, True, patience=6),
+                _Waypoint(beside + axis * 0.008, leg_quat, grip, 0.003, True, patience=4)]
+
     # -- acting --------------------------------------------------------------------------
     def act(self, obs: dict) -> tuple[np.ndarray, int]:
         self._transition(obs)
@@ -287,12 +314,14 @@ class SkillFSM:
             err = float(np.linalg.norm(wp.pos - current_pos))
             ang = float(np.linalg.norm(rotvec_of(quat_mul(wp.quat, quat_conj(current_quat)))))
             grip_ok = (wp.grip > 0) == obs["closing"]
-            if err > wp.tolerance or ang > math.radians(3) or not grip_ok:
+            arrived = err <= wp.tolerance and ang <= math.radians(3) and grip_ok
+            if not arrived and not (wp.patience and wp.steps >= wp.patience):
                 break
             self.plan.pop(0)
         if not self.plan:
             self.plan = self._plan(obs)
         wp = self.plan[0]
+        wp.steps += 1
         target_pos, target_quat = (self._tool_for_leg(obs, wp.pos, wp.quat) if wp.leg_frame else (wp.pos, wp.quat))
         if self.rng.random() < c.pause_prob:
             self.planned_action = self._encode(obs, obs["tcp_pos"], obs["tcp_quat"], self.last_grip, 1.0)

@@ -122,7 +122,7 @@ def test_reach_miss_sets_the_leg_on_the_face_beside_the_hole_and_still_assembles
     def tip_in_hole(rows):  # true tip of the reach steps in the hole frame: (off-axis, height), metres
         out = []
         for top, leg in zip(rows["next", "state", "top_pose"].double().numpy(),
-                            rows["next", "state", "leg_pose"].double().numpy()):
+                            rows["next", "state", "leg_pose"].double().numpy(), strict=True):
             hole_pos, hole_quat = hole_pose_world(spec, top)
             tip = quat_rotate(quat_conj(hole_quat), leg[:3] - hole_pos)
             out.append((math.hypot(tip[0], tip[1]), tip[2]))

@@ -169,6 +169,19 @@ def test_modality_masking_at_train_time_and_ablation(batch):
     ablation(batch.exclude(("observation", "tactile")))
 
 
+def test_action_dropout_hides_past_actions_in_training_only(batch):
+    # With every action token dropped, the hidden state no longer depends on the actions.
+    model = TESTModel.from_example(batch, action_dropout=0.999999, **SMALL)
+    other = batch.copy()
+    other["action"] = torch.randn_like(batch["action"])
+    torch.testing.assert_close(model(batch.copy())["hidden"], model(other.copy())["hidden"])
+    model.eval()
+    assert not torch.allclose(model(batch.copy())["hidden"], model(other.copy())["hidden"])
+    assert not any("missing_action" in k for k in TESTModel.from_example(batch, **SMALL).state_dict())  # old checkpoints load
+    with pytest.raises(ValueError, match="action_dropout"):
+        TESTModel.from_example(batch, action_dropout=1.0, **SMALL)
+
+
 def test_wrong_shapes_name_the_key(model, batch):
     bad = batch.clone()
     bad["observation", "tactile"] = torch.zeros(4, H, 2, 4, 8, 7)

@@ -115,6 +115,9 @@ class SkillTransformer(TensorDictModuleBase):
         rtg_scale: reward-to-go multiplier before its tokenizer.
         modality_dropout: in training mode, probability of replacing a modality's tokens of a
             window by its learned "missing" token (robustness to failed sensors).
+        action_dropout: in training mode, probability of replacing each step's action token by a
+            learned "no action" token, so the next action is read from the observations rather
+            than copied from the last one (the copycat problem of imitation with a history).
         drop_modalities: modalities replaced by their "missing" token at all times (see also
             :meth:`dropping` and :attr:`dropped_modalities` for run-time dropping). A dropped
             modality need not be present in the input.
@@ -152,6 +155,7 @@ class SkillTransformer(TensorDictModuleBase):
         max_timestep: int = 1024,
         rtg_scale: float = 0.01,
         modality_dropout: float = 0.0,
+        action_dropout: float = 0.0,
         drop_modalities: Iterable[str] = (),
         modality_keys: Mapping[str, NestedKey] | None = None,
         return_to_go_key: NestedKey = "return_to_go",
@@ -168,6 +172,8 @@ class SkillTransformer(TensorDictModuleBase):
             raise ValueError(f"modalities {unknown} have no entry in feature_shapes {sorted(feature_shapes)}")
         if not 0.0 <= modality_dropout < 1.0:
             raise ValueError(f"modality_dropout must lie in [0, 1), got {modality_dropout}")
+        if not 0.0 <= action_dropout < 1.0:
+            raise ValueError(f"action_dropout must lie in [0, 1), got {action_dropout}")
         self.modalities = modalities
         self.feature_shapes = {m: tuple(int(s) for s in feature_shapes[m]) for m in modalities}
         self.action_dim = int(action_dim)
@@ -176,6 +182,7 @@ class SkillTransformer(TensorDictModuleBase):
         self.context_length = int(context_length)
         self.max_timestep = int(max_timestep)
         self.modality_dropout = float(modality_dropout)
+        self.action_dropout = float(action_dropout)
         self.token_names = ("return_to_go", *modalities, "skill", "action")
         self.tokens_per_step = len(self.token_names)
         self.skill_token = self.tokens_per_step - 2
@@ -196,6 +203,8 @@ class SkillTransformer(TensorDictModuleBase):
         self.missing_tokens = nn.ParameterDict({m: nn.Parameter(torch.zeros(embed_dim)) for m in modalities})
         self.skill_tokenizer = nn.Embedding(num_skills, embed_dim)
         self.action_tokenizer = VectorTokenizer(self.action_dim, embed_dim)
+        if self.action_dropout > 0:  # only then: checkpoints of models without it load as they are
+            self.missing_action = nn.Parameter(torch.zeros(embed_dim))
         self.timestep_embedding = nn.Embedding(max_timestep, embed_dim)
         self.token_type = nn.Parameter(torch.zeros(self.tokens_per_step, embed_dim))
         # GPT-2 scale, as the backbone's own tables. At PyTorch's N(0, 1) default the timestep table
@@ -282,7 +291,11 @@ class SkillTransformer(TensorDictModuleBase):
         tokens.append(self.skill_tokenizer(skill.reshape(flat).long()))
         action = self._get(tensordict, self.action_key)
         self._check(action, self.action_key, lead, (self.action_dim,))
-        tokens.append(self.action_tokenizer(action.reshape(*flat, self.action_dim)))
+        action_tokens = self.action_tokenizer(action.reshape(*flat, self.action_dim))
+        if self.training and self.action_dropout > 0:
+            dropped = torch.rand(*flat, 1, device=action_tokens.device) < self.action_dropout
+            action_tokens = torch.where(dropped, self.missing_action, action_tokens)
+        tokens.append(action_tokens)
 
         timestep = self._get(tensordict, self.timestep_key)
         if timestep.shape != lead and timestep.shape == (*lead, 1):

@@ -112,7 +112,7 @@ def test_approach_height_spread_varies_where_the_reach_turns_downwards():
 
 def test_reach_miss_sets_the_leg_on_the_face_beside_the_hole_and_still_assembles():
     # A learner that descends before the offset is closed ends with the leg against the top's
-    # face; reach_miss_prob puts that state, and the lift and slide out of it, into the data.
+    # face; reach_miss_prob puts that state, and the way back from it, into the data.
     from torchrl_test.envs.furniture import get_furniture
     from torchrl_test.envs.geometry import quat_conj, quat_rotate
     from torchrl_test.envs.scene import hole_pose_world
@@ -136,6 +136,13 @@ def test_reach_miss_sets_the_leg_on_the_face_beside_the_hole_and_still_assembles
 
     touched = [beside(r, 0.002) for r in missed]
     assert sum(touched) >= 2, touched
+    # With DART's label the miss is executed but not taught: the label heads above the hole.
+    planned = EpisodeRunner("square_table", seed=3, heuristic={"reach_miss_prob": 1.0, "perturb_label": "planned"})(0)
+    assert torch.equal(planned["executed_action"], missed[0]["action"])
+    reach = planned[planned["skill"] == Skill.REACH]
+    steered = (reach["action"] != reach["executed_action"]).any(-1)
+    assert 1 <= int(steered.sum()) <= 8
+    assert bool((reach["action"][steered, 2] > reach["executed_action"][steered, 2]).all())  # the miss goes down
     plain = EpisodeRunner("square_table", seed=3)(0)
     assert not beside(plain, 0.008)
     again = EpisodeRunner("square_table", seed=3, heuristic={"reach_miss_prob": 0.0})(0)

@@ -28,10 +28,12 @@ holds the corrections a drifting learner needs (the default reach never turns th
 when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a
 random slant in the pads' plane (uniform, up to this many radians), so the held leg is not
 always coaxial with the tool (as a stool's slanted bar is);
-``reach_miss_prob``: a share of the reaches comes down beside the hole first (``reach_miss_radius``
-off its axis, 5 mm at least), sets the leg's tip on the top's face, lifts it and slides it over
-the hole: the way back from the descent a learner starts before the offset is closed (without it
-the data never shows the leg against the face, where such a learner stalls);
+``reach_miss_prob``: a share of the reaches is steered down beside the hole (``reach_miss_radius``
+off its axis, 5 mm at least) until the leg's tip sits on the top's face, and then goes on with
+its plan, up to the point above the hole and down again: the way back from a descent a learner
+starts before the offset is closed (without it the data never shows the leg against the face,
+where such a learner stalls). Like a kick, the miss is recorded as the plan's action with
+``perturb_label="planned"`` (else as executed: the data then teaches the miss itself);
 ``perturb_prob``: a share of the pick, reach and adjust steps executes a kicked action, so the
 data holds the way back from where a learner's errors put the tool (DART's remedy for
 compounding errors); the leg in the hole is spared unless ``perturb_in_hole`` (its kicks then
@@ -54,7 +56,7 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -140,6 +142,8 @@ class _Waypoint:
     leg_frame: bool = False  # pos/quat are a target for the held leg's tip, servoed every step
     patience: int = 0  # steps after which the waypoint counts as reached (0: never): a target behind a contact
     steps: int = 0
+    # executed before this waypoint, while the plan (the planned label) still heads for it: a missed descent
+    miss: list[_Waypoint] = field(default_factory=list)
 
 
 _twist = tool_twist
@@ -245,13 +249,11 @@ class SkillFSM:
             if c.approach_noise > 0:  # descend to the hover point from off the axis: corrective data
                 above = above + self.rng.normal(0, c.approach_noise, 3) * [1, 1, 0]
             hover = hole_pos + axis * 0.012 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
-            if c.reach_miss_prob > 0 and self.rng.random() < c.reach_miss_prob:
-                return [_Waypoint(above + noise, q1, grip, 0.004, True),
-                        *self._missed_descent(hole_pos, axis, leg_quat, grip),
-                        _Waypoint(hover, leg_quat, grip, 0.0015, True)]
-            return [_Waypoint(above + noise, q1, grip, 0.004, True),
-                    _Waypoint(above, q2, grip, 0.003, True),
+            plan = [_Waypoint(above + noise, q1, grip, 0.004, True), _Waypoint(above, q2, grip, 0.003, True),
                     _Waypoint(hover, leg_quat, grip, 0.0015, True)]
+            if c.reach_miss_prob > 0 and self.rng.random() < c.reach_miss_prob:
+                plan[1].miss = self._missed_descent(hole_pos, axis, leg_quat, grip)
+            return plan
         if self.skill == Skill.INSERT:
             self.attempts += 1
             leg_quat = self._aligned_leg_quat(obs, axis)
@@ -292,37 +294,42 @@ class SkillFSM:
 
     def _missed_descent(self, hole_pos, axis, leg_quat, grip) -> list[_Waypoint]:
         """Down onto the top's face beside the hole (pressing 2 mm into it, so the face stops the
-        tip) and 8 mm up again, off the axis by ``reach_miss_radius`` at most, in any direction."""
+        tip), off the axis by ``reach_miss_radius`` at most, in any direction."""
         direction = self.rng.normal(size=3)
         direction -= (direction @ axis) * axis
         direction /= np.linalg.norm(direction)
         beside = hole_pos + direction * self.rng.uniform(MIN_MISS_RADIUS, self.config.reach_miss_radius)
-        return [_Waypoint(beside - axis * 0.002, leg_quat, grip, 0.003, True, patience=6),
-                _Waypoint(beside + axis * 0.008, leg_quat, grip, 0.003, True, patience=4)]
+        return [_Waypoint(beside - axis * 0.002, leg_quat, grip, 0.003, True, patience=6)]
 
     # -- acting --------------------------------------------------------------------------
+    def _arrived(self, wp: _Waypoint, obs: dict) -> bool:
+        """Whether ``wp`` is reached (or has used up its patience)."""
+        if wp.leg_frame:
+            current_pos, current_quat = obs["leg_pose"][:3], obs["leg_pose"][3:]
+        else:  # the cell clips tool targets to the wrist's twist range: so does the arrival test
+            current_pos, current_quat = obs["tcp_pos"], obs["tcp_quat"]
+            wp.quat = clip_tool_twist(wp.quat, self.cell_config.wrist_limit)
+        err = float(np.linalg.norm(wp.pos - current_pos))
+        ang = float(np.linalg.norm(rotvec_of(quat_mul(wp.quat, quat_conj(current_quat)))))
+        grip_ok = (wp.grip > 0) == obs["closing"]
+        arrived = err <= wp.tolerance and ang <= math.radians(3) and grip_ok
+        return arrived or bool(wp.patience and wp.steps >= wp.patience)
+
+    def _target(self, obs: dict, wp: _Waypoint):
+        return self._tool_for_leg(obs, wp.pos, wp.quat) if wp.leg_frame else (wp.pos, wp.quat)
+
     def act(self, obs: dict) -> tuple[np.ndarray, int]:
         self._transition(obs)
         c = self.config
-        while self.plan:
-            wp = self.plan[0]
-            if wp.leg_frame:
-                current_pos, current_quat = obs["leg_pose"][:3], obs["leg_pose"][3:]
-            else:  # the cell clips tool targets to the wrist's twist range: so does the arrival test
-                current_pos, current_quat = obs["tcp_pos"], obs["tcp_quat"]
-                wp.quat = clip_tool_twist(wp.quat, self.cell_config.wrist_limit)
-            err = float(np.linalg.norm(wp.pos - current_pos))
-            ang = float(np.linalg.norm(rotvec_of(quat_mul(wp.quat, quat_conj(current_quat)))))
-            grip_ok = (wp.grip > 0) == obs["closing"]
-            arrived = err <= wp.tolerance and ang <= math.radians(3) and grip_ok
-            if not arrived and not (wp.patience and wp.steps >= wp.patience):
-                break
+        while self.plan and not self.plan[0].miss and self._arrived(self.plan[0], obs):
             self.plan.pop(0)
         if not self.plan:
             self.plan = self._plan(obs)
         wp = self.plan[0]
+        while wp.miss and self._arrived(wp.miss[0], obs):
+            wp.miss.pop(0)
         wp.steps += 1
-        target_pos, target_quat = (self._tool_for_leg(obs, wp.pos, wp.quat) if wp.leg_frame else (wp.pos, wp.quat))
+        target_pos, target_quat = self._target(obs, wp)
         if self.rng.random() < c.pause_prob:
             self.planned_action = self._encode(obs, obs["tcp_pos"], obs["tcp_quat"], self.last_grip, 1.0)
             return self.planned_action, int(self.skill)
@@ -334,6 +341,10 @@ class SkillFSM:
         fraction = self.rng.uniform(0.5, 1.0) if self.rng.random() < c.partial_prob else 1.0
         self.last_grip = wp.grip
         self.planned_action = self._encode(obs, target_pos, target_quat, wp.grip, fraction)
+        if wp.miss:  # executed towards the miss, planned (the label, with perturb_label="planned") towards wp
+            miss = wp.miss[0]
+            miss.steps += 1
+            return self._perturb(self._encode(obs, *self._target(obs, miss), miss.grip, fraction)), int(self.skill)
         return self._perturb(self.planned_action), int(self.skill)
 
     def _perturb(self, action: np.ndarray) -> np.ndarray:

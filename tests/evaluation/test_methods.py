@@ -205,6 +205,12 @@ def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
     kept[VISION_HOLE_POS] = False
     plain = observation_stats(steps, ["vision"])["vision"]["scale"]
     assert torch.equal(stats["vision"]["scale"][kept], plain[kept]) and torch.isfinite(plain[VISION_HOLE_POS]).all()
+    from torchrl_test.evaluation.methods import OBSERVATION_FIELDS, ignored_entries
+
+    assert ignored_entries(["tcp_pos", "hole_pos"]) == DEFAULT_IGNORE
+    assert ignored_entries(["hole_pos", "hole_from_tool"]) == {"vision": [VISION_HOLE_POS, OBSERVATION_FIELDS["hole_from_tool"][1]]}
+    with pytest.raises(ValueError, match="hole_xyz"):
+        ignored_entries(["hole_xyz"])
     path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
     td = steps[:3].select(("observation", "vision"), ("observation", "proprio")).clone()
     moved = td.clone()

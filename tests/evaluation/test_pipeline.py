@@ -26,7 +26,8 @@ def test_missing_results_folder(tmp_path):
 
 @pytest.mark.parametrize("override, match", [({"methods": ["test", "ppo", "heuristic"]}, "unknown method"),
                                              ({"furniture": ["square_table", "chair"]}, "unknown furniture"),
-                                             ({"methods": ["test"]}, "heuristic")])
+                                             ({"methods": ["test"]}, "heuristic"),
+                                             ({"train": {"ignore": ["tcp_pos", "hole_xyz"]}}, "hole_xyz")])
 def test_bad_configuration(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):
         run_pipeline({"results_dir": str(tmp_path / "r"), **override})

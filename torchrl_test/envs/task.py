@@ -45,7 +45,7 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geome
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
-           "VISION_HOLE_POS", "VISION_LEG_FROM_TOOL", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
+           "VISION_HOLE_POS", "VISION_HOLE_FROM_TOOL", "VISION_LEG_FROM_TOOL", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,9 @@ VISION_TIP_OFFSET = slice(25, 28)
 #: The hole's estimated position in ``vision`` (world frame) and the pads' normal forces in ``proprio``.
 VISION_HOLE_POS = slice(7, 10)
 PROPRIO_PAD_FORCE = slice(14, 16)
+#: The hole's estimated position relative to the tool centre point in ``vision`` (world axes):
+#: it says where the held leg's tip is only through the grasp, which differs per furniture.
+VISION_HOLE_FROM_TOOL = slice(16, 19)
 #: The leg's estimated position relative to the tool centre point in ``vision`` (world axes).
 VISION_LEG_FROM_TOOL = slice(0, 3)
 #: The rotation vector (world frame, radians) that turns the tracked leg's axis onto the hole's.

@@ -37,7 +37,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test._atomic import write_atomically
-from torchrl_test.envs.task import PROPRIO_TCP_POS, VISION_HOLE_POS, VISION_TIP_OFFSET
+from torchrl_test.envs.task import (
+    PROPRIO_TCP_POS,
+    VISION_HOLE_FROM_TOOL,
+    VISION_HOLE_POS,
+    VISION_LEG_FROM_TOOL,
+    VISION_TIP_OFFSET,
+)
 from torchrl_test.evaluation.policy import HierarchicalPolicy
 from torchrl_test.modules import TESTModel
 from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation_shapes
@@ -46,7 +52,8 @@ from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, make_offline_trainer
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
-           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_IGNORE",
+           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_IGNORE", "OBSERVATION_FIELDS",
+           "ignored_entries",
            "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -81,12 +88,41 @@ _CHANNEL_DIM = {3: 0, 4: 1}
 #: Probe (20 square-table episodes, seed 0): 16 past reach against 6 unsquashed.
 DEFAULT_SQUASH = {"vision": [(VISION_TIP_OFFSET, 0.01)]}
 
+#: Named observation fields, ``name: (modality, slice)``, that :func:`ignored_entries` (and the
+#: reproduction's ``train.ignore``) can keep from the learned methods.
+OBSERVATION_FIELDS = {
+    "tcp_pos": ("proprio", PROPRIO_TCP_POS),
+    "hole_pos": ("vision", VISION_HOLE_POS),
+    "hole_from_tool": ("vision", VISION_HOLE_FROM_TOOL),
+    "leg_from_tool": ("vision", VISION_LEG_FROM_TOOL),
+}
+
+
+def ignored_entries(names) -> dict:
+    """The ``ignore`` mapping of :func:`observation_stats` (``{modality: [slice, ...]}``) for the
+    fields ``names`` of :data:`OBSERVATION_FIELDS`.
+
+    Examples:
+        >>> ignored_entries(["tcp_pos", "hole_pos"])
+        {'proprio': [slice(0, 3, None)], 'vision': [slice(7, 10, None)]}
+    """
+    unknown = [n for n in names if n not in OBSERVATION_FIELDS]
+    if unknown:
+        raise ValueError(f"unknown observation fields {unknown} to ignore; known: {sorted(OBSERVATION_FIELDS)}")
+    ignore: dict = {}
+    for name in names:
+        modality, index = OBSERVATION_FIELDS[name]
+        ignore.setdefault(modality, []).append(index)
+    return ignore
+
+
 #: Observation entries the learned methods never read, by modality: ``{modality: [slice, ...]}``.
 #: They enter the network as 0, like a feature the data holds constant (:func:`observation_stats`).
 #: The tool's and the hole's positions in the cell: every reach in the data goes to where the
 #: square table's holes stand, and a policy that reads where it is rather than how far it has to
 #: go heads there on the stool too (its holes sit 5 cm farther from the leg's rack).
-DEFAULT_IGNORE = {"proprio": [PROPRIO_TCP_POS], "vision": [VISION_HOLE_POS]}
+DEFAULT_IGNORE_FIELDS = ("tcp_pos", "hole_pos")
+DEFAULT_IGNORE = ignored_entries(DEFAULT_IGNORE_FIELDS)
 
 
 def _squash_scales(x: torch.Tensor, spec) -> torch.Tensor | None:

@@ -43,9 +43,11 @@ from torchrl_test.evaluation.harness import (
     initial_state_list,
 )
 from torchrl_test.evaluation.methods import (
+    DEFAULT_IGNORE_FIELDS,
     LEARNED_METHODS,
     METHODS,
     check_method,
+    ignored_entries,
     load_policy,
     train_method,
 )
@@ -74,7 +76,7 @@ _DEFAULTS = {
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
-              "target_quantile": 0.9, "beta": 0.5},
+              "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS)},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -122,6 +124,7 @@ def _check(cfg: Mapping) -> None:
         raise ValueError("the methods must include 'heuristic': AR is normalized by its return")
     if not cfg["seeds"]:
         raise ValueError("give at least one training seed")
+    ignored_entries(cfg["train"]["ignore"])
 
 
 def _dataset_steps(cfg: Mapping):
@@ -334,6 +337,7 @@ def run_pipeline(cfg: Mapping) -> dict:
                          batch_size=t["batch_size"], context_length=t["context_length"], lr=t["lr"],
                          warmup_steps=t["warmup_steps"], model=cfg["models"].get(m, {}),
                          target_quantile=t["target_quantile"], beta=t["beta"], progress=cfg["progress"],
+                         ignore=ignored_entries(t["ignore"]),
                          dataset_schema=_dataset_schema(cfg))
             _log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
     timings["train_s"] = time.perf_counter() - t0 - timings.get("dataset_s", 0.0)

@@ -52,7 +52,7 @@ from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, make_offline_trainer
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
-           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_IGNORE", "OBSERVATION_FIELDS",
+           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_IGNORE", "DEFAULT_IGNORE_FIELDS", "OBSERVATION_FIELDS",
            "ignored_entries",
            "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
 

@@ -131,6 +131,7 @@ def test_reach_miss_sets_the_leg_on_the_face_beside_the_hole_and_still_assembles
     missed = [EpisodeRunner("square_table", seed=3, heuristic={"reach_miss_prob": 1.0})(k) for k in range(3)]
     for rows in missed:
         assert bool(rows["next", "success"][-1])
+
     def beside(rows, height):  # a reach step with the tip 4-20 mm off the axis, lower than ``height`` above the face
         return any(0.004 <= off < 0.02 and abs(h) < height for off, h in tip_in_hole(rows[rows["skill"] == Skill.REACH]))
 

@@ -56,7 +56,7 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -143,7 +143,7 @@ class _Waypoint:
     patience: int = 0  # steps after which the waypoint counts as reached (0: never): a target behind a contact
     steps: int = 0
     # executed before this waypoint, while the plan (the planned label) still heads for it: a missed descent
-    miss: list[_Waypoint] = field(default_factory=list)
+    miss: _Waypoint | None = None
 
 
 _twist = tool_twist
@@ -292,14 +292,14 @@ class SkillFSM:
         return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
                 _Waypoint(tcp_pos.copy(), ready, -1.0)]
 
-    def _missed_descent(self, hole_pos, axis, leg_quat, grip) -> list[_Waypoint]:
+    def _missed_descent(self, hole_pos, axis, leg_quat, grip) -> _Waypoint:
         """Down onto the top's face beside the hole (pressing 2 mm into it, so the face stops the
         tip), off the axis by ``reach_miss_radius`` at most, in any direction."""
         direction = self.rng.normal(size=3)
         direction -= (direction @ axis) * axis
         direction /= np.linalg.norm(direction)
         beside = hole_pos + direction * self.rng.uniform(MIN_MISS_RADIUS, self.config.reach_miss_radius)
-        return [_Waypoint(beside - axis * 0.002, leg_quat, grip, 0.003, True, patience=6)]
+        return _Waypoint(beside - axis * 0.002, leg_quat, grip, 0.003, True, patience=6)
 
     # -- acting --------------------------------------------------------------------------
     def _arrived(self, wp: _Waypoint, obs: dict) -> bool:
@@ -321,13 +321,13 @@ class SkillFSM:
     def act(self, obs: dict) -> tuple[np.ndarray, int]:
         self._transition(obs)
         c = self.config
-        while self.plan and not self.plan[0].miss and self._arrived(self.plan[0], obs):
+        while self.plan and self.plan[0].miss is None and self._arrived(self.plan[0], obs):
             self.plan.pop(0)
         if not self.plan:
             self.plan = self._plan(obs)
         wp = self.plan[0]
-        while wp.miss and self._arrived(wp.miss[0], obs):
-            wp.miss.pop(0)
+        if wp.miss is not None and self._arrived(wp.miss, obs):
+            wp.miss = None
         wp.steps += 1
         target_pos, target_quat = self._target(obs, wp)
         if self.rng.random() < c.pause_prob:
@@ -341,8 +341,8 @@ class SkillFSM:
         fraction = self.rng.uniform(0.5, 1.0) if self.rng.random() < c.partial_prob else 1.0
         self.last_grip = wp.grip
         self.planned_action = self._encode(obs, target_pos, target_quat, wp.grip, fraction)
-        if wp.miss:  # executed towards the miss, planned (the label, with perturb_label="planned") towards wp
-            miss = wp.miss[0]
+        if wp.miss is not None:  # executed towards the miss, planned (the label, with perturb_label="planned") towards wp
+            miss = wp.miss
             miss.steps += 1
             return self._perturb(self._encode(obs, *self._target(obs, miss), miss.grip, fraction)), int(self.skill)
         return self._perturb(self.planned_action), int(self.skill)

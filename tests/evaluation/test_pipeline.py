@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 from omegaconf import OmegaConf
 
 from torchrl_test.evaluation.pipeline import default_config, run_pipeline, write_report
@@ -24,10 +25,17 @@ def test_missing_results_folder(tmp_path):
         write_report(default_config(results_dir=str(tmp_path / "empty")))
 
 
+def test_an_empty_mapping_replaces_the_default():
+    assert default_config(train={"squash": {}})["train"]["squash"] == {}
+    assert default_config(train={"squash": {"tip_offset": 0.005}})["train"]["squash"] == {"tip_offset": 0.005}
+
+
 @pytest.mark.parametrize("override, match", [({"methods": ["test", "ppo", "heuristic"]}, "unknown method"),
                                              ({"furniture": ["square_table", "chair"]}, "unknown furniture"),
                                              ({"methods": ["test"]}, "heuristic"),
-                                             ({"train": {"ignore": ["tcp_pos", "hole_xyz"]}}, "hole_xyz")])
+                                             ({"train": {"ignore": ["tcp_pos", "hole_xyz"]}}, "hole_xyz"),
+                                             ({"train": {"squash": {"tip_xyz": 0.01}}}, "tip_xyz"),
+                                             ({"train": {"squash": {"tip_offset": 0}}}, "must be a number > 0")])
 def test_bad_configuration(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):
         run_pipeline({"results_dir": str(tmp_path / "r"), **override})
@@ -46,9 +54,16 @@ def _tiny(tmp_path, **extra):
 
 
 def test_pipeline_resumes_from_its_outputs(tmp_path, capsys):
-    cfg = _tiny(tmp_path)
+    from torchrl_test.envs.task import VISION_HOLE_FROM_TOOL, VISION_TIP_OFFSET
+    from torchrl_test.evaluation.methods import read_checkpoint
+
+    cfg = _tiny(tmp_path, train={"num_batches": 2, "batch_size": 4, "warmup_steps": 1,
+                                 "ignore": ["tcp_pos", "hole_pos", "hole_from_tool"], "squash": {"tip_offset": 0.005}})
     report = run_pipeline(cfg)
     root = tmp_path / "results"
+    stats = read_checkpoint(root / "checkpoints" / "lstm_gmm_seed0.pt")["observation_stats"]["vision"]
+    assert torch.isinf(stats["scale"][VISION_HOLE_FROM_TOOL]).all()
+    assert torch.equal(stats["squash"][VISION_TIP_OFFSET], torch.full((3,), 0.005))
     assert (root / "table1.md").exists() and (root / "table1.csv").exists() and (root / "table2.md").exists()
     assert [r["key"] for r in report["table1"]] == ["lstm_gmm", "heuristic"]
     assert report["table1"][1]["AR_square_table"] == pytest.approx(1.0)

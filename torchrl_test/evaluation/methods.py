@@ -52,8 +52,8 @@ from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, make_offline_trainer
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
-           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_IGNORE", "DEFAULT_IGNORE_FIELDS", "OBSERVATION_FIELDS",
-           "ignored_entries",
+           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_SQUASH_FIELDS", "DEFAULT_IGNORE",
+           "DEFAULT_IGNORE_FIELDS", "OBSERVATION_FIELDS", "ignored_entries", "squashed_entries",
            "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -86,16 +86,48 @@ _CHANNEL_DIM = {3: 0, 4: 1}
 #: standardized by its spread, a millimetre is a hundredth of a unit. Squashed at 1 cm it is
 #: linear near the hole and saturates far from it (the raw offsets stay in the other entries).
 #: Probe (20 square-table episodes, seed 0): 16 past reach against 6 unsquashed.
-DEFAULT_SQUASH = {"vision": [(VISION_TIP_OFFSET, 0.01)]}
+#: :func:`squashed_entries` builds it from field names (the reproduction's ``train.squash``).
+DEFAULT_SQUASH_FIELDS = {"tip_offset": 0.01}
 
 #: Named observation fields, ``name: (modality, slice)``, that :func:`ignored_entries` (and the
-#: reproduction's ``train.ignore``) can keep from the learned methods.
+#: reproduction's ``train.ignore``) can keep from the learned methods and :func:`squashed_entries`
+#: (``train.squash``) can squash.
 OBSERVATION_FIELDS = {
     "tcp_pos": ("proprio", PROPRIO_TCP_POS),
     "hole_pos": ("vision", VISION_HOLE_POS),
     "hole_from_tool": ("vision", VISION_HOLE_FROM_TOOL),
     "leg_from_tool": ("vision", VISION_LEG_FROM_TOOL),
+    "tip_offset": ("vision", VISION_TIP_OFFSET),
 }
+
+
+def _field(name: str, option: str) -> tuple:
+    if name not in OBSERVATION_FIELDS:
+        raise ValueError(f"unknown observation field {name!r} to {option}; known: {sorted(OBSERVATION_FIELDS)}")
+    return OBSERVATION_FIELDS[name]
+
+
+def squashed_entries(scales: Mapping) -> dict:
+    """The ``squash`` mapping of :func:`observation_stats` (``{modality: [(slice, scale), ...]}``)
+    for ``{field: scale}`` over the fields of :data:`OBSERVATION_FIELDS` (scales in metres; a
+    scale of None leaves its field unsquashed).
+
+    Examples:
+        >>> squashed_entries({"tip_offset": 0.005})
+        {'vision': [(slice(25, 28, None), 0.005)]}
+    """
+    squash: dict = {}
+    for name, scale in scales.items():
+        modality, index = _field(name, "squash")
+        if scale is None:
+            continue
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0:
+            raise ValueError(f"squash scale of {name!r} must be a number > 0, got {scale!r}")
+        squash.setdefault(modality, []).append((index, float(scale)))
+    return squash
+
+
+DEFAULT_SQUASH = squashed_entries(DEFAULT_SQUASH_FIELDS)
 
 
 def ignored_entries(names) -> dict:
@@ -106,12 +138,9 @@ def ignored_entries(names) -> dict:
         >>> ignored_entries(["tcp_pos", "hole_pos"])
         {'proprio': [slice(0, 3, None)], 'vision': [slice(7, 10, None)]}
     """
-    unknown = [n for n in names if n not in OBSERVATION_FIELDS]
-    if unknown:
-        raise ValueError(f"unknown observation fields {unknown} to ignore; known: {sorted(OBSERVATION_FIELDS)}")
     ignore: dict = {}
     for name in names:
-        modality, index = OBSERVATION_FIELDS[name]
+        modality, index = _field(name, "ignore")
         ignore.setdefault(modality, []).append(index)
     return ignore
 

@@ -44,11 +44,13 @@ from torchrl_test.evaluation.harness import (
 )
 from torchrl_test.evaluation.methods import (
     DEFAULT_IGNORE_FIELDS,
+    DEFAULT_SQUASH_FIELDS,
     LEARNED_METHODS,
     METHODS,
     check_method,
     ignored_entries,
     load_policy,
+    squashed_entries,
     train_method,
 )
 from torchrl_test.evaluation.report import (
@@ -76,7 +78,8 @@ _DEFAULTS = {
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
-              "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS)},
+              "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS),
+              "squash": dict(DEFAULT_SQUASH_FIELDS)},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -94,7 +97,7 @@ _DEFAULTS = {
 
 def _merge(base: dict, override: Mapping) -> dict:
     for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+        if isinstance(value, Mapping) and value and isinstance(base.get(key), dict):  # {} replaces
             _merge(base[key], value)
         else:
             base[key] = value
@@ -125,6 +128,7 @@ def _check(cfg: Mapping) -> None:
     if not cfg["seeds"]:
         raise ValueError("give at least one training seed")
     ignored_entries(cfg["train"]["ignore"])
+    squashed_entries(cfg["train"]["squash"])
 
 
 def _dataset_steps(cfg: Mapping):
@@ -337,7 +341,7 @@ def run_pipeline(cfg: Mapping) -> dict:
                          batch_size=t["batch_size"], context_length=t["context_length"], lr=t["lr"],
                          warmup_steps=t["warmup_steps"], model=cfg["models"].get(m, {}),
                          target_quantile=t["target_quantile"], beta=t["beta"], progress=cfg["progress"],
-                         ignore=ignored_entries(t["ignore"]),
+                         ignore=ignored_entries(t["ignore"]), squash=squashed_entries(t["squash"]),
                          dataset_schema=_dataset_schema(cfg))
             _log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
     timings["train_s"] = time.perf_counter() - t0 - timings.get("dataset_s", 0.0)

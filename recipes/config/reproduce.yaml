@@ -20,6 +20,7 @@ dataset:
     perturb_noise: 0.006
     perturb_angle_noise: 0.05
     perturb_label: planned
+    reach_miss_prob: 0.3           # descents beside the hole and the way back (docs/heuristics.rst, "Missed descents")
   task: {}                       # TaskConfig overrides for the collection, e.g. '+dataset.task.top_y=[-0.16,-0.06]'
                                  # (the evaluation keeps the defaults; a wider placement: docs/results.rst)
 methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]
@@ -33,8 +34,8 @@ train:
   warmup_steps: 100
   target_quantile: 0.9            # target return R_0: this quantile of the dataset's episode returns
   beta: 0.5                       # beta-NLL weight of the Gaussian policies (0: plain likelihood)
-  ignore: [tcp_pos, hole_pos]     # observation fields no learned method reads (evaluation.methods.OBSERVATION_FIELDS)
-  squash: {tip_offset: 0.01}      # field: scale (m), squashed tanh(x / scale) before standardization
+  ignore: [tcp_pos, hole_pos, hole_from_tool]  # observation fields no learned method reads (evaluation.methods.OBSERVATION_FIELDS)
+  squash: {tip_offset: 0.005}     # field: scale (m), squashed tanh(x / scale) before standardization
 models:
   test: {embed_dim: 64, num_layers: 2, num_heads: 4}
   test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4}

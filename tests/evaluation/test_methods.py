@@ -174,9 +174,9 @@ def test_squashed_entries_are_resolved_near_zero_and_travel_in_the_checkpoint(st
 
     stats = observation_stats(steps, ["vision"], squash=DEFAULT_SQUASH)["vision"]
     squash = stats["squash"]
-    assert (squash[VISION_TIP_OFFSET] == 0.01).all() and squash.sum() == pytest.approx(0.03)
+    assert (squash[VISION_TIP_OFFSET] == 0.005).all() and squash.sum() == pytest.approx(0.015)
     x = steps["observation", "vision"]
-    squashed = torch.tanh(x[:, VISION_TIP_OFFSET] / 0.01)
+    squashed = torch.tanh(x[:, VISION_TIP_OFFSET] / 0.005)
     torch.testing.assert_close(stats["loc"][VISION_TIP_OFFSET], squashed.mean(0))
     torch.testing.assert_close(stats["loc"][:3], x[:, :3].mean(0))  # the other entries: plain statistics
     # the default for every method; the policy applies the squash of its checkpoint
@@ -194,27 +194,28 @@ def test_squashed_entries_are_resolved_near_zero_and_travel_in_the_checkpoint(st
 def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
     # Trained where the square table's holes stand, a policy that read the tool's or the hole's
     # position would head there on the stool; by default they enter as 0, the offsets between
-    # the parts as they are.
-    from torchrl_test.envs.task import PROPRIO_TCP_POS, VISION_HOLE_POS
+    # the parts as they are (the hole's offset to the tool too: it depends on the furniture's grasp).
+    from torchrl_test.envs.task import PROPRIO_TCP_POS, VISION_HOLE_FROM_TOOL, VISION_HOLE_POS
     from torchrl_test.evaluation.methods import DEFAULT_IGNORE, observation_stats
 
     stats = observation_stats(steps, ["proprio", "vision"], ignore=DEFAULT_IGNORE)
     assert torch.isinf(stats["proprio"]["scale"][PROPRIO_TCP_POS]).all()
-    assert torch.isinf(stats["vision"]["scale"][VISION_HOLE_POS]).all()
     kept = torch.ones(stats["vision"]["scale"].shape[0], dtype=torch.bool)
-    kept[VISION_HOLE_POS] = False
+    for field in (VISION_HOLE_POS, VISION_HOLE_FROM_TOOL):
+        assert torch.isinf(stats["vision"]["scale"][field]).all()
+        kept[field] = False
     plain = observation_stats(steps, ["vision"])["vision"]["scale"]
     assert torch.equal(stats["vision"]["scale"][kept], plain[kept]) and torch.isfinite(plain[VISION_HOLE_POS]).all()
     from torchrl_test.evaluation.methods import OBSERVATION_FIELDS, ignored_entries
 
-    assert ignored_entries(["tcp_pos", "hole_pos"]) == DEFAULT_IGNORE
+    assert ignored_entries(["tcp_pos", "hole_pos", "hole_from_tool"]) == DEFAULT_IGNORE
     assert ignored_entries(["hole_pos", "hole_from_tool"]) == {"vision": [VISION_HOLE_POS, OBSERVATION_FIELDS["hole_from_tool"][1]]}
     with pytest.raises(ValueError, match="hole_xyz"):
         ignored_entries(["hole_xyz"])
     from torchrl_test.envs.task import VISION_TIP_OFFSET
     from torchrl_test.evaluation.methods import DEFAULT_SQUASH, squashed_entries
 
-    assert squashed_entries({"tip_offset": 0.01}) == DEFAULT_SQUASH == {"vision": [(VISION_TIP_OFFSET, 0.01)]}
+    assert squashed_entries({"tip_offset": 0.005}) == DEFAULT_SQUASH == {"vision": [(VISION_TIP_OFFSET, 0.005)]}
     assert squashed_entries({"tip_offset": None}) == {}
     for bad, match in (({"tip_xyz": 0.01}, "tip_xyz"), ({"tip_offset": -0.01}, "> 0"), ({"tip_offset": "1cm"}, "> 0")):
         with pytest.raises(ValueError, match=match):

@@ -72,7 +72,8 @@ _DEFAULTS = {
                 "num_workers": 1,
                 # corrective approaches and DART recovery data (docs/heuristics.rst)
                 "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052, "perturb_prob": 0.3,
-                              "perturb_noise": 0.006, "perturb_angle_noise": 0.05, "perturb_label": "planned"},
+                              "perturb_noise": 0.006, "perturb_angle_noise": 0.05, "perturb_label": "planned",
+                              "reach_miss_prob": 0.3},
                 "task": {}},
     "methods": list(METHODS),
     "furniture": list(FURNITURE),

@@ -371,7 +371,9 @@ def run_pipeline(cfg: Mapping) -> dict:
     timings["total_s"] = time.perf_counter() - t0
     summary_path = root / "summary.json"
     previous = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    runs = previous.get("runs", []) + [{"commit": commit, "timings": timings, "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
+    # invocations that share a folder may run different methods: each run records its own
+    runs = previous.get("runs", []) + [{"commit": commit, "methods": list(cfg["methods"]), "timings": timings,
+                                        "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
     _write_json(summary_path, {"config": cfg, "runs": runs, "references": report["references"]})
     print((root / "table1.md").read_text())
     if (root / "table2.md").exists():

@@ -212,14 +212,6 @@ def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
     assert ignored_entries(["hole_pos", "hole_from_tool"]) == {"vision": [VISION_HOLE_POS, OBSERVATION_FIELDS["hole_from_tool"][1]]}
     with pytest.raises(ValueError, match="hole_xyz"):
         ignored_entries(["hole_xyz"])
-    from torchrl_test.envs.task import VISION_TIP_OFFSET
-    from torchrl_test.evaluation.methods import DEFAULT_SQUASH, squashed_entries
-
-    assert squashed_entries({"tip_offset": 0.005}) == DEFAULT_SQUASH == {"vision": [(VISION_TIP_OFFSET, 0.005)]}
-    assert squashed_entries({"tip_offset": None}) == {}
-    for bad, match in (({"tip_xyz": 0.01}, "tip_xyz"), ({"tip_offset": -0.01}, "> 0"), ({"tip_offset": "1cm"}, "> 0")):
-        with pytest.raises(ValueError, match=match):
-            squashed_entries(bad)
     path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
     td = steps[:3].select(("observation", "vision"), ("observation", "proprio")).clone()
     moved = td.clone()
@@ -243,6 +235,17 @@ def test_squash_refuses_bad_specifications(steps):
         observation_stats(steps, ["proprio"], squash={"pixels": [(slice(0, 3), 0.01)]})
     with pytest.raises(ValueError, match="vector observations"):
         observation_stats(steps, ["tactile"], squash={"tactile": [(slice(0, 3), 0.01)]})
+
+
+def test_squashed_entries_name_their_fields():
+    from torchrl_test.envs.task import VISION_TIP_OFFSET
+    from torchrl_test.evaluation.methods import DEFAULT_SQUASH, squashed_entries
+
+    assert squashed_entries({"tip_offset": 0.005}) == DEFAULT_SQUASH == {"vision": [(VISION_TIP_OFFSET, 0.005)]}
+    assert squashed_entries({"tip_offset": None}) == {}
+    for bad, match in (({"tip_xyz": 0.01}, "tip_xyz"), ({"tip_offset": -0.01}, "> 0"), ({"tip_offset": "1cm"}, "> 0")):
+        with pytest.raises(ValueError, match=match):
+            squashed_entries(bad)
 
 
 def test_checkpoint_records_the_beta_of_its_loss(steps, tmp_path):

@@ -335,15 +335,15 @@ def run_pipeline(cfg: Mapping) -> dict:
         steps = _dataset_steps(cfg)
         timings["dataset_s"] = time.perf_counter() - t0
         t = cfg["train"]
+        shared = dict(ignore=ignored_entries(t["ignore"]), squash=squashed_entries(t["squash"]),
+                      dataset_schema=_dataset_schema(cfg))  # the same for every training
         for i, (m, s) in enumerate(pending):
             start = time.perf_counter()
             _log(f"train {m} seed {s} ({i + 1}/{len(pending)}, {t['num_batches']} batches)")
             train_method(m, steps, root / "checkpoints" / f"{m}_seed{s}.pt", seed=s, num_batches=t["num_batches"],
                          batch_size=t["batch_size"], context_length=t["context_length"], lr=t["lr"],
                          warmup_steps=t["warmup_steps"], model=cfg["models"].get(m, {}),
-                         target_quantile=t["target_quantile"], beta=t["beta"], progress=cfg["progress"],
-                         ignore=ignored_entries(t["ignore"]), squash=squashed_entries(t["squash"]),
-                         dataset_schema=_dataset_schema(cfg))
+                         target_quantile=t["target_quantile"], beta=t["beta"], progress=cfg["progress"], **shared)
             _log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
     timings["train_s"] = time.perf_counter() - t0 - timings.get("dataset_s", 0.0)
 

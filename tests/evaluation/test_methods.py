@@ -248,6 +248,19 @@ def test_squashed_entries_name_their_fields():
             squashed_entries(bad)
 
 
+def test_observation_fields_are_disjoint_entries_of_the_layout():
+    from torchrl_test.envs.task import PROPRIO_DIM, VISION_DIM
+    from torchrl_test.evaluation.methods import OBSERVATION_FIELDS
+
+    dims = {"proprio": PROPRIO_DIM, "vision": VISION_DIM}
+    taken = {m: torch.zeros(d, dtype=torch.long) for m, d in dims.items()}
+    for name, (modality, index) in OBSERVATION_FIELDS.items():
+        entries = range(dims[modality])[index]
+        assert len(entries) > 0, name
+        taken[modality][list(entries)] += 1
+    assert all(int(t.max()) == 1 for t in taken.values()), "two fields share an entry"
+
+
 def test_checkpoint_records_the_beta_of_its_loss(steps, tmp_path):
     path = train_method("test", steps, tmp_path / "t.pt", num_batches=1, batch_size=4, context_length=5,
                         model=TINY["test"], beta=0.25)

@@ -45,7 +45,8 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geome
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
-           "VISION_HOLE_POS", "VISION_HOLE_FROM_TOOL", "VISION_LEG_FROM_TOOL", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
+           "VISION_HOLE_POS", "VISION_HOLE_FROM_TOOL", "VISION_LEG_FROM_TOOL", "VISION_AXIS_TURN", "VISION_LEG_QUAT", "VISION_HOLE_QUAT", "VISION_TIP_IN_HOLE",
+           "PROPRIO_TCP_POS", "PROPRIO_TCP_QUAT", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
 
 log = logging.getLogger(__name__)
 
@@ -65,9 +66,17 @@ VISION_HOLE_FROM_TOOL = slice(16, 19)
 VISION_LEG_FROM_TOOL = slice(0, 3)
 #: The rotation vector (world frame, radians) that turns the tracked leg's axis onto the hole's.
 VISION_AXIS_TURN = slice(22, 25)
+#: The leg's and the hole's estimated orientations (world-frame quaternions, w first): a tilted
+#: hole or a slanted bar shows in them as values the square table's upright parts never take.
+VISION_LEG_QUAT = slice(3, 7)
+VISION_HOLE_QUAT = slice(10, 14)
+#: The tracked tip's position in the hole's frame (what beta_reach judges).
+VISION_TIP_IN_HOLE = slice(19, 22)
 #: The tool centre point's position in ``proprio`` (world frame): with the hole's, the only
 #: positions in the observations that say where in the cell things are rather than how far apart.
 PROPRIO_TCP_POS = slice(0, 3)
+#: The tool's orientation in ``proprio`` (world-frame quaternion, w first).
+PROPRIO_TCP_QUAT = slice(3, 7)
 #: The entry of ``proprio`` that holds the gripper's opening (metres).
 PROPRIO_GRIPPER_WIDTH = 13
 

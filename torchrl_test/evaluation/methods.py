@@ -39,9 +39,14 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_test._atomic import write_atomically
 from torchrl_test.envs.task import (
     PROPRIO_TCP_POS,
+    PROPRIO_TCP_QUAT,
+    VISION_AXIS_TURN,
     VISION_HOLE_FROM_TOOL,
     VISION_HOLE_POS,
+    VISION_HOLE_QUAT,
     VISION_LEG_FROM_TOOL,
+    VISION_LEG_QUAT,
+    VISION_TIP_IN_HOLE,
     VISION_TIP_OFFSET,
 )
 from torchrl_test.evaluation.policy import HierarchicalPolicy
@@ -97,9 +102,14 @@ DEFAULT_SQUASH_FIELDS = {"tip_offset": 0.005}
 #: (``train.squash``) can squash.
 OBSERVATION_FIELDS = {
     "tcp_pos": ("proprio", PROPRIO_TCP_POS),
+    "tcp_quat": ("proprio", PROPRIO_TCP_QUAT),
     "hole_pos": ("vision", VISION_HOLE_POS),
+    "hole_quat": ("vision", VISION_HOLE_QUAT),
     "hole_from_tool": ("vision", VISION_HOLE_FROM_TOOL),
     "leg_from_tool": ("vision", VISION_LEG_FROM_TOOL),
+    "leg_quat": ("vision", VISION_LEG_QUAT),
+    "tip_in_hole": ("vision", VISION_TIP_IN_HOLE),
+    "axis_turn": ("vision", VISION_AXIS_TURN),
     "tip_offset": ("vision", VISION_TIP_OFFSET),
 }
 

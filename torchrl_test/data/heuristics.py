@@ -27,7 +27,10 @@ holds the corrections a drifting learner needs (the default reach never turns th
 ``approach_height`` up to this much higher), so the height a reach has risen to does not tell
 when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a
 random slant in the pads' plane (uniform, up to this many radians), so the held leg is not
-always coaxial with the tool (as a stool's slanted bar is);
+always coaxial with the tool (as a stool's slanted bar is); ``lift_tilt``: the pick lifts the
+leg tilted off the upright by a random angle (uniform, up to this many radians, about a random
+horizontal axis), so every reach starts with the leg off the hole's axis and its first waypoint
+turns it back (a stool's reach starts up to 14 degrees off: its bars' slant and its holes' tilt);
 ``reach_miss_prob``: a share of the reaches is steered down beside the hole (``reach_miss_radius``
 off its axis, 5 mm at least) until the leg's tip sits on the top's face, and then goes on with
 its plan, up to the point above the hole and down again: the way back from a descent a learner
@@ -105,6 +108,7 @@ class HeuristicConfig:
     approach_noise: float = 0.0
     approach_angle_noise: float = 0.0
     grasp_tilt: float = 0.0
+    lift_tilt: float = 0.0
     approach_height: float = 0.05
     approach_height_spread: float = 0.0
     reach_miss_prob: float = 0.0
@@ -230,9 +234,14 @@ class SkillFSM:
             plan = []
             if obs["gripper_width"] < 0.9 * 0.07:  # holding or closed: open and back off first
                 plan.append(_Waypoint(tcp_pos + [0, 0, 0.02], tcp_quat, -1.0))
+            lift = quat
+            if c.lift_tilt > 0:  # the leg lifted off the upright: the reach must turn it back
+                phi = self.rng.uniform(0.0, 2 * math.pi)
+                tilt = self.rng.uniform(0.0, c.lift_tilt) * np.array([math.cos(phi), math.sin(phi), 0.0])
+                lift = quat_mul(axis_angle_quat(tilt), quat)
             plan += [_Waypoint(*self._noisy(grasp + up, quat), -1.0),
                      _Waypoint(*self._noisy(grasp, quat, 0.3), -1.0),
-                     _Waypoint(grasp.copy(), quat, grip), _Waypoint(grasp + [0, 0, 0.05], quat, grip)]
+                     _Waypoint(grasp.copy(), quat, grip), _Waypoint(grasp + [0, 0, 0.05], lift, grip)]
             return plan
         if self.skill == Skill.REACH:
             leg_quat = self._aligned_leg_quat(obs, axis)

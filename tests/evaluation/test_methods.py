@@ -1,5 +1,7 @@
 """Every learned method trains and acts on a tiny dataset; checkpoints; bad input."""
 
+import math
+
 import pytest
 import torch
 
@@ -226,6 +228,32 @@ def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
         observation_stats(steps, ["tactile"], ignore={"tactile": [slice(0, 1)]})
 
 
+def test_a_radial_squash_keeps_the_direction_and_travels_in_the_checkpoint(steps, tmp_path):
+    # Element by element, any far offset reads as a diagonal; squashed as one vector its length
+    # saturates and its direction stays.
+    from torchrl_test.envs.task import VISION_TIP_OFFSET
+    from torchrl_test.evaluation.methods import observation_stats, squashed_entries
+
+    radial = squashed_entries({"tip_offset": {"scale": 0.005, "mode": "radial"}, "axis_turn": 0.05})
+    stats = observation_stats(steps, ["vision"], squash=radial)["vision"]
+    path = train_method("bc_gsa", steps, tmp_path / "radial.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
+                        squash=radial)
+    normalizer = load_policy(path).actor
+    td = steps[:2].select(("observation", "vision")).clone()
+    td["observation", "vision"][:, VISION_TIP_OFFSET] = torch.tensor([[0.046, -0.18, 0.004], [0.001, 0.0, 0.0]])
+    z = normalizer.normalize(td)["observation", "vision"][:, VISION_TIP_OFFSET]
+    squashed = z * stats["scale"][VISION_TIP_OFFSET] + stats["loc"][VISION_TIP_OFFSET]
+    far, near = squashed
+    assert far.norm() == pytest.approx(1.0, abs=1e-4)
+    torch.testing.assert_close(far, torch.tensor([0.046, -0.18, 0.004]) / torch.tensor([0.046, -0.18, 0.004]).norm())
+    torch.testing.assert_close(near, torch.tensor([math.tanh(0.2), 0.0, 0.0]))
+    x = steps["observation", "vision"][:, VISION_TIP_OFFSET]
+    n = x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    torch.testing.assert_close(stats["loc"][VISION_TIP_OFFSET], (x * torch.tanh(n / 0.005) / n).mean(0))
+    turn = slice(22, 25)
+    torch.testing.assert_close(stats["loc"][turn], torch.tanh(steps["observation", "vision"][:, turn] / 0.05).mean(0))
+
+
 def test_squash_refuses_bad_specifications(steps):
     from torchrl_test.evaluation.methods import observation_stats
 
@@ -243,6 +271,13 @@ def test_squashed_entries_name_their_fields():
 
     assert squashed_entries({"tip_offset": 0.005}) == DEFAULT_SQUASH == {"vision": [(VISION_TIP_OFFSET, 0.005)]}
     assert squashed_entries({"tip_offset": None}) == {}
+    assert squashed_entries({"tip_offset": {"scale": 0.005}}) == DEFAULT_SQUASH
+    assert squashed_entries({"tip_offset": {"scale": 0.005, "mode": "radial"}}) == {
+        "vision": [(VISION_TIP_OFFSET, 0.005, "radial")]}
+    for bad, match in (({"tip_offset": {"scale": 0.005, "mode": "polar"}}, "polar"),
+                       ({"tip_offset": {"size": 0.005}}, "scale or")):
+        with pytest.raises(ValueError, match=match):
+            squashed_entries(bad)
     for bad, match in (({"tip_xyz": 0.01}, "tip_xyz"), ({"tip_offset": -0.01}, "> 0"), ({"tip_offset": "1cm"}, "> 0")):
         with pytest.raises(ValueError, match=match):
             squashed_entries(bad)

@@ -58,7 +58,7 @@ from torchrl_test.trainers import ContextWindows, make_offline_trainer
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
            "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_SQUASH_FIELDS", "DEFAULT_IGNORE",
-           "DEFAULT_IGNORE_FIELDS", "OBSERVATION_FIELDS", "ignored_entries", "squashed_entries",
+           "DEFAULT_IGNORE_FIELDS", "OBSERVATION_FIELDS", "SQUASH_MODES", "ignored_entries", "squashed_entries",
            "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -97,6 +97,9 @@ _CHANNEL_DIM = {3: 0, 4: 1}
 #: :func:`squashed_entries` builds it from field names (the reproduction's ``train.squash``).
 DEFAULT_SQUASH_FIELDS = {"tip_offset": 0.005}
 
+#: How :func:`squashed_entries` squashes a field: element by element, or as one vector.
+SQUASH_MODES = ("element", "radial")
+
 #: Named observation fields, ``name: (modality, slice)``, that :func:`ignored_entries` (and the
 #: reproduction's ``train.ignore``) can keep from the learned methods and :func:`squashed_entries`
 #: (``train.squash``) can squash.
@@ -121,22 +124,34 @@ def _field(name: str, option: str) -> tuple:
 
 
 def squashed_entries(scales: Mapping) -> dict:
-    """The ``squash`` mapping of :func:`observation_stats` (``{modality: [(slice, scale), ...]}``)
-    for ``{field: scale}`` over the fields of :data:`OBSERVATION_FIELDS` (scales in metres; a
-    scale of None leaves its field unsquashed).
+    """The ``squash`` mapping of :func:`observation_stats` (``{modality: [(slice, scale[, mode]), ...]}``)
+    for ``{field: scale}`` over the fields of :data:`OBSERVATION_FIELDS` (scales in the field's
+    units; a scale of None leaves its field unsquashed). ``{field: {"scale": s, "mode": "radial"}}``
+    squashes the field as one vector, ``x tanh(|x| / s) / |x|``: its length saturates, its
+    direction stays (element by element, ``tanh(x / s)``, a far offset reads as a diagonal).
 
     Examples:
         >>> squashed_entries({"tip_offset": 0.005})
         {'vision': [(slice(25, 28, None), 0.005)]}
+        >>> squashed_entries({"tip_offset": {"scale": 0.005, "mode": "radial"}})
+        {'vision': [(slice(25, 28, None), 0.005, 'radial')]}
     """
     squash: dict = {}
     for name, scale in scales.items():
         modality, index = _field(name, "squash")
+        mode = "element"
+        if isinstance(scale, Mapping):
+            unknown = set(scale) - {"scale", "mode"}
+            if unknown or "scale" not in scale:
+                raise ValueError(f"squash of {name!r} takes a scale or {{scale, mode}}, got {dict(scale)!r}")
+            scale, mode = scale["scale"], scale.get("mode", "element")
+            if mode not in SQUASH_MODES:
+                raise ValueError(f"squash mode of {name!r} must be one of {SQUASH_MODES}, got {mode!r}")
         if scale is None:
             continue
         if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0:
             raise ValueError(f"squash scale of {name!r} must be a number > 0, got {scale!r}")
-        squash.setdefault(modality, []).append((index, float(scale)))
+        squash.setdefault(modality, []).append((index, float(scale)) if mode == "element" else (index, float(scale), mode))
     return squash
 
 
@@ -170,23 +185,38 @@ DEFAULT_IGNORE_FIELDS = ("tcp_pos", "hole_pos", "hole_from_tool")
 DEFAULT_IGNORE = ignored_entries(DEFAULT_IGNORE_FIELDS)
 
 
-def _squash_scales(x: torch.Tensor, spec) -> torch.Tensor | None:
-    """The per-element scale vector of ``spec`` for features ``x`` (0: not squashed), or None."""
+def _squash_scales(x: torch.Tensor, spec) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The per-element scale vector of ``spec`` for features ``x`` (0: not squashed) and the
+    per-element radial group (0: squashed element by element; ``k > 0``: the ``k``-th radial
+    entry of ``spec``), or None."""
     if not spec:
         return None
     if x.ndim != 2:
         raise ValueError(f"squash applies to vector observations, got per-step shape {tuple(x.shape[1:])}")
-    scales = torch.zeros(x.shape[-1])
-    for index, scale in spec:
+    scales, groups = torch.zeros(x.shape[-1]), torch.zeros(x.shape[-1])
+    for entry in spec:
+        index, scale, mode = (*entry, "element") if len(entry) == 2 else entry
         if not float(scale) > 0:
             raise ValueError(f"squash scale must be > 0, got {scale!r}")
+        if mode not in SQUASH_MODES:
+            raise ValueError(f"squash mode must be one of {SQUASH_MODES}, got {mode!r}")
         scales[index] = float(scale)
-    return scales
+        groups[index] = float(groups.max() + 1) if mode == "radial" else 0.0
+    return scales, groups
 
 
-def _apply_squash(x: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+def _apply_squash(x: torch.Tensor, scales: torch.Tensor, groups: torch.Tensor | None = None) -> torch.Tensor:
     on = scales > 0
-    return torch.where(on, torch.tanh(x / torch.where(on, scales, 1.0)), x)
+    out = torch.where(on, torch.tanh(x / torch.where(on, scales, 1.0)), x)
+    if groups is None:
+        return out
+    for g in groups.unique():
+        if g > 0:
+            index = groups == g
+            part, scale = x[..., index], scales[index][0]
+            norm = part.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            out[..., index] = part * (torch.tanh(norm / scale) / norm)
+    return out
 
 
 def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation", *,
@@ -212,9 +242,9 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
     stats = {}
     for m in modalities:
         x = steps.get((observation_key, m)).float()
-        scales = _squash_scales(x, squash.get(m))
-        if scales is not None:
-            x = _apply_squash(x, scales)
+        squashing = _squash_scales(x, squash.get(m))
+        if squashing is not None:
+            x = _apply_squash(x, *squashing)
         rank = x.ndim - 1
         if rank in _CHANNEL_DIM:
             keep = 1 + _CHANNEL_DIM[rank]
@@ -228,8 +258,10 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
                 raise ValueError(f"ignore applies to vector observations; {m!r} has per-step shape {tuple(x.shape[1:])}")
             scale[index] = torch.inf
         stats[m] = {"loc": loc, "scale": scale}
-        if scales is not None:
-            stats[m]["squash"] = scales
+        if squashing is not None:
+            stats[m]["squash"] = squashing[0]
+            if squashing[1].any():
+                stats[m]["squash_group"] = squashing[1]
     return stats
 
 
@@ -262,6 +294,8 @@ class ObservationNormalizer(TensorDictModuleBase):
             self.register_buffer(f"_scale_{m}", torch.as_tensor(stats[m]["scale"]).float())
         for m in self._squashed:
             self.register_buffer(f"_squash_{m}", torch.as_tensor(stats[m]["squash"]).float())
+            if stats[m].get("squash_group") is not None:
+                self.register_buffer(f"_squash_group_{m}", torch.as_tensor(stats[m]["squash_group"]).float())
         self.in_keys = list(actor.in_keys)
         self.out_keys = list(actor.out_keys)
 
@@ -274,7 +308,7 @@ class ObservationNormalizer(TensorDictModuleBase):
             if x is not None:
                 x = x.float()
                 if m in self._squashed:
-                    x = _apply_squash(x, getattr(self, f"_squash_{m}"))
+                    x = _apply_squash(x, getattr(self, f"_squash_{m}"), getattr(self, f"_squash_group_{m}", None))
                 td.set(key, (x - getattr(self, f"_loc_{m}")) / getattr(self, f"_scale_{m}"))
         return td
 

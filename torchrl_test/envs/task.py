@@ -45,8 +45,9 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geome
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
-           "VISION_HOLE_POS", "VISION_HOLE_FROM_TOOL", "VISION_LEG_FROM_TOOL", "VISION_AXIS_TURN", "VISION_LEG_QUAT", "VISION_HOLE_QUAT", "VISION_TIP_IN_HOLE",
-           "PROPRIO_TCP_POS", "PROPRIO_TCP_QUAT", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
+           "VISION_HOLE_POS", "VISION_HOLE_QUAT", "VISION_HOLE_FROM_TOOL", "VISION_LEG_FROM_TOOL", "VISION_LEG_QUAT",
+           "VISION_TIP_IN_HOLE", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_TCP_QUAT", "PROPRIO_PAD_FORCE",
+           "PROPRIO_GRIPPER_WIDTH"]
 
 log = logging.getLogger(__name__)
 

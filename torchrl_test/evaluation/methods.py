@@ -231,7 +231,9 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
     divided by its tiny spread any change of it on another furniture (the square table's holes
     are all upright, the stool's tilted: their quaternions' x and y parts) would enter at dozens
     of standard deviations. ``squash`` (see :data:`DEFAULT_SQUASH`) adds a per-element
-    ``"squash"`` scale to a modality's statistics; its statistics are those of the squashed features.
+    ``"squash"`` scale to a modality's statistics (and a ``"squash_group"`` per element when an
+    entry is squashed radially, :func:`squashed_entries`); its statistics are those of the squashed
+    features.
     ``ignore`` (see :data:`DEFAULT_IGNORE`) gives the vector entries that get an infinite scale too.
     """
     squash, ignore = dict(squash or {}), dict(ignore or {})

@@ -95,21 +95,22 @@ def test_lift_tilt_starts_the_reach_off_the_hole_axis_and_its_first_step_turns_b
     from torchrl_test.envs.task import VISION_AXIS_TURN
 
     def reach_turns(heuristic, episodes=3):
-        turns = []
+        turns, first = [], None
         for k in range(episodes):
             rows = EpisodeRunner("square_table", seed=11, heuristic=heuristic)(k)
+            first = rows if first is None else first
             reach = rows[rows["skill"] == Skill.REACH]
             before = reach["observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)
             after = reach["next", "observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)
             turns.append((math.degrees(float(before[0])), math.degrees(float(after[-1])), bool(rows["next", "success"][-1])))
-        return turns
+        return turns, first
 
-    plain = reach_turns({})
-    tilted = reach_turns({"lift_tilt": 0.25})
+    plain, plain_first = reach_turns({})
+    tilted, _ = reach_turns({"lift_tilt": 0.25})
     assert max(t[0] for t in tilted) > 4.0 and max(t[0] for t in tilted) > 2 * max(t[0] for t in plain)
     assert all(t[1] < 5.0 for t in tilted) and sum(t[2] for t in tilted) >= 2
     again = EpisodeRunner("square_table", seed=11, heuristic={"lift_tilt": 0.0})(0)
-    assert torch.equal(again["action"], EpisodeRunner("square_table", seed=11)(0)["action"])
+    assert torch.equal(again["action"], plain_first["action"])
 
 
 def test_approach_height_spread_varies_where_the_reach_turns_downwards():

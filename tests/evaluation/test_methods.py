@@ -231,7 +231,7 @@ def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
 def test_a_radial_squash_keeps_the_direction_and_travels_in_the_checkpoint(steps, tmp_path):
     # Element by element, any far offset reads as a diagonal; squashed as one vector its length
     # saturates and its direction stays.
-    from torchrl_test.envs.task import VISION_TIP_OFFSET
+    from torchrl_test.envs.task import VISION_AXIS_TURN, VISION_TIP_OFFSET
     from torchrl_test.evaluation.methods import observation_stats, squashed_entries
 
     radial = squashed_entries({"tip_offset": {"scale": 0.005, "mode": "radial"}, "axis_turn": 0.05})
@@ -250,8 +250,8 @@ def test_a_radial_squash_keeps_the_direction_and_travels_in_the_checkpoint(steps
     x = steps["observation", "vision"][:, VISION_TIP_OFFSET]
     n = x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     torch.testing.assert_close(stats["loc"][VISION_TIP_OFFSET], (x * torch.tanh(n / 0.005) / n).mean(0))
-    turn = slice(22, 25)
-    torch.testing.assert_close(stats["loc"][turn], torch.tanh(steps["observation", "vision"][:, turn] / 0.05).mean(0))
+    turn = steps["observation", "vision"][:, VISION_AXIS_TURN]
+    torch.testing.assert_close(stats["loc"][VISION_AXIS_TURN], torch.tanh(turn / 0.05).mean(0))
 
 
 def test_squash_refuses_bad_specifications(steps):

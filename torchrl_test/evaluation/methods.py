@@ -89,8 +89,8 @@ _CHANNEL_DIM = {3: 0, 4: 1}
 #: ``{modality: [(slice of the feature vector, scale), ...]}``. The tracked tip's offset to the hole
 #: spans decimetres during a pick and must be resolved to a millimetre at the end of a reach;
 #: standardized by its spread, a millimetre is a hundredth of a unit. Squashed at 5 mm it is
-#: linear near the hole and saturates far from it (beyond about 15 mm only the tool's offsets,
-#: such as ``hole_from_tool`` when read, say how far: with the default ignore nothing does).
+#: linear near the hole and saturates far from it (beyond about 15 mm the tip's position in the
+#: hole's frame, ``tip_in_hole``, read unsquashed, still says how far).
 #: Probes: 20 square-table episodes, seed 0: 16 past reach at 1 cm against 6 unsquashed; TEST,
 #: 3 seeds x 50 states, reach-miss data: 5 mm assembled 123 square tables of 150 against 94 at
 #: 1 cm, and 11 stools against 20 (docs/heuristics.rst, "Missed descents").

@@ -206,7 +206,7 @@ def _squash_scales(x: torch.Tensor, spec) -> tuple[torch.Tensor, torch.Tensor] |
 
 
 def _apply_squash(x: torch.Tensor, scales: torch.Tensor, groups: torch.Tensor | None = None) -> torch.Tensor:
-    on = scales > 0
+    on = scales > 0 if groups is None else (scales > 0) & (groups == 0)  # radial groups: below
     out = torch.where(on, torch.tanh(x / torch.where(on, scales, 1.0)), x)
     if groups is None:
         return out

@@ -46,8 +46,8 @@ from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
            "VISION_HOLE_POS", "VISION_HOLE_QUAT", "VISION_HOLE_FROM_TOOL", "VISION_LEG_FROM_TOOL", "VISION_LEG_QUAT",
-           "VISION_TIP_IN_HOLE", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_TCP_QUAT", "PROPRIO_PAD_FORCE",
-           "PROPRIO_GRIPPER_WIDTH"]
+           "VISION_TIP_IN_HOLE", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_TCP_QUAT", "PROPRIO_TCP_LIN_VEL",
+           "PROPRIO_TCP_ANG_VEL", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,9 @@ VISION_TIP_IN_HOLE = slice(19, 22)
 PROPRIO_TCP_POS = slice(0, 3)
 #: The tool's orientation in ``proprio`` (world-frame quaternion, w first).
 PROPRIO_TCP_QUAT = slice(3, 7)
+#: The tool's linear (m/s) and angular (rad/s) velocity in ``proprio`` (world frame).
+PROPRIO_TCP_LIN_VEL = slice(7, 10)
+PROPRIO_TCP_ANG_VEL = slice(10, 13)
 #: The entry of ``proprio`` that holds the gripper's opening (metres).
 PROPRIO_GRIPPER_WIDTH = 13
 

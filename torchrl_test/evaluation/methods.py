@@ -55,6 +55,7 @@ from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, make_offline_trainer
+from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
            "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_SQUASH_FIELDS", "DEFAULT_IGNORE",
@@ -371,7 +372,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
                  batch_size: int = 32, context_length: int = 10, lr: float = 3e-4, warmup_steps: int = 50,
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
                  progress: bool = False, dataset_schema: int | None = None,
-                 squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE) -> Path:
+                 squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
+                 frame: str = "world") -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
@@ -383,10 +385,13 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     checkpoint once the cell's observations mean something else. ``squash``: per-element squashing
     of observation entries before standardization (:data:`DEFAULT_SQUASH`, for every method
     alike; None: none; modalities a method does not read are skipped); ``ignore``: the entries no
-    method reads (:data:`DEFAULT_IGNORE`; None: none). Same ``seed``, same weights
-    and batches. Returns ``path``.
+    method reads (:data:`DEFAULT_IGNORE`; None: none); ``frame``: ``"world"``, or ``"hole"`` to
+    train on observations and actions read in the hole's frame
+    (:func:`~torchrl_test.transforms.to_hole_frame`; the checkpoint records it and
+    :func:`load_policy` deploys it so). Same ``seed``, same weights and batches. Returns ``path``.
     """
     check_method(method)
+    check_frame(frame)
     if steps.batch_dims != 1:
         raise ValueError(f"train_method needs flat [N] steps, got batch size {tuple(steps.batch_size)}")
     model = dict(model or {})
@@ -395,6 +400,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         steps = steps.clone(False)
         steps.set("skill", torch.zeros_like(steps.get("skill")))
         steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
+    if frame == "hole":
+        steps = to_hole_frame(steps)
     squash, ignore = ({m: v for m, v in (spec or {}).items() if m in build["modalities"]} for spec in (squash, ignore))
     stats = observation_stats(steps, build["modalities"], squash=squash, ignore=ignore)
     steps = ObservationNormalizer(_Identity(), stats).normalize(steps)
@@ -429,6 +436,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "state_dict": net.state_dict(),
         "observation_stats": stats,
         "dataset_schema": dataset_schema,
+        "frame": frame,
     }
     write_atomically(path, lambda tmp: torch.save(checkpoint, tmp))
     return path
@@ -503,5 +511,7 @@ def load_policy(path: str | Path, *, env=None, target_return: float | None = Non
     keys = [("observation", m) for m in ckpt["layout"]]
     if ckpt.get("observation_stats"):
         actor = ObservationNormalizer(actor, ckpt["observation_stats"])
+    if check_frame(ckpt.get("frame", "world")) == "hole":  # checkpoints before the option: world
+        actor = HoleFrameActor(actor)
     return HierarchicalPolicy(actor, context_length=ckpt["context_length"], target_return=ret, observation_keys=keys,
                               record_keys=record_keys, **ckpt["policy"])

@@ -63,6 +63,7 @@ from torchrl_test.evaluation.report import (
     tsne_embedding,
     write_csv,
 )
+from torchrl_test.transforms.hole_frame import check_frame
 
 __all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddings", "write_report"]
 
@@ -80,7 +81,7 @@ _DEFAULTS = {
     "seeds": [0, 1, 2],
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS),
-              "squash": dict(DEFAULT_SQUASH_FIELDS)},
+              "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "world"},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -130,6 +131,7 @@ def _check(cfg: Mapping) -> None:
         raise ValueError("give at least one training seed")
     ignored_entries(cfg["train"]["ignore"])
     squashed_entries(cfg["train"]["squash"])
+    check_frame(cfg["train"]["frame"])
 
 
 def _dataset_steps(cfg: Mapping):
@@ -336,7 +338,7 @@ def run_pipeline(cfg: Mapping) -> dict:
         timings["dataset_s"] = time.perf_counter() - t0
         t = cfg["train"]
         shared = dict(ignore=ignored_entries(t["ignore"]), squash=squashed_entries(t["squash"]),
-                      dataset_schema=_dataset_schema(cfg))  # the same for every training
+                      frame=t["frame"], dataset_schema=_dataset_schema(cfg))  # the same for every training
         for i, (m, s) in enumerate(pending):
             start = time.perf_counter()
             _log(f"train {m} seed {s} ({i + 1}/{len(pending)}, {t['num_batches']} batches)")

@@ -139,6 +139,35 @@ def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_pa
     assert net.input_mean[:17].abs().max() < 1e-4
 
 
+def test_standardized_actions_are_trained_on_and_turned_back_into_the_cells_units(steps, tmp_path):
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_test.evaluation.methods import ObservationNormalizer, action_stats
+
+    constant = steps.clone()
+    constant["action"][:, 6] = 0.3  # a dimension the data never varies keeps scale 1
+    stats = action_stats(constant)
+    assert torch.allclose(stats["loc"], constant["action"].mean(0))
+    assert torch.allclose(stats["scale"][:6], constant["action"].std(0)[:6]) and stats["scale"][6] == 1.0
+    # the wrapped actor sees standardized past actions and its action comes back in raw units
+    echo = TensorDictModule(lambda a: a * 1, in_keys=["action"], out_keys=["action"])
+    norm = ObservationNormalizer(echo, {}, action_stats=stats)
+    seen = norm.normalize(TensorDict({"action": constant["action"]}, constant.shape))["action"]
+    assert torch.allclose(seen[:, :6].mean(0), torch.zeros(6), atol=1e-5)
+    assert torch.allclose(seen[:, :6].std(0), torch.ones(6), atol=1e-4)
+    assert torch.allclose(norm(TensorDict({"action": constant["action"]}, constant.shape))["action"], constant["action"],
+                          atol=1e-5)
+    path = train_method("test", steps, tmp_path / "std.pt", num_batches=1, batch_size=4, context_length=5,
+                        model=TINY["test"], standardize_actions=True)
+    ckpt = read_checkpoint(path)
+    assert torch.allclose(ckpt["action_stats"]["scale"], action_stats(steps)["scale"])
+    assert load_policy(path).actor.standardize_actions
+    plain = train_method("test", steps, tmp_path / "raw.pt", num_batches=1, batch_size=4, context_length=5,
+                         model=TINY["test"])
+    assert read_checkpoint(plain)["action_stats"] is None and not load_policy(plain).actor.standardize_actions
+
+
 def test_taxel_grids_are_standardized_per_channel(steps):
     from torchrl_test.evaluation.methods import observation_stats
 

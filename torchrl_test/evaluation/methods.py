@@ -33,7 +33,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test._atomic import write_atomically
@@ -60,7 +60,8 @@ from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_h
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
            "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_SQUASH_FIELDS", "DEFAULT_IGNORE",
            "DEFAULT_IGNORE_FIELDS", "OBSERVATION_FIELDS", "SQUASH_MODES", "ignored_entries", "squashed_entries",
-           "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of", "train_method"]
+           "action_stats", "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of",
+           "train_method"]
 
 #: method -> label in the paper's tables, in the tables' row order.
 METHODS = {
@@ -268,8 +269,25 @@ def observation_stats(steps: TensorDictBase, modalities, observation_key: str = 
     return stats
 
 
+def action_stats(steps: TensorDictBase, action_key: NestedKey = "action", *, min_std: float = 1e-3) -> dict:
+    """Per-dimension mean and standard deviation of the actions of flat ``[N]`` steps (a dimension
+    the data holds nearly constant keeps scale 1: a policy must still act on it).
+
+    Standardized actions give every dimension the same weight in a beta-NLL loss, whose per-
+    dimension weight is the predicted spread: in raw units the tool's tilts (a spread of 0.02,
+    1.8 degrees) weigh a seventh of its moves.
+    """
+    a = steps.get(action_key).float().reshape(-1, steps.get(action_key).shape[-1])
+    loc, scale = a.mean(0), a.std(0)
+    return {"loc": loc, "scale": torch.where(scale < min_std, torch.ones_like(scale), scale)}
+
+
 class ObservationNormalizer(TensorDictModuleBase):
     """Standardizes the ``("observation", m)`` entries with dataset statistics, then calls ``actor``.
+
+    With ``action_stats`` (:func:`action_stats`) it also standardizes the input's ``action_key``
+    (a context window's past actions) and turns the action the actor writes back into the
+    cell's units.
 
     Every learned method trains on standardized observations (as Decision Transformer and
     robomimic do: raw positions in metres differ by millimetres); the statistics travel in the
@@ -286,10 +304,15 @@ class ObservationNormalizer(TensorDictModuleBase):
         [[1.0, 1.0]]
     """
 
-    def __init__(self, actor: TensorDictModuleBase, stats: Mapping, observation_key: str = "observation") -> None:
+    def __init__(self, actor: TensorDictModuleBase, stats: Mapping, observation_key: str = "observation", *,
+                 action_stats: Mapping | None = None, action_key: NestedKey = "action") -> None:
         super().__init__()
         self.actor = actor
-        self.observation_key = observation_key
+        self.observation_key, self.action_key = observation_key, action_key
+        self.standardize_actions = action_stats is not None
+        if self.standardize_actions:
+            self.register_buffer("_action_loc", torch.as_tensor(action_stats["loc"]).float())
+            self.register_buffer("_action_scale", torch.as_tensor(action_stats["scale"]).float())
         self.modalities = list(stats)
         self._squashed = [m for m in self.modalities if stats[m].get("squash") is not None]
         for m in self.modalities:
@@ -313,10 +336,16 @@ class ObservationNormalizer(TensorDictModuleBase):
                 if m in self._squashed:
                     x = _apply_squash(x, getattr(self, f"_squash_{m}"), getattr(self, f"_squash_group_{m}", None))
                 td.set(key, (x - getattr(self, f"_loc_{m}")) / getattr(self, f"_scale_{m}"))
+        action = td.get(self.action_key, None) if self.standardize_actions else None
+        if action is not None:
+            td.set(self.action_key, (action.float() - self._action_loc) / self._action_scale)
         return td
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.actor(self.normalize(tensordict))
+        out = self.actor(self.normalize(tensordict))
+        if self.standardize_actions:
+            out.set(self.action_key, out.get(self.action_key) * self._action_scale + self._action_loc)
+        return out
 
 
 def check_method(method: str) -> str:
@@ -373,7 +402,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
                  progress: bool = False, dataset_schema: int | None = None,
                  squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
-                 frame: str = "world") -> Path:
+                 frame: str = "world", standardize_actions: bool = False) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
@@ -388,7 +417,9 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     method reads (:data:`DEFAULT_IGNORE`; None: none); ``frame``: ``"world"``, or ``"hole"`` to
     train on observations and actions read in the hole's frame
     (:func:`~torchrl_test.transforms.to_hole_frame`; the checkpoint records it and
-    :func:`load_policy` deploys it so). Same ``seed``, same weights and batches. Returns ``path``.
+    :func:`load_policy` deploys it so); ``standardize_actions``: train on actions standardized per
+    dimension (:func:`action_stats`, recorded in the checkpoint). Same ``seed``, same weights and
+    batches. Returns ``path``.
     """
     check_method(method)
     check_frame(frame)
@@ -404,7 +435,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         steps = to_hole_frame(steps)
     squash, ignore = ({m: v for m, v in (spec or {}).items() if m in build["modalities"]} for spec in (squash, ignore))
     stats = observation_stats(steps, build["modalities"], squash=squash, ignore=ignore)
-    steps = ObservationNormalizer(_Identity(), stats).normalize(steps)
+    actions = action_stats(steps) if standardize_actions else None
+    steps = ObservationNormalizer(_Identity(), stats, action_stats=actions).normalize(steps)
     torch.manual_seed(seed)
     net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed, beta)
     if isinstance(net, GSAPolicyNet):
@@ -437,6 +469,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "observation_stats": stats,
         "dataset_schema": dataset_schema,
         "frame": frame,
+        "action_stats": actions,
     }
     write_atomically(path, lambda tmp: torch.save(checkpoint, tmp))
     return path
@@ -509,8 +542,8 @@ def load_policy(path: str | Path, *, env=None, target_return: float | None = Non
     if not math.isfinite(ret):
         raise ValueError(f"target return {ret} is not finite")
     keys = [("observation", m) for m in ckpt["layout"]]
-    if ckpt.get("observation_stats"):
-        actor = ObservationNormalizer(actor, ckpt["observation_stats"])
+    if ckpt.get("observation_stats") or ckpt.get("action_stats"):
+        actor = ObservationNormalizer(actor, ckpt.get("observation_stats") or {}, action_stats=ckpt.get("action_stats"))
     if check_frame(ckpt.get("frame", "world")) == "hole":  # checkpoints before the option: world
         actor = HoleFrameActor(actor)
     return HierarchicalPolicy(actor, context_length=ckpt["context_length"], target_return=ret, observation_keys=keys,

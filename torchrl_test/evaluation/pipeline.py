@@ -81,7 +81,8 @@ _DEFAULTS = {
     "seeds": [0, 1, 2],
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS),
-              "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "world"},
+              "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "world",
+              "standardize_actions": False},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -338,7 +339,8 @@ def run_pipeline(cfg: Mapping) -> dict:
         timings["dataset_s"] = time.perf_counter() - t0
         t = cfg["train"]
         shared = dict(ignore=ignored_entries(t["ignore"]), squash=squashed_entries(t["squash"]),
-                      frame=t["frame"], dataset_schema=_dataset_schema(cfg))  # the same for every training
+                      frame=t["frame"], standardize_actions=bool(t["standardize_actions"]),
+                      dataset_schema=_dataset_schema(cfg))  # the same for every training
         for i, (m, s) in enumerate(pending):
             start = time.perf_counter()
             _log(f"train {m} seed {s} ({i + 1}/{len(pending)}, {t['num_batches']} batches)")

@@ -36,8 +36,8 @@ train:
   beta: 0.5                       # beta-NLL weight of the Gaussian policies (0: plain likelihood)
   ignore: [tcp_pos, hole_pos, hole_from_tool]  # observation fields no learned method reads (evaluation.methods.OBSERVATION_FIELDS)
   squash: {tip_offset: 0.005}     # field: scale (m), squashed tanh(x / scale) before standardization; or field: {scale, mode: radial}
-  frame: world                    # or hole: observations and actions read in the hole's frame (torchrl_test.transforms.to_hole_frame)
-  standardize_actions: false      # true: actions standardized per dimension (evaluation.methods.action_stats)
+  frame: hole                     # observations and actions read in the hole's frame (torchrl_test.transforms.to_hole_frame); or world
+  standardize_actions: true       # actions standardized per dimension (evaluation.methods.action_stats)
 models:
   test: {embed_dim: 64, num_layers: 2, num_heads: 4}
   test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4}

@@ -126,7 +126,8 @@ def test_bad_inputs(steps, tmp_path):
 def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_path):
     from torchrl_test.evaluation.methods import ObservationNormalizer
 
-    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
+    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
+                        frame="world")
     ckpt = read_checkpoint(path)
     stats = ckpt["observation_stats"]["proprio"]
     x = steps["observation", "proprio"]
@@ -144,6 +145,7 @@ def test_standardized_actions_are_trained_on_and_turned_back_into_the_cells_unit
     from tensordict.nn import TensorDictModule
 
     from torchrl_test.evaluation.methods import ObservationNormalizer, action_stats
+    from torchrl_test.transforms import to_hole_frame
 
     constant = steps.clone()
     constant["action"][:, 6] = 0.3  # a dimension the data never varies keeps scale 1
@@ -159,12 +161,13 @@ def test_standardized_actions_are_trained_on_and_turned_back_into_the_cells_unit
     assert torch.allclose(norm(TensorDict({"action": constant["action"]}, constant.shape))["action"], constant["action"],
                           atol=1e-5)
     path = train_method("test", steps, tmp_path / "std.pt", num_batches=1, batch_size=4, context_length=5,
-                        model=TINY["test"], standardize_actions=True)
+                        model=TINY["test"])  # the default
     ckpt = read_checkpoint(path)
-    assert torch.allclose(ckpt["action_stats"]["scale"], action_stats(steps)["scale"])
-    assert load_policy(path).actor.standardize_actions
+    # the statistics of the actions it trained on: read in the hole's frame (the default)
+    assert torch.allclose(ckpt["action_stats"]["scale"], action_stats(to_hole_frame(steps))["scale"])
+    assert load_policy(path).actor.actor.standardize_actions  # HoleFrameActor(ObservationNormalizer(...))
     plain = train_method("test", steps, tmp_path / "raw.pt", num_batches=1, batch_size=4, context_length=5,
-                         model=TINY["test"])
+                         model=TINY["test"], standardize_actions=False, frame="world")
     assert read_checkpoint(plain)["action_stats"] is None and not load_policy(plain).actor.standardize_actions
 
 

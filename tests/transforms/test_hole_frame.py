@@ -132,14 +132,14 @@ def test_a_hole_frame_checkpoint_is_deployed_in_the_hole_frame(tmp_path):
     steps = synthetic_trajectories(4, seed=0)
     model = {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2}
     path = train_method("test", steps, tmp_path / "hole.pt", num_batches=2, batch_size=4, context_length=4,
-                        model=model, frame="hole")
+                        model=model)  # the default
     assert read_checkpoint(path)["frame"] == "hole"
     policy = load_policy(path)
     assert isinstance(policy.actor, HoleFrameActor)
     env = make_eval_env("stool", seed=0)
     assert env.rollout(3, policy)["action"].abs().max() <= 1.0
     world = train_method("test", steps, tmp_path / "world.pt", num_batches=2, batch_size=4, context_length=4,
-                         model=model)
+                         model=model, frame="world")
     assert not isinstance(load_policy(world).actor, HoleFrameActor)
     with pytest.raises(ValueError, match="frame must be one of"):
         train_method("test", steps, tmp_path / "bad.pt", num_batches=1, model=model, frame="tool")

@@ -402,7 +402,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
                  progress: bool = False, dataset_schema: int | None = None,
                  squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
-                 frame: str = "world", standardize_actions: bool = False) -> Path:
+                 frame: str = "hole", standardize_actions: bool = True) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
@@ -414,11 +414,12 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     checkpoint once the cell's observations mean something else. ``squash``: per-element squashing
     of observation entries before standardization (:data:`DEFAULT_SQUASH`, for every method
     alike; None: none; modalities a method does not read are skipped); ``ignore``: the entries no
-    method reads (:data:`DEFAULT_IGNORE`; None: none); ``frame``: ``"world"``, or ``"hole"`` to
-    train on observations and actions read in the hole's frame
+    method reads (:data:`DEFAULT_IGNORE`; None: none); ``frame``: ``"hole"`` (default) trains on
+    observations and actions read in the hole's frame
     (:func:`~torchrl_test.transforms.to_hole_frame`; the checkpoint records it and
-    :func:`load_policy` deploys it so); ``standardize_actions``: train on actions standardized per
-    dimension (:func:`action_stats`, recorded in the checkpoint). Same ``seed``, same weights and
+    :func:`load_policy` deploys it so), ``"world"`` on the cell's own; ``standardize_actions``
+    (default True): train on actions standardized per dimension (:func:`action_stats`, recorded
+    in the checkpoint). Same ``seed``, same weights and
     batches. Returns ``path``.
     """
     check_method(method)

@@ -63,7 +63,7 @@ from torchrl_test.evaluation.report import (
     tsne_embedding,
     write_csv,
 )
-from torchrl_test.transforms.hole_frame import check_frame
+from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
 
 __all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddings", "write_report"]
 
@@ -81,8 +81,8 @@ _DEFAULTS = {
     "seeds": [0, 1, 2],
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS),
-              "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "world",
-              "standardize_actions": False},
+              "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "hole",
+              "standardize_actions": True},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -271,6 +271,8 @@ def skill_embeddings(policy, rollout) -> np.ndarray:
     steps.set("episode", torch.zeros(steps.shape[0], dtype=torch.long))
     windows = ContextWindows(steps, policy.context_length, 1)[torch.arange(steps.shape[0])]
     normalizer = policy.actor
+    if isinstance(normalizer, HoleFrameActor):  # read as the policy reads them
+        windows, normalizer = to_hole_frame(windows), normalizer.actor
     model = normalizer.actor.module[0]
     with torch.no_grad():
         hidden = model.encoder(normalizer.normalize(windows))["hidden"][:, -1]

@@ -103,7 +103,10 @@ def test_gmm_mode_and_log_prob():
 def test_checkpoint_of_another_observation_layout(steps, tmp_path):
     other = steps.clone()
     other.set(("observation", "proprio"), other["observation", "proprio"][:, :8].clone())
-    path = train_method("lstm_gmm", other, tmp_path / "small.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"])
+    with pytest.raises(ValueError, match="proprio.*17"):  # the hole frame needs the cell's layout
+        train_method("lstm_gmm", other, tmp_path / "small.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"])
+    path = train_method("lstm_gmm", other, tmp_path / "small.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"],
+                        frame="world")
     env = make_eval_env("square_table", seed=0)
     with pytest.raises(LayoutError, match="proprio"):
         load_policy(path, env=env)
@@ -214,7 +217,8 @@ def test_squashed_entries_are_resolved_near_zero_and_travel_in_the_checkpoint(st
     torch.testing.assert_close(stats["loc"][VISION_TIP_OFFSET], squashed.mean(0))
     torch.testing.assert_close(stats["loc"][:3], x[:, :3].mean(0))  # the other entries: plain statistics
     # the default for every method; the policy applies the squash of its checkpoint
-    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
+    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
+                        frame="world")  # the statistics above are the world frame's
     torch.testing.assert_close(read_checkpoint(path)["observation_stats"]["vision"]["squash"], squash)
     normalizer = load_policy(path).actor
     td = steps[:3].select(("observation", "vision")).clone()
@@ -246,7 +250,8 @@ def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
     assert ignored_entries(["hole_pos", "hole_from_tool"]) == {"vision": [VISION_HOLE_POS, OBSERVATION_FIELDS["hole_from_tool"][1]]}
     with pytest.raises(ValueError, match="hole_xyz"):
         ignored_entries(["hole_xyz"])
-    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"])
+    path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
+                        frame="world")
     td = steps[:3].select(("observation", "vision"), ("observation", "proprio")).clone()
     moved = td.clone()
     moved["observation", "vision"][:, VISION_HOLE_POS] += 0.05
@@ -269,7 +274,7 @@ def test_a_radial_squash_keeps_the_direction_and_travels_in_the_checkpoint(steps
     radial = squashed_entries({"tip_offset": {"scale": 0.005, "mode": "radial"}, "axis_turn": 0.05})
     stats = observation_stats(steps, ["vision"], squash=radial)["vision"]
     path = train_method("bc_gsa", steps, tmp_path / "radial.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
-                        squash=radial)
+                        squash=radial, frame="world")
     normalizer = load_policy(path).actor
     td = steps[:2].select(("observation", "vision")).clone()
     td["observation", "vision"][:, VISION_TIP_OFFSET] = torch.tensor([[0.046, -0.18, 0.004], [0.001, 0.0, 0.0]])

@@ -39,11 +39,13 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 
 from torchrl_test.envs.task import (
+    PROPRIO_DIM,
     PROPRIO_TCP_ANG_VEL,
     PROPRIO_TCP_LIN_VEL,
     PROPRIO_TCP_POS,
     PROPRIO_TCP_QUAT,
     VISION_AXIS_TURN,
+    VISION_DIM,
     VISION_HOLE_FROM_TOOL,
     VISION_HOLE_POS,
     VISION_HOLE_QUAT,
@@ -64,6 +66,7 @@ HOLE_FRAME_VECTORS = {
 }
 #: World-frame orientations (quaternions, w first) of each observation modality.
 HOLE_FRAME_QUATS = {"proprio": (PROPRIO_TCP_QUAT,), "vision": (VISION_LEG_QUAT, VISION_HOLE_QUAT)}
+_LAYOUT = {"proprio": PROPRIO_DIM, "vision": VISION_DIM}
 #: The action's world-frame parts: the tool's translation and its rotation vector.
 _ACTION_VECTORS = (slice(0, 3), slice(3, 6))
 
@@ -125,19 +128,28 @@ def action_to_world(action: torch.Tensor, vision: torch.Tensor) -> torch.Tensor:
     return _turn(action, _tilt_of(vision), _ACTION_VECTORS)
 
 
+def _check_layout(key: tuple, x: torch.Tensor) -> torch.Tensor:
+    expected = _LAYOUT[key[-1]]
+    if x.shape[-1] != expected:
+        raise ValueError(f"to_hole_frame: {key!r} has {x.shape[-1]} features per step, the cell's layout "
+                         f"{expected}; the hole frame turns the cell's own entries (train with frame='world' "
+                         "for another layout)")
+    return x
+
+
 def _rotate_observations(td: TensorDictBase, observation_key: tuple, inverse: torch.Tensor) -> None:
     for modality, vectors in HOLE_FRAME_VECTORS.items():
         key = (*observation_key, modality)
         x = td.get(key, None)
         if x is not None:
-            td.set(key, _turn(x, inverse, vectors, HOLE_FRAME_QUATS[modality]))
+            td.set(key, _turn(_check_layout(key, x), inverse, vectors, HOLE_FRAME_QUATS[modality]))
 
 
 def _vision_of(td: TensorDictBase, observation_key: tuple) -> torch.Tensor:
     vision = td.get((*observation_key, "vision"), None)
     if vision is None:
         raise KeyError(f"to_hole_frame needs {(*observation_key, 'vision')!r} (the hole's orientation estimate)")
-    return vision
+    return _check_layout((*observation_key, "vision"), vision)
 
 
 def to_hole_frame(tensordict: TensorDictBase, *, observation_key: NestedKey = "observation",

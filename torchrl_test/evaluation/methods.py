@@ -285,14 +285,13 @@ def action_stats(steps: TensorDictBase, action_key: NestedKey = "action", *, min
 class ObservationNormalizer(TensorDictModuleBase):
     """Standardizes the ``("observation", m)`` entries with dataset statistics, then calls ``actor``.
 
-    With ``action_stats`` (:func:`action_stats`) it also standardizes the input's ``action_key``
-    (a context window's past actions) and turns the action the actor writes back into the
-    cell's units.
-
     Every learned method trains on standardized observations (as Decision Transformer and
     robomimic do: raw positions in metres differ by millimetres); the statistics travel in the
     checkpoint and this wrapper applies them at deployment. Entries with a ``"squash"`` scale in
-    their statistics (:func:`observation_stats`) are squashed first. The input is not modified.
+    their statistics (:func:`observation_stats`) are squashed first. With ``action_stats``
+    (:func:`action_stats`) it also standardizes the input's ``action_key`` (a context window's
+    past actions) and turns the action the actor writes back into the cell's units. The input
+    is not modified.
 
     Examples:
         >>> import torch
@@ -419,8 +418,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     (:func:`~torchrl_test.transforms.to_hole_frame`; the checkpoint records it and
     :func:`load_policy` deploys it so), ``"world"`` on the cell's own; ``standardize_actions``
     (default True): train on actions standardized per dimension (:func:`action_stats`, recorded
-    in the checkpoint). Same ``seed``, same weights and
-    batches. Returns ``path``.
+    in the checkpoint). Same ``seed``, same weights and batches. Returns ``path``.
     """
     check_method(method)
     check_frame(frame)

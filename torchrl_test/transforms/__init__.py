@@ -1,14 +1,9 @@
 """TorchRL transforms for goal-conditioned sub-skill data: rewards, hindsight relabeling, and the
 hole's frame for observations and actions."""
 
-from torchrl_test.transforms.hole_frame import (
-           FRAMES,
-           HoleFrameActor,
-           action_to_world,
-           to_hole_frame,
-)
+from torchrl_test.transforms.hole_frame import HoleFrameActor, action_to_world, to_hole_frame
 from torchrl_test.transforms.relabel import STRATEGIES, HindsightRelabel, suffix_sum, window_mask
 from torchrl_test.transforms.reward import GoalConditionedReward
 
-__all__ = ["FRAMES", "GoalConditionedReward", "HindsightRelabel", "HoleFrameActor", "STRATEGIES", "action_to_world",
+__all__ = ["GoalConditionedReward", "HindsightRelabel", "HoleFrameActor", "STRATEGIES", "action_to_world",
            "suffix_sum", "to_hole_frame", "window_mask"]

@@ -63,6 +63,8 @@ def test_the_tilt_carries_z_onto_the_hole_axis_and_only_that():
     # the shortest such rotation: its axis lies in the horizontal plane (no turn about z)
     assert torch.allclose(tilt[:, 3], torch.zeros(32, dtype=tilt.dtype), atol=1e-9)
     assert torch.equal(hole_tilt(torch.zeros(2, 4)), torch.tensor([[1.0, 0, 0, 0]] * 2))
+    upside_down = torch.tensor([[0.0, 1.0, 0.0, 0.0]])  # the axis along -z: no single shortest turn
+    assert torch.equal(hole_tilt(upside_down), torch.tensor([[1.0, 0, 0, 0]]))
 
 
 def test_an_upright_hole_leaves_everything_as_it_was():
@@ -122,7 +124,9 @@ def test_the_actor_wrapper_acts_along_the_hole_axis():
     down = TensorDictModule(lambda v: torch.tensor([0.0, 0.0, -0.5, 0.0, 0.0, 0.3, 1.0]).expand(v.shape[0], 7),
                             in_keys=[("observation", "vision")], out_keys=["action"])
     td = _steps(n=3, tilt_deg=8.0)
+    world = td["observation", "vision"].clone()
     out = HoleFrameActor(down)(td.exclude("action"))
+    assert torch.equal(out["observation", "vision"], world)  # the input's observations stay in the world frame
     hole_axis = _axis(td["observation", "vision"][:, VISION_HOLE_QUAT].double()).float()
     assert torch.allclose(out["action"][:, :3], -0.5 * hole_axis, atol=1e-5)  # down the hole's axis
     assert torch.allclose(out["action"][:, 3:6], 0.3 * hole_axis, atol=1e-5)  # a turn about it

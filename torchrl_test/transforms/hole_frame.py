@@ -106,7 +106,10 @@ def hole_tilt(hole_quat: torch.Tensor) -> torch.Tensor:
     axis = _rotate(q, z)
     # Half-way quaternion (1 + z.a, z x a): the rotation by the angle between z and a about z x a.
     half = torch.cat([1.0 + axis[..., 2:3], torch.cross(z, axis, dim=-1)], -1)
-    return half / half.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    length = half.norm(dim=-1, keepdim=True)
+    # An axis pointing straight down has no single shortest turn: keep the world frame there.
+    identity = half.new_tensor([1.0, 0.0, 0.0, 0.0]).expand_as(half)
+    return torch.where(length > 1e-9, half / length.clamp_min(1e-9), identity)
 
 
 def _turn(x: torch.Tensor, tilt: torch.Tensor, vectors, quats=()) -> torch.Tensor:
@@ -179,9 +182,10 @@ def to_hole_frame(tensordict: TensorDictBase, *, observation_key: NestedKey = "o
 class HoleFrameActor(TensorDictModuleBase):
     """Deploys an actor trained on :func:`to_hole_frame` data on world-frame tensordicts.
 
-    Reads the window (or step) in the hole frame of each of its steps, calls ``actor``, and turns
-    the ``action_key`` it writes back into the world frame of the same step. Every other output
-    (skill logits, embeddings) is passed through.
+    Reads the window (or step) in the hole frame of each of its steps, calls ``actor``, and writes
+    its outputs into the input tensordict, the ``action_key`` turned back into the world frame of
+    the same step (the other outputs, skill logits or embeddings, as they are; the input's
+    observations stay in the world frame).
 
     Examples:
         >>> import torch
@@ -208,5 +212,9 @@ class HoleFrameActor(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         vision = tensordict.get((self.observation_key, "vision"))
         out = self.actor(to_hole_frame(tensordict, observation_key=self.observation_key, action_keys=[self.action_key]))
-        out.set(self.action_key, action_to_world(out.get(self.action_key), vision))
-        return out
+        for key in self.out_keys:
+            value = out.get(key, None)
+            if value is not None:
+                tensordict.set(key, value)
+        tensordict.set(self.action_key, action_to_world(out.get(self.action_key), vision))
+        return tensordict

@@ -274,10 +274,11 @@ def action_stats(steps: TensorDictBase, action_key: NestedKey = "action", *, min
     the data holds nearly constant keeps scale 1: a policy must still act on it).
 
     Standardized actions give every dimension the same weight in a beta-NLL loss, whose per-
-    dimension weight is the predicted spread: in raw units the tool's tilts (a spread of 0.02,
-    1.8 degrees) weigh a seventh of its moves.
+    dimension weight is the predicted spread: in raw units the tool's tilts (spread 0.019-0.024,
+    under 2 degrees) weigh a third to a seventh of its moves (0.07-0.15).
     """
-    a = steps.get(action_key).float().reshape(-1, steps.get(action_key).shape[-1])
+    a = steps.get(action_key).float()
+    a = a.reshape(-1, a.shape[-1])
     loc, scale = a.mean(0), a.std(0)
     return {"loc": loc, "scale": torch.where(scale < min_std, torch.ones_like(scale), scale)}
 

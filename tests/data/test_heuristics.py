@@ -219,6 +219,22 @@ def test_perturbed_collection_still_assembles_and_zero_probability_changes_nothi
     assert kicked[0].shape != plain.shape or not torch.equal(kicked[0]["action"], plain["action"])
 
 
+def test_max_speedup_takes_bigger_steps_within_the_action_bounds_and_still_assembles():
+    # Paces up to 2.4x the conservative one: fewer steps per episode, steps beyond the default's
+    # 2.5 cm, and no step past the action's bound (6 cm, 90 degrees: norm <= 1 in each part).
+    plain = [EpisodeRunner("square_table", seed=3)(k) for k in range(4)]
+    fast = [EpisodeRunner("square_table", seed=3, heuristic={"max_speedup": 2.4})(k) for k in range(4)]
+    assert sum(bool(r["next", "success"][-1]) for r in fast) >= 3
+    assert sum(len(r) for r in fast) < 0.85 * sum(len(r) for r in plain)
+    moves = torch.cat([r["action"][:, :3].norm(dim=-1) for r in fast])
+    turns = torch.cat([r["action"][:, 3:6].norm(dim=-1) for r in fast])
+    assert moves.max() > 0.025 / 0.06 * 1.2 and moves.max() <= 1 + 1e-5 and turns.max() <= 1 + 1e-5
+    again = EpisodeRunner("square_table", seed=3, heuristic={"max_speedup": 1.0})(0)
+    assert torch.equal(again["action"], plain[0]["action"])
+    with pytest.raises(ValueError, match="max_speedup"):
+        HeuristicConfig(max_speedup=0.5)
+
+
 def test_planned_labels_record_the_plan_and_keep_the_executed_episode():
     # DART's label: the same seeded episode as with executed labels (the env ran the same kicked
     # actions), but "action" is what the plan asked for and the kick stays in "executed_action".

@@ -10,7 +10,9 @@ What makes it conservative, as a careful real-robot script is:
 
 - steps of at most ``max_step`` (2.5 cm) and ``max_turn`` (30 degrees while holding the leg, 90
   with the gripper open), each shrunk by a per-skill random factor in [0.7, 1], where the action
-  allows 6 cm and 90 degrees, so every skill takes several policy steps;
+  allows 6 cm and 90 degrees, so every skill takes several policy steps (``max_speedup`` > 1
+  draws the factor in [0.7, ``max_speedup``] instead, capped at the action's bounds: data of
+  several paces, whose faster episodes earn the higher returns);
 - a hover above the leg and above the hole before every descent, and a descent along the hole
   axis in short strokes;
 - a full release, back-rotation and regrasp for every half turn of the thread.
@@ -100,6 +102,7 @@ class HeuristicConfig:
     max_turn: float = math.radians(30)
     max_turn_open: float = math.radians(90)
     step_jitter: float = 0.3
+    max_speedup: float = 1.0
     target_noise: float = 0.003
     angle_noise: float = math.radians(3)
     insert_noise_prob: float = 0.5
@@ -132,6 +135,8 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.perturb_label must be one of {PERTURB_LABELS}, got {self.perturb_label!r}")
         if self.perturb_in_hole_scale < 0:
             raise ValueError(f"HeuristicConfig.perturb_in_hole_scale must be >= 0, got {self.perturb_in_hole_scale}")
+        if self.max_speedup < 1.0:
+            raise ValueError(f"HeuristicConfig.max_speedup must be >= 1 (1: the conservative pace), got {self.max_speedup}")
         if self.reach_miss_radius < MIN_MISS_RADIUS:
             raise ValueError(f"HeuristicConfig.reach_miss_radius must be >= {MIN_MISS_RADIUS} m (a miss closer "
                              f"than that passes the reach's 3 mm test), got {self.reach_miss_radius}")
@@ -177,7 +182,7 @@ class SkillFSM:
         self.attempts = 0
         self.last_grip = -1.0
         self.planned_action: np.ndarray | None = None
-        self.step_scale = 1.0 - self.config.step_jitter * float(rng.random())
+        self.step_scale = self._draw_step_scale()
 
     # -- FSM -----------------------------------------------------------------------------
     def _transition(self, obs: dict) -> None:
@@ -193,7 +198,13 @@ class SkillFSM:
 
     def _switch(self, skill: Skill) -> None:
         self.skill, self.plan, self.attempts = skill, [], 0
-        self.step_scale = 1.0 - self.config.step_jitter * float(self.rng.random())
+        self.step_scale = self._draw_step_scale()
+
+    def _draw_step_scale(self) -> float:
+        """The skill's step-size factor, uniform in [1 - step_jitter, max_speedup]."""
+        c = self.config
+        # Written so that max_speedup = 1 draws what 1 - step_jitter * u drew (older datasets replay).
+        return c.max_speedup - (c.max_speedup - 1.0 + c.step_jitter) * float(self.rng.random())
 
     def _leg_near_tool(self, obs) -> bool:
         grasp, _ = grasp_candidates(self.spec, obs["leg_pose"])
@@ -281,7 +292,7 @@ class SkillFSM:
             if not obs["closing"]:  # after an adjust: close on the bar first
                 plan.append(_Waypoint(pos.copy(), quat.copy(), grip, 0.004))
             while turned < room - 1e-6:
-                step = min(c.max_turn * self.step_scale, room - turned)
+                step = min(self._turn_limit(c.max_turn), room - turned)
                 rot = axis_angle_quat(-axis * step)
                 pos = tip + quat_rotate(rot, pos - tip) - axis * spec.thread_pitch * step / (2 * math.pi)
                 tip = tip - axis * spec.thread_pitch * step / (2 * math.pi)
@@ -372,13 +383,17 @@ class SkillFSM:
         action[:6] = np.clip(action[:6] + kick, -1.0, 1.0)
         return action
 
+    def _turn_limit(self, turn: float) -> float:
+        """The largest turn of a step this skill takes: ``turn`` scaled, within the action's bound."""
+        return min(turn * self.step_scale, self.task_config.max_rotation)
+
     def _encode(self, obs, pos, quat, grip, fraction):
         c, t = self.config, self.task_config
         delta = pos - obs["tcp_pos"]
         rot = rotvec_of(quat_mul(quat, quat_conj(obs["tcp_quat"])))
-        turn = c.max_turn if grip > 0 else c.max_turn_open
-        limit = max(np.linalg.norm(delta) / (c.max_step * self.step_scale),
-                    np.linalg.norm(rot) / (turn * self.step_scale), 1.0)
+        turn = self._turn_limit(c.max_turn if grip > 0 else c.max_turn_open)
+        limit = max(np.linalg.norm(delta) / min(c.max_step * self.step_scale, t.max_translation),
+                    np.linalg.norm(rot) / turn, 1.0)
         delta, rot = delta * fraction / limit, rot * fraction / limit
         action = np.concatenate([delta / t.max_translation, rot / t.max_rotation, [grip]])
         return np.clip(action, -1.0, 1.0)

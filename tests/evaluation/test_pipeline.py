@@ -110,6 +110,32 @@ def test_other_initial_states_are_reevaluated(tmp_path):
     assert after["initial_states"][0] == before["initial_states"][0]
 
 
+def test_the_heuristic_row_runs_at_the_demonstrators_pace_without_its_noise(tmp_path):
+    data = {"path": str(tmp_path / "data"), "num_segments": None, "num_episodes": 2,
+            "heuristic": {"max_turn": 1.2, "perturb_prob": 0.3}}
+    cfg = _tiny(tmp_path, dataset=data)
+    run_pipeline(cfg)
+    path = tmp_path / "results" / "eval" / "heuristic__square_table__seed0.json"
+    record = json.loads(path.read_text())
+    assert record["heuristic_pace"]["max_turn"] == 1.2 and "perturb_prob" not in record["heuristic_pace"]
+    # a file without the pace (older versions ran the default one) is redone at the demonstrator's
+    del record["heuristic_pace"]
+    path.write_text(json.dumps(record))
+    run_pipeline(cfg)
+    assert json.loads(path.read_text())["heuristic_pace"]["max_turn"] == 1.2
+    # ... and kept where the demonstrator ran the default pace
+    plain = _tiny(tmp_path, results_dir=str(tmp_path / "plain"),
+                  dataset={"path": str(tmp_path / "plain_data"), "num_segments": None, "num_episodes": 2})
+    run_pipeline(plain)
+    path = tmp_path / "plain" / "eval" / "heuristic__square_table__seed0.json"
+    record = json.loads(path.read_text())
+    del record["heuristic_pace"]
+    path.write_text(json.dumps(record))
+    stamp = path.stat().st_mtime_ns
+    run_pipeline(plain)
+    assert path.stat().st_mtime_ns == stamp
+
+
 def test_dataset_of_an_old_schema_is_a_clear_error(tmp_path):
     from torchrl_test.data.dataset import DatasetError
 

@@ -60,7 +60,9 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,7 +85,8 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.envs.task import PROPRIO_GRIPPER_WIDTH, TaskConfig
 from torchrl_test.skills import Skill
 
-__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PERTURB_LABELS", "PLANNED_ACTION_KEY"]
+__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PACE_FIELDS", "PERTURB_LABELS", "PLANNED_ACTION_KEY",
+           "pace_config"]
 
 #: What a perturbed step records as its ``"action"``: the kicked action it executed, or the
 #: action the plan asked for (DART's label; the executed one then goes to ``"executed_action"``).
@@ -92,6 +95,9 @@ PERTURB_LABELS = ("executed", "planned")
 PLANNED_ACTION_KEY = "planned_action"
 #: The nearest a missed descent (``reach_miss_prob``) comes down to the hole's axis, metres.
 MIN_MISS_RADIUS = 0.005
+#: The fields of :class:`HeuristicConfig` that set its pace (its step sizes); the others shape the
+#: collection's noise and corrective data.
+PACE_FIELDS = ("max_step", "max_turn", "max_turn_open", "step_jitter", "max_speedup")
 
 
 @dataclass
@@ -397,6 +403,23 @@ class SkillFSM:
         delta, rot = delta * fraction / limit, rot * fraction / limit
         action = np.concatenate([delta / t.max_translation, rot / t.max_rotation, [grip]])
         return np.clip(action, -1.0, 1.0)
+
+
+def pace_config(config: HeuristicConfig | Mapping | None = None) -> HeuristicConfig:
+    """The default heuristic at the pace of ``config`` (a config or its overrides): its
+    :data:`PACE_FIELDS`, none of its collection noise. The evaluation's heuristic row is the
+    demonstrator at the pace the learned methods were taught.
+
+    Examples:
+        >>> pace = pace_config({"max_turn": 1.3, "perturb_prob": 0.3})
+        >>> pace.max_turn, pace.perturb_prob
+        (1.3, 0.0)
+    """
+    given = dataclasses.asdict(config) if isinstance(config, HeuristicConfig) else dict(config or {})
+    unknown = sorted(set(given) - {f.name for f in dataclasses.fields(HeuristicConfig)})
+    if unknown:
+        raise ValueError(f"unknown HeuristicConfig fields {unknown}")
+    return HeuristicConfig(**{k: given[k] for k in PACE_FIELDS if k in given})
 
 
 class HeuristicPolicy(TensorDictModuleBase):

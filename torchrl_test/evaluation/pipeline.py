@@ -165,33 +165,50 @@ def _eval_path(root: Path, method: str, furniture: str, seed: int, noise_cm: flo
     return root / "eval" / f"{method}__{furniture}{noise}__seed{seed}.json"
 
 
-def _policy(method: str, root: Path, seed: int, furniture: str):
-    if method == "heuristic":
-        from torchrl_test.data.heuristics import HeuristicPolicy
+def _heuristic_pace(cfg: Mapping) -> dict:
+    """The pace fields of the heuristic row: the demonstrator's (``dataset.heuristic``), without its noise."""
+    from torchrl_test.data.heuristics import PACE_FIELDS, pace_config
 
-        return HeuristicPolicy(furniture, seed=seed)
+    pace = pace_config(cfg["dataset"].get("heuristic"))
+    return {k: getattr(pace, k) for k in PACE_FIELDS}
+
+
+def _policy(cfg: Mapping, method: str, root: Path, seed: int, furniture: str):
+    if method == "heuristic":
+        from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
+
+        return HeuristicPolicy(furniture, seed=seed, config=HeuristicConfig(**_heuristic_pace(cfg)))
     return load_policy(root / "checkpoints" / f"{method}_seed{seed}.pt")
+
+
+def _recorded_as_asked(cfg: Mapping, done: Mapping, method: str, states: list) -> bool:
+    """Whether an evaluation file holds ``states`` (and, for the heuristic, today's pace)."""
+    recorded = done.get("initial_states")
+    same_states = (recorded == json.loads(json.dumps(states)) if recorded is not None
+                   else len(done["episodes"]) == len(states))  # files of older versions: the count
+    if method != "heuristic":
+        return same_states
+    # files of older versions ran the conservative default pace
+    return same_states and done.get("heuristic_pace", _heuristic_pace({"dataset": {}})) == _heuristic_pace(cfg)
 
 
 def _evaluate(cfg, root, method, furniture, seed, states, noise_cm=0.0) -> None:
     path = _eval_path(root, method, furniture, seed, noise_cm)
     if path.exists():
-        done = json.loads(path.read_text())
-        recorded = done.get("initial_states")
-        if (recorded == json.loads(json.dumps(states)) if recorded is not None
-                else len(done["episodes"]) == len(states)):  # files of older versions: the count
+        if _recorded_as_asked(cfg, json.loads(path.read_text()), method, states):
             return
-        _log(f"{path.name} was evaluated on other initial states: redoing it")
+        _log(f"{path.name} was evaluated on other initial states or another heuristic pace: redoing it")
     start = time.perf_counter()
     # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
     env_seed = cfg["eval"]["env_seed"] + (1000 * seed if method == "heuristic" else 0)
-    episodes = evaluate_policy(_policy(method, root, seed, furniture), furniture, states, seed=env_seed,
+    episodes = evaluate_policy(_policy(cfg, method, root, seed, furniture), furniture, states, seed=env_seed,
                                vision_noise=noise_cm / 100.0 if noise_cm else None,
                                progress=f"{method} {furniture} s{seed}" + (f" noise {noise_cm}cm" if noise_cm else "")
                                if cfg["progress"] else False)
     seconds = time.perf_counter() - start
+    pace = {"heuristic_pace": _heuristic_pace(cfg)} if method == "heuristic" else {}
     _write_json(path, {"method": method, "furniture": furniture, "seed": seed, "noise_cm": noise_cm,
-                       "seconds": seconds, "initial_states": states, "episodes": episodes})
+                       "seconds": seconds, "initial_states": states, **pace, "episodes": episodes})
     asr = np.mean([e["success"] for e in episodes])
     steps = np.mean([e["steps"] for e in episodes])
     _log(f"eval {method} {furniture} seed {seed} noise {noise_cm}cm: ASR {asr:.2f} AS {steps:.1f} ({seconds:.0f} s)")
@@ -284,12 +301,10 @@ def _tsne(cfg, root: Path, states: Mapping[str, list]) -> None:
     n = int(cfg["figures"]["tsne_episodes"])
     if path.exists() or n <= 0 or "test" not in cfg["methods"]:
         return
-    from torchrl_test.data.heuristics import HeuristicPolicy
-
     policy = load_policy(root / "checkpoints" / f"test_seed{cfg['seeds'][0]}.pt")
     embeddings, skills, furniture, source = [], [], [], []
     for f in cfg["furniture"]:
-        for name, actor in (("heuristic", HeuristicPolicy(f, seed=0)), ("test", policy)):
+        for name, actor in (("heuristic", _policy(cfg, "heuristic", root, 0, f)), ("test", policy)):
             for e in evaluate_policy(actor, f, states[f][:n], seed=cfg["eval"]["env_seed"], progress=False,
                                      keep_keys=["observation", "skill", "action", "timestep", ("next", "reward")]):
                 rollout = e["rollout"]
@@ -318,7 +333,7 @@ def _videos(cfg, root: Path, states: Mapping[str, list]) -> None:
             if list(target.parent.glob(target.name + ".*")):
                 continue
             env = make_eval_env(f, initial_states=states[f][:1], seed=cfg["eval"]["env_seed"])
-            written, _ = record_episode(env, _policy(method, root, cfg["seeds"][0], f), target.with_suffix(".mp4"))
+            written, _ = record_episode(env, _policy(cfg, method, root, cfg["seeds"][0], f), target.with_suffix(".mp4"))
             env.close()
             _log(f"wrote {written}")
 

@@ -38,6 +38,7 @@ train:
   squash: {tip_offset: 0.005}     # field: scale (m), squashed tanh(x / scale) before standardization; or field: {scale, mode: radial}
   frame: hole                     # observations and actions read in the hole's frame (torchrl_test.transforms.to_hole_frame); or world
   standardize_actions: true       # actions standardized per dimension (evaluation.methods.action_stats)
+  ema_decay: null                 # checkpoints hold a moving average of the weights with this decay (trainers.WeightAveragingHook); null: the last weights
 models:
   test: {embed_dim: 64, num_layers: 2, num_heads: 4}
   test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4}

@@ -59,6 +59,24 @@ def test_same_seed_same_checkpoint(steps, tmp_path):
         assert torch.equal(v, b["state_dict"][k]), k
 
 
+def test_ema_checkpoint_holds_the_average_of_the_weights_reproducibly(steps, tmp_path):
+    def train(name, ema, batches=6):
+        return read_checkpoint(train_method("lstm_gmm", steps, tmp_path / name, num_batches=batches, batch_size=4,
+                                            model=TINY["lstm_gmm"], seed=1, ema_decay=ema))
+
+    last, averaged, again = train("last.pt", None), train("ema.pt", 0.9), train("again.pt", 0.9)
+    assert last["train"]["ema_decay"] is None and averaged["train"]["ema_decay"] == 0.9
+    assert any(not torch.equal(v, averaged["state_dict"][k]) for k, v in last["state_dict"].items())
+    for k, v in averaged["state_dict"].items():
+        assert torch.equal(v, again["state_dict"][k]), k
+    # after one optimizer step the average is the weights themselves
+    one_last, one_ema = train("one.pt", None, batches=1), train("one_ema.pt", 0.9, batches=1)
+    for k, v in one_last["state_dict"].items():
+        assert torch.equal(v, one_ema["state_dict"][k]), k
+    with pytest.raises(ValueError, match="decay"):
+        train("bad.pt", 1.0)
+
+
 @pytest.mark.parametrize("net_cls", [LSTMGMMNet, GSAPolicyNet])
 def test_bc_loss_decreases(net_cls, steps):
     torch.manual_seed(0)

@@ -54,7 +54,7 @@ from torchrl_test.modules import TESTModel
 from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation_shapes
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.objectives.behavior_cloning import BCLoss
-from torchrl_test.trainers import ContextWindows, make_offline_trainer
+from torchrl_test.trainers import ContextWindows, WeightAveragingHook, make_offline_trainer
 from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
@@ -402,7 +402,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
                  progress: bool = False, dataset_schema: int | None = None,
                  squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
-                 frame: str = "hole", standardize_actions: bool = True) -> Path:
+                 frame: str = "hole", standardize_actions: bool = True, ema_decay: float | None = None) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
@@ -419,7 +419,9 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     (:func:`~torchrl_test.transforms.to_hole_frame`; the checkpoint records it and
     :func:`load_policy` deploys it so), ``"world"`` on the cell's own; ``standardize_actions``
     (default True): train on actions standardized per dimension (:func:`action_stats`, recorded
-    in the checkpoint). Same ``seed``, same weights and batches. Returns ``path``.
+    in the checkpoint); ``ema_decay``: the checkpoint holds an exponential moving average of the
+    weights with this decay (:class:`~torchrl_test.trainers.WeightAveragingHook`; None: the last
+    weights). Same ``seed``, same weights and batches. Returns ``path``.
     """
     check_method(method)
     check_frame(frame)
@@ -445,7 +447,12 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     start = time.perf_counter()
     trainer = make_offline_trainer(loss, windows, num_batches=num_batches, lr=lr, warmup_steps=warmup_steps,
                                    progress_bar=progress, seed=seed, log_interval=max(1, num_batches))
+    averaging = WeightAveragingHook(net, ema_decay) if ema_decay is not None else None
+    if averaging is not None:
+        averaging.register(trainer)
     trainer.train()
+    if averaging is not None:
+        averaging.copy_to()
     seconds = time.perf_counter() - start
     net.eval()
     with torch.no_grad():
@@ -464,7 +471,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "target_return": target_return_of(steps, target_quantile),
         "policy": policy_kwargs,
         "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "beta": float(beta),
-                  "seconds": seconds, "final": final},
+                  "ema_decay": ema_decay, "seconds": seconds, "final": final},
         "state_dict": net.state_dict(),
         "observation_stats": stats,
         "dataset_schema": dataset_schema,

@@ -3,7 +3,8 @@
 - :class:`ContextWindows`: left-padded ``[B, H]`` windows from an in-memory flat dataset;
 - :class:`OfflineBatches`: the iterable the Trainer reads in place of a collector;
 - :func:`make_offline_trainer`: AdamW + warmup, gradient clipping, logger, progress bar,
-  evaluation hook point and checkpoints (:func:`save_checkpoint`, :func:`load_checkpoint`).
+  evaluation hook point and checkpoints (:func:`save_checkpoint`, :func:`load_checkpoint`);
+- :class:`WeightAveragingHook`: an exponential moving average of the weights.
 """
 
 from torchrl_test.trainers.offline import (
@@ -13,6 +14,7 @@ from torchrl_test.trainers.offline import (
     EvaluationHook,
     OfflineBatches,
     WarmupCosine,
+    WeightAveragingHook,
     load_checkpoint,
     make_logger,
     make_offline_trainer,
@@ -29,6 +31,7 @@ __all__ = [
     "EvaluationHook",
     "OfflineBatches",
     "WarmupCosine",
+    "WeightAveragingHook",
     "load_checkpoint",
     "make_logger",
     "make_offline_trainer",

@@ -42,6 +42,7 @@ __all__ = [
     "EvaluationHook",
     "OfflineBatches",
     "WarmupCosine",
+    "WeightAveragingHook",
     "load_checkpoint",
     "make_logger",
     "make_offline_trainer",
@@ -396,6 +397,56 @@ class EvaluationHook:
 
     def register(self, trainer: Trainer, name: str = "evaluation") -> None:
         trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)
+
+
+class WeightAveragingHook:
+    """An exponential moving average of ``module``'s weights, updated after every optimizer step.
+
+    ``decay`` is the weight the average keeps per step (0.999: about the last thousand steps).
+    The average (:class:`torch.optim.swa_utils.AveragedModel`, buffers included) rides along in
+    the trainer's checkpoints; :meth:`copy_to` writes it into the module once training ends.
+
+    Examples:
+        >>> import torch
+        >>> net = torch.nn.Linear(2, 1)
+        >>> hook = WeightAveragingHook(net, decay=0.5)
+        >>> hook()  # after the first optimizer step the average starts at the weights
+        >>> with torch.no_grad():
+        ...     _ = net.weight.add_(2.0)
+        >>> hook()  # after the next it moves half way
+        >>> before = net.weight.detach().clone()
+        >>> hook.copy_to(net)
+        >>> torch.allclose(net.weight, before - 1.0)
+        True
+    """
+
+    def __init__(self, module: nn.Module, decay: float = 0.999) -> None:
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"WeightAveragingHook: decay must be in [0, 1), got {decay}")
+        self.module, self.decay = module, float(decay)
+        self.average = AveragedModel(module, multi_avg_fn=get_ema_multi_avg_fn(self.decay), use_buffers=True)
+
+    def __call__(self) -> None:
+        self.average.update_parameters(self.module)
+
+    @torch.no_grad()
+    def copy_to(self, module: nn.Module | None = None) -> None:
+        """Load the averaged weights (and buffers) into ``module`` (default: the averaged one)."""
+        module = self.module if module is None else module
+        averaged = dict(self.average.module.state_dict())
+        module.load_state_dict(averaged)
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.average.state_dict()
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        self.average.load_state_dict(state_dict)
+
+    def register(self, trainer: Trainer, name: str = "weight_averaging") -> None:
+        trainer.register_op("post_optim", self)
         trainer.register_module(name, self)
 
 

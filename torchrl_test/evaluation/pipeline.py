@@ -175,9 +175,9 @@ def _heuristic_pace(cfg: Mapping) -> dict:
 
 def _policy(cfg: Mapping, method: str, root: Path, seed: int, furniture: str):
     if method == "heuristic":
-        from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
+        from torchrl_test.data.heuristics import HeuristicPolicy, pace_config
 
-        return HeuristicPolicy(furniture, seed=seed, config=HeuristicConfig(**_heuristic_pace(cfg)))
+        return HeuristicPolicy(furniture, seed=seed, config=pace_config(cfg["dataset"].get("heuristic")))
     return load_policy(root / "checkpoints" / f"{method}_seed{seed}.pt")
 
 

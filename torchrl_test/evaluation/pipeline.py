@@ -165,19 +165,26 @@ def _eval_path(root: Path, method: str, furniture: str, seed: int, noise_cm: flo
     return root / "eval" / f"{method}__{furniture}{noise}__seed{seed}.json"
 
 
-def _heuristic_pace(cfg: Mapping) -> dict:
-    """The pace fields of the heuristic row: the demonstrator's (``dataset.heuristic``), without its noise."""
-    from torchrl_test.data.heuristics import PACE_FIELDS, pace_config
+def _heuristic_config(cfg: Mapping):
+    """The heuristic row's config: the demonstrator's pace (``dataset.heuristic``), without its noise."""
+    from torchrl_test.data.heuristics import pace_config
 
-    pace = pace_config(cfg["dataset"].get("heuristic"))
+    return pace_config(cfg["dataset"].get("heuristic"))
+
+
+def _heuristic_pace(cfg: Mapping) -> dict:
+    """The pace fields of :func:`_heuristic_config`, as its evaluation files record them."""
+    from torchrl_test.data.heuristics import PACE_FIELDS
+
+    pace = _heuristic_config(cfg)
     return {k: getattr(pace, k) for k in PACE_FIELDS}
 
 
 def _policy(cfg: Mapping, method: str, root: Path, seed: int, furniture: str):
     if method == "heuristic":
-        from torchrl_test.data.heuristics import HeuristicPolicy, pace_config
+        from torchrl_test.data.heuristics import HeuristicPolicy
 
-        return HeuristicPolicy(furniture, seed=seed, config=pace_config(cfg["dataset"].get("heuristic")))
+        return HeuristicPolicy(furniture, seed=seed, config=_heuristic_config(cfg))
     return load_policy(root / "checkpoints" / f"{method}_seed{seed}.pt")
 
 

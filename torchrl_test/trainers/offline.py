@@ -432,12 +432,9 @@ class WeightAveragingHook:
     def __call__(self) -> None:
         self.average.update_parameters(self.module)
 
-    @torch.no_grad()
     def copy_to(self, module: nn.Module | None = None) -> None:
         """Load the averaged weights (and buffers) into ``module`` (default: the averaged one)."""
-        module = self.module if module is None else module
-        averaged = dict(self.average.module.state_dict())
-        module.load_state_dict(averaged)
+        (self.module if module is None else module).load_state_dict(self.average.module.state_dict())
 
     def state_dict(self) -> dict[str, Any]:
         return self.average.state_dict()

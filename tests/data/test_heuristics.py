@@ -235,6 +235,29 @@ def test_max_speedup_takes_bigger_steps_within_the_action_bounds_and_still_assem
         HeuristicConfig(max_speedup=0.5)
 
 
+def _socket_retreats(rows) -> int:
+    """Insert steps that back off upwards with the tip in the socket (over 6.5 mm below the face)."""
+    from torchrl_test.envs.task import VISION_TIP_IN_HOLE
+
+    insert = rows[rows["skill"] == Skill.INSERT]
+    depth = insert["observation", "vision"][:, VISION_TIP_IN_HOLE][:, 2]
+    return int(((depth < -0.0065) & (insert["action"][:, 2] > 0)).sum())
+
+
+def test_insert_presses_on_to_the_entry_depth_and_backs_off_only_after_its_patience():
+    # The last insert waypoint once counted as reached 2 mm short of its target: a tip 7 mm deep,
+    # a millimetre above engagement, backed off and retried (episodes 0 and 4 of this seed did),
+    # and learners taught by that data stalled there. Now it presses on until the thread engages.
+    episodes = [EpisodeRunner("stool", seed=0)(k) for k in range(5)]
+    assert [_socket_retreats(r) for r in episodes] == [0] * 5
+    assert all(bool(r["next", "success"][-1]) for r in episodes)
+    # Pressing one step only: an insert that has not engaged after it backs off and tries again.
+    hasty = [EpisodeRunner("stool", seed=0, heuristic={"insert_patience": 1})(k) for k in range(5)]
+    assert sum(_socket_retreats(r) for r in hasty) >= 1
+    with pytest.raises(ValueError, match="insert_patience"):
+        HeuristicConfig(insert_patience=0)
+
+
 def test_planned_labels_record_the_plan_and_keep_the_executed_episode():
     # DART's label: the same seeded episode as with executed labels (the env ran the same kicked
     # actions), but "action" is what the plan asked for and the kick stays in "executed_action".

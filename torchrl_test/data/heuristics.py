@@ -21,8 +21,9 @@ What makes it imperfect (and the data diverse): Gaussian noise on the first targ
 waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, as FurnitureBench's
 scripts do), random step sizes, and randomized sub-skill segments: detours (8% of the pick
 steps), pauses (4% of all steps), partial moves (20%: a random 50-100% of the step) and retries
-(an insertion that trips the safety monitor backs off and starts again, up to 4 times; a leg that
-is no longer held during reach or insert is picked up again). Opt-in (``approach_noise``,
+(an insertion that trips the safety monitor, or has pressed ``insert_patience`` steps without
+engaging, backs off and starts again; a leg that is no longer held during reach or insert is
+picked up again). Opt-in (``approach_noise``,
 ``approach_angle_noise``): off-axis, tilted approach waypoints above the hole, so the reach data
 holds the corrections a drifting learner needs (the default reach never turns the leg);
 ``approach_height_spread``: the approach waypoints at a random height above the hole (from
@@ -114,6 +115,7 @@ class HeuristicConfig:
     insert_noise_prob: float = 0.5
     insert_noise: float = 0.005
     align_noise: float = 0.0007
+    insert_patience: int = 4
     approach_noise: float = 0.0
     approach_angle_noise: float = 0.0
     grasp_tilt: float = 0.0
@@ -143,6 +145,8 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.perturb_in_hole_scale must be >= 0, got {self.perturb_in_hole_scale}")
         if self.max_speedup < 1.0:
             raise ValueError(f"HeuristicConfig.max_speedup must be >= 1 (1: the conservative pace), got {self.max_speedup}")
+        if self.insert_patience < 1:
+            raise ValueError(f"HeuristicConfig.insert_patience must be >= 1 step, got {self.insert_patience}")
         if self.reach_miss_radius < MIN_MISS_RADIUS:
             raise ValueError(f"HeuristicConfig.reach_miss_radius must be >= {MIN_MISS_RADIUS} m (a miss closer "
                              f"than that passes the reach's 3 mm test), got {self.reach_miss_radius}")
@@ -286,8 +290,11 @@ class SkillFSM:
             hover = hole_pos + axis * 0.006 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
             mid = hole_pos - axis * (spec.entry_depth * 0.5)
             down = hole_pos - axis * (spec.entry_depth + 0.001)
+            # Down counts as reached only past the entry depth (engagement ends the skill first), or
+            # after insert_patience steps pressing: at 2 mm a tip 7 mm deep had "arrived" and backed
+            # off, which taught learners to stall a millimetre short of engaging.
             plan = [_Waypoint(hover, leg_quat, grip, 0.0015, True), _Waypoint(mid, leg_quat, grip, 0.002, True),
-                    _Waypoint(down, leg_quat, grip, 0.002, True)]
+                    _Waypoint(down, leg_quat, grip, 0.0007, True, patience=c.insert_patience)]
             if self.attempts > 1:  # a retry: first back the tool off along the hole axis
                 plan.insert(0, _Waypoint(tcp_pos + axis * 0.008, tcp_quat, grip, 0.003))
             return plan

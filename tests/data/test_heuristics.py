@@ -254,6 +254,9 @@ def test_insert_presses_on_to_the_entry_depth_and_backs_off_only_after_its_patie
     # Pressing one step only: an insert that has not engaged after it backs off and tries again.
     hasty = [EpisodeRunner("stool", seed=0, heuristic={"insert_patience": 1})(k) for k in range(5)]
     assert sum(_socket_retreats(r) for r in hasty) >= 1
+    # None is the old stroke, and what a dataset manifest written before the option ran.
+    old = [EpisodeRunner("stool", seed=0, heuristic={"insert_patience": None})(k) for k in (0, 4)]
+    assert all(_socket_retreats(r) >= 1 for r in old)
     with pytest.raises(ValueError, match="insert_patience"):
         HeuristicConfig(insert_patience=0)
 

@@ -51,7 +51,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
 from torchrl_test.data.dataset import DatasetWriter, furniture_id
-from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, HeuristicPolicy
+from torchrl_test.data.heuristics import (
+    LEGACY_DEFAULTS,
+    PLANNED_ACTION_KEY,
+    HeuristicConfig,
+    HeuristicPolicy,
+)
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.cell import CellConfig
 from torchrl_test.envs.task import TaskConfig
@@ -385,7 +390,8 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
                   heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task))
     # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
     capacity = int(target) * task.max_steps
-    defaults = dict(heuristic=dataclasses.asdict(HeuristicConfig()), task=dataclasses.asdict(TaskConfig()))
+    # A manifest without a later option ran its old behaviour (the default, or its LEGACY_DEFAULTS value).
+    defaults = dict(heuristic={**dataclasses.asdict(HeuristicConfig()), **LEGACY_DEFAULTS}, task=dataclasses.asdict(TaskConfig()))
     writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite,
                            defaults=defaults)
     if writer.complete:

@@ -22,11 +22,11 @@ waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, a
 scripts do), random step sizes, and randomized sub-skill segments: detours (8% of the pick
 steps), pauses (4% of all steps), partial moves (20%: a random 50-100% of the step) and retries
 (an insertion that trips the safety monitor, or has pressed ``insert_patience`` steps without
-engaging, backs off and starts again: None, the behaviour of datasets before the option, backs
-off as soon as the tip is 2 mm from its target, short of engaging; a leg that is no longer held during reach or insert is
-picked up again). Opt-in (``approach_noise``,
-``approach_angle_noise``): off-axis, tilted approach waypoints above the hole, so the reach data
-holds the corrections a drifting learner needs (the default reach never turns the leg);
+engaging, backs off and starts again; None, what datasets before the option ran, backs off as
+soon as the tip is 2 mm from its target, short of engaging; a leg that is no longer held during
+reach or insert is picked up again). Opt-in (``approach_noise``, ``approach_angle_noise``):
+off-axis, tilted approach waypoints above the hole, so the reach data holds the corrections a
+drifting learner needs (the default reach never turns the leg);
 ``approach_height_spread``: the approach waypoints at a random height above the hole (from
 ``approach_height`` up to this much higher), so the height a reach has risen to does not tell
 when it turns downwards (the offset to the hole does); ``grasp_tilt``: the bar grasped at a

@@ -12,13 +12,14 @@ OBS = [("observation", "proprio")]
 
 
 class ScriptedActor(TensorDictModuleBase):
-    """Writes action = skill token / 10 + timestep / 100 at every position and STM logits favouring ``next_skill``."""
+    """Writes action = skill token / 10 + timestep / 100 at every position and STM logits favouring
+    ``next_skill``, then ``runner_up``."""
 
-    def __init__(self, next_skill=3):
+    def __init__(self, next_skill=3, runner_up=4):
         super().__init__()
         self.in_keys = [*OBS, "return_to_go", "skill", "action", "timestep", "mask"]
         self.out_keys = ["action", "skill_logits"]
-        self.next_skill = next_skill
+        self.next_skill, self.runner_up = next_skill, runner_up
         self.seen = []
 
     def forward(self, td):
@@ -27,7 +28,8 @@ class ScriptedActor(TensorDictModuleBase):
         value = td["skill"].float() / 10 + td["timestep"].float() / 100
         td.set("action", value.unsqueeze(-1).expand(b, h, 7).clone())
         logits = torch.zeros(b, h, 5)
-        logits[..., self.next_skill] = 1.0
+        logits[..., self.runner_up] = 1.0
+        logits[..., self.next_skill] = 2.0
         td.set("skill_logits", logits)
         return td
 
@@ -43,8 +45,8 @@ def _step(t, done=False, reward_sum=0.0, batch=None, proprio=None):
     }, batch_size=shape)
 
 
-def test_switches_exactly_at_skill_done():
-    actor = ScriptedActor(next_skill=3)
+def test_switches_exactly_at_skill_done_and_never_back_into_the_skill_that_ended():
+    actor = ScriptedActor(next_skill=3, runner_up=4)
     policy = HierarchicalPolicy(actor, context_length=4, target_return=10.0, observation_keys=OBS)
     done_at = {3, 7}
     skills, actions = [], []
@@ -52,8 +54,9 @@ def test_switches_exactly_at_skill_done():
         out = policy(_step(t, done=t in done_at))
         skills.append(int(out["skill"]))
         actions.append(float(out["action"][0]))
-    # PICK until the first skill_done, then the STM's argmax (3), at exactly those steps.
-    assert skills == [0, 0, 0, 3, 3, 3, 3, 3, 3, 3]
+    # PICK until the first skill_done, then the STM's argmax (3), at exactly those steps; when 3
+    # itself terminates, the argmax over the other skills (4): a terminated skill is not re-entered.
+    assert skills == [0, 0, 0, 3, 3, 3, 3, 4, 4, 4]
     # the action of the switching step is conditioned on the new skill (second pass)
     assert actions[3] == pytest.approx(0.33) and actions[2] == pytest.approx(0.02)
 

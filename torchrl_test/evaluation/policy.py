@@ -4,7 +4,7 @@
 ``c_i = {R, o, z, a}`` of the last ``H`` steps, updates the reward-to-go as
 ``R_i = max(R_{i-1} - r_i, 0)`` from a target return, acts with the mode of the wrapped actor
 (the TEPO ensemble's Gaussian for TEST), and when the env reports ``skill_done`` switches skill
-to the argmax of the STM logits ``p(z' | z, c_i)``. It reads only the observation modalities,
+to the argmax of the STM logits ``p(z' | z, c_i)`` over the other skills. It reads only the observation modalities,
 ``skill_done``, the timestep and the running episode reward (``"episode_reward"``, written by
 :class:`torchrl.envs.transforms.RewardSum`, see :func:`make_eval_env`); never the privileged
 ``("state", ...)`` entries, nor any dataset skill label.
@@ -74,7 +74,8 @@ class HierarchicalPolicy(TensorDictModuleBase):
         target_return: ``R_0``, the reward-to-go the first step is conditioned on.
         observation_keys: the observation entries copied into the window (default: the actor's
             modality keys if it wraps a TEST model, else proprio, vision and tactile).
-        skill_source: ``"stm"`` (argmax of the STM logits at ``skill_done``) or ``"chain"``
+        skill_source: ``"stm"`` (argmax of the STM logits over the skills other than the one
+            that terminated, at ``skill_done``) or ``"chain"``
             (:data:`SKILL_CHAIN`).
         condition_on_skill: write the current skill into the window's skill token; False writes
             ``initial_skill`` at every step (a policy trained without skills).
@@ -239,7 +240,10 @@ class HierarchicalPolicy(TensorDictModuleBase):
                 logits = out.get(self.skill_logits_key, None)
                 if logits is None:
                     raise KeyError(f"HierarchicalPolicy(skill_source='stm'): the actor wrote no {self.skill_logits_key!r}")
-                proposed = logits[:, -1].argmax(-1)
+                # The skill that just terminated is not re-entered: its termination holds where it
+                # stopped. The data's only self-"transitions" are the final segments' labels
+                # (no next skill), which an STM reproduces near the end of the thread.
+                proposed = logits[:, -1].scatter(-1, skill[:, None], float("-inf")).argmax(-1)
             else:
                 proposed = self._chain[skill]
             skill = torch.where(switch, proposed, skill)

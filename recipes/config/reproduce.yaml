@@ -21,6 +21,7 @@ dataset:
     perturb_angle_noise: 0.05
     perturb_label: planned
     reach_miss_prob: 0.3           # descents beside the hole and the way back (docs/heuristics.rst, "Missed descents")
+    max_turn: 1.3089969            # 75-degree screw turns, not 30: half the screw steps (docs/heuristics.rst, "Its pace")
   task: {}                       # TaskConfig overrides for the collection, e.g. '+dataset.task.top_y=[-0.16,-0.06]'
                                  # (the evaluation keeps the defaults; a wider placement: docs/results.rst)
 methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]

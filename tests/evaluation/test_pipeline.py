@@ -123,9 +123,12 @@ def test_the_heuristic_row_runs_at_the_demonstrators_pace_without_its_noise(tmp_
     path.write_text(json.dumps(record))
     run_pipeline(cfg)
     assert json.loads(path.read_text())["heuristic_pace"]["max_turn"] == 1.2
-    # ... and kept where the demonstrator ran the default pace
+    # ... and kept where the demonstrator ran the default pace (the reproduction's turns are faster)
+    from torchrl_test.data.heuristics import HeuristicConfig
+
     plain = _tiny(tmp_path, results_dir=str(tmp_path / "plain"),
-                  dataset={"path": str(tmp_path / "plain_data"), "num_segments": None, "num_episodes": 2})
+                  dataset={"path": str(tmp_path / "plain_data"), "num_segments": None, "num_episodes": 2,
+                           "heuristic": {"max_turn": HeuristicConfig().max_turn}})
     run_pipeline(plain)
     path = tmp_path / "plain" / "eval" / "heuristic__square_table__seed0.json"
     record = json.loads(path.read_text())

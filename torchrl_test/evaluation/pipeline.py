@@ -71,10 +71,10 @@ _DEFAULTS = {
     "results_dir": "results/reproduce",
     "dataset": {"path": "datasets/square_table", "num_segments": 8000, "num_episodes": None, "seed": 0,
                 "num_workers": 1,
-                # corrective approaches and DART recovery data (docs/heuristics.rst)
+                # corrective approaches, DART recovery data, 75-degree screw turns (docs/heuristics.rst)
                 "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052, "perturb_prob": 0.3,
                               "perturb_noise": 0.006, "perturb_angle_noise": 0.05, "perturb_label": "planned",
-                              "reach_miss_prob": 0.3},
+                              "reach_miss_prob": 0.3, "max_turn": 1.3089969},
                 "task": {}},
     "methods": list(METHODS),
     "furniture": list(FURNITURE),

@@ -391,7 +391,8 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
     # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
     capacity = int(target) * task.max_steps
     # A manifest without a later option ran its old behaviour (the default, or its LEGACY_DEFAULTS value).
-    defaults = dict(heuristic={**dataclasses.asdict(HeuristicConfig()), **LEGACY_DEFAULTS}, task=dataclasses.asdict(TaskConfig()))
+    defaults = dict(heuristic={**dataclasses.asdict(HeuristicConfig()), **LEGACY_DEFAULTS},
+                    task=dataclasses.asdict(TaskConfig()))
     writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite,
                            defaults=defaults)
     if writer.complete:

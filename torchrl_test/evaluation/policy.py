@@ -4,10 +4,11 @@
 ``c_i = {R, o, z, a}`` of the last ``H`` steps, updates the reward-to-go as
 ``R_i = max(R_{i-1} - r_i, 0)`` from a target return, acts with the mode of the wrapped actor
 (the TEPO ensemble's Gaussian for TEST), and when the env reports ``skill_done`` switches skill
-to the argmax of the STM logits ``p(z' | z, c_i)`` over the other skills. It reads only the observation modalities,
-``skill_done``, the timestep and the running episode reward (``"episode_reward"``, written by
-:class:`torchrl.envs.transforms.RewardSum`, see :func:`make_eval_env`); never the privileged
-``("state", ...)`` entries, nor any dataset skill label.
+to the argmax of the STM logits ``p(z' | z, c_i)`` over the other skills. It reads only the
+observation modalities, ``skill_done``, the timestep and the running episode reward
+(``"episode_reward"``, written by :class:`torchrl.envs.transforms.RewardSum`, see
+:func:`make_eval_env`); never the privileged ``("state", ...)`` entries, nor any dataset skill
+label.
 
 The same class drives the baselines: ``skill_source="chain"`` advances the announced skill along
 the canonical chain at each ``skill_done`` (policies without a skill model: the announced skill

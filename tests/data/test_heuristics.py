@@ -113,6 +113,34 @@ def test_lift_tilt_starts_the_reach_off_the_hole_axis_and_its_first_step_turns_b
     assert torch.equal(again["action"], plain_first["action"])
 
 
+def test_hover_tilt_starts_the_insert_off_the_hole_axis_and_the_insert_turns_it_back():
+    # A learner's fast descent onto the stool's hole arrives 3-5 degrees off its axis, where the
+    # default data's inserts (aligned at the hover) never are, and it jams pressing on.
+    from torchrl_test.envs.task import VISION_AXIS_TURN
+
+    def insert_tilts(heuristic, episodes=3):
+        tilts, first = [], None
+        for k in range(episodes):
+            rows = EpisodeRunner("square_table", seed=11, heuristic=heuristic)(k)
+            first = rows if first is None else first
+            insert = rows[rows["skill"] == Skill.INSERT]
+            start = insert["observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)[0]
+            end = insert["next", "observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)[-1]
+            turned = insert["action"][:, 3:6].abs().max()
+            tilts.append((math.degrees(float(start)), math.degrees(float(end)), float(turned),
+                          bool(rows["next", "success"][-1])))
+        return tilts, first
+
+    plain, plain_first = insert_tilts({})
+    tilted, _ = insert_tilts({"hover_tilt": 0.1})
+    assert max(t[0] for t in tilted) > 2.5 and max(t[0] for t in tilted) > 2 * max(t[0] for t in plain)
+    assert all(t[1] < 1.5 for t in tilted) and all(t[3] for t in tilted)
+    # the insert's strokes turn the leg back (a normalized 0.03: 2.7 degrees; the plain ones do not turn)
+    assert max(t[2] for t in tilted) > 0.03 and max(t[2] for t in plain) < 0.01
+    again = EpisodeRunner("square_table", seed=11, heuristic={"hover_tilt": 0.0})(0)
+    assert torch.equal(again["action"], plain_first["action"])
+
+
 def test_approach_height_spread_varies_where_the_reach_turns_downwards():
     # With one approach height, the height the leg has risen to tells a learner when to descend,
     # as well as the offset to the hole does; on a furniture whose holes lie farther away the

@@ -115,7 +115,8 @@ def test_lift_tilt_starts_the_reach_off_the_hole_axis_and_its_first_step_turns_b
 
 def test_hover_tilt_starts_the_insert_off_the_hole_axis_and_the_insert_turns_it_back():
     # A learner's fast descent onto the stool's hole arrives 3-5 degrees off its axis, where the
-    # default data's inserts (aligned at the hover) never are, and it jams pressing on.
+    # default data's inserts (aligned at the hover) never are, and it jams pressing on. The tilt is
+    # executed by the reach, labelled (perturb_label="planned") as the aligned plan.
     from torchrl_test.envs.task import VISION_AXIS_TURN
 
     def insert_tilts(heuristic, episodes=3):
@@ -123,20 +124,24 @@ def test_hover_tilt_starts_the_insert_off_the_hole_axis_and_the_insert_turns_it_
         for k in range(episodes):
             rows = EpisodeRunner("square_table", seed=11, heuristic=heuristic)(k)
             first = rows if first is None else first
-            insert = rows[rows["skill"] == Skill.INSERT]
+            insert, reach = rows[rows["skill"] == Skill.INSERT], rows[rows["skill"] == Skill.REACH]
             start = insert["observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)[0]
             end = insert["next", "observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)[-1]
-            turned = insert["action"][:, 3:6].abs().max()
-            tilts.append((math.degrees(float(start)), math.degrees(float(end)), float(turned),
+            turned = float(insert["action"][:, 3:6].abs().max())
+            relabeled = (float((reach["executed_action"] - reach["action"])[:, 3:6].abs().max())
+                         if "executed_action" in rows.keys() else 0.0)
+            tilts.append((math.degrees(float(start)), math.degrees(float(end)), turned, relabeled,
                           bool(rows["next", "success"][-1])))
         return tilts, first
 
     plain, plain_first = insert_tilts({})
-    tilted, _ = insert_tilts({"hover_tilt": 0.1})
-    assert max(t[0] for t in tilted) > 2.5 and max(t[0] for t in tilted) > 2 * max(t[0] for t in plain)
-    assert all(t[1] < 1.5 for t in tilted) and all(t[3] for t in tilted)
-    # the insert's strokes turn the leg back (a normalized 0.03: 2.7 degrees; the plain ones do not turn)
+    tilted, _ = insert_tilts({"hover_tilt": 0.1, "perturb_label": "planned"})
+    assert max(t[0] for t in tilted) > 2.5 and max(t[0] for t in plain) < 0.5
+    assert all(t[1] < 1.5 for t in tilted) and all(t[4] for t in tilted)
+    # the insert's strokes turn the leg back (a normalized 0.03: 2.7 degrees; the plain ones do not
+    # turn), and the reach's labels are the aligned plan, not the turn it executed
     assert max(t[2] for t in tilted) > 0.03 and max(t[2] for t in plain) < 0.01
+    assert max(t[3] for t in tilted) > 0.03
     again = EpisodeRunner("square_table", seed=11, heuristic={"hover_tilt": 0.0})(0)
     assert torch.equal(again["action"], plain_first["action"])
 

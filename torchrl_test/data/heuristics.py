@@ -35,10 +35,12 @@ always coaxial with the tool (as a stool's slanted bar is); ``lift_tilt``: the p
 leg tilted off the upright by a random angle (uniform, up to this many radians, about a random
 horizontal axis), so every reach starts with the leg off the hole's axis and its first waypoint
 turns it back (a stool's reach starts up to 14 degrees off: its bars' slant and its holes' tilt);
-``hover_tilt``: the reach's last waypoint holds the leg above the hole tilted off its axis by a
-random angle (uniform, up to this many radians, about a random axis normal to the hole's), so the
-insert starts tilted and its strokes turn the leg back (a learner's fast descent onto a stool's
-hole arrives 3-5 degrees off, where the default inserts never start, and jams pressing on);
+``hover_tilt``: the reach's descent to the point above the hole executes a turn of the leg off
+the hole's axis by a random angle (uniform, up to this many radians, about a random axis normal
+to the hole's), so the insert starts tilted and its strokes turn the leg back (a learner's fast
+descent onto a stool's hole arrives 3-5 degrees off, where the default inserts never start, and
+jams pressing on); like a miss, the turn is recorded as the plan's action with
+``perturb_label="planned"`` (else the data teaches the reach to tilt the leg);
 ``reach_miss_prob``: a share of the reaches is steered down beside the hole (``reach_miss_radius``
 off its axis, 5 mm at least) until the leg's tip sits on the top's face, and then goes on with
 its plan, up to the point above the hole and down again: the way back from a descent a learner
@@ -289,13 +291,13 @@ class SkillFSM:
             if c.approach_noise > 0:  # descend to the hover point from off the axis: corrective data
                 above = above + self.rng.normal(0, c.approach_noise, 3) * [1, 1, 0]
             hover = hole_pos + axis * 0.012 + self.rng.normal(0, c.align_noise, 3) * [1, 1, 0]
-            q3 = leg_quat
-            if c.hover_tilt > 0:  # the insert then starts off the axis, and its strokes turn the leg back
-                q3 = quat_mul(axis_angle_quat(self._tilt_normal_to(axis, c.hover_tilt)), leg_quat)
             plan = [_Waypoint(above + noise, q1, grip, 0.004, True), _Waypoint(above, q2, grip, 0.003, True),
-                    _Waypoint(hover, q3, grip, 0.0015, True)]
+                    _Waypoint(hover, leg_quat, grip, 0.0015, True)]
             if c.reach_miss_prob > 0 and self.rng.random() < c.reach_miss_prob:
                 plan[1].miss = self._missed_descent(hole_pos, axis, leg_quat, grip)
+            if c.hover_tilt > 0:  # executed to a tilted hover, planned (the label) to the aligned one
+                tilted = quat_mul(axis_angle_quat(self._tilt_normal_to(axis, c.hover_tilt)), leg_quat)
+                plan[2].miss = _Waypoint(hover, tilted, grip, 0.0015, True)
             return plan
         if self.skill == Skill.INSERT:
             self.attempts += 1

@@ -296,7 +296,8 @@ class SkillFSM:
             if c.reach_miss_prob > 0 and self.rng.random() < c.reach_miss_prob:
                 plan[1].miss = self._missed_descent(hole_pos, axis, leg_quat, grip)
             if c.hover_tilt > 0:  # executed to a tilted hover, planned (the label) to the aligned one
-                tilted = quat_mul(axis_angle_quat(self._tilt_normal_to(axis, c.hover_tilt)), leg_quat)
+                tilt = self._direction_normal_to(axis) * self.rng.uniform(0.0, c.hover_tilt)
+                tilted = quat_mul(axis_angle_quat(tilt), leg_quat)
                 plan[2].miss = _Waypoint(hover, tilted, grip, 0.0015, True)
             return plan
         if self.skill == Skill.INSERT:
@@ -341,18 +342,16 @@ class SkillFSM:
         return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
                 _Waypoint(tcp_pos.copy(), ready, -1.0)]
 
-    def _tilt_normal_to(self, axis, max_angle: float) -> np.ndarray:
-        """A rotation vector about a random direction normal to ``axis``, of an angle uniform up to ``max_angle``."""
+    def _direction_normal_to(self, axis) -> np.ndarray:
+        """A random unit vector normal to ``axis``."""
         direction = self.rng.normal(size=3)
         direction -= (direction @ axis) * axis
-        return direction / np.linalg.norm(direction) * self.rng.uniform(0.0, max_angle)
+        return direction / np.linalg.norm(direction)
 
     def _missed_descent(self, hole_pos, axis, leg_quat, grip) -> _Waypoint:
         """Down onto the top's face beside the hole (pressing 2 mm into it, so the face stops the
         tip), off the axis by ``reach_miss_radius`` at most, in any direction."""
-        direction = self.rng.normal(size=3)
-        direction -= (direction @ axis) * axis
-        direction /= np.linalg.norm(direction)
+        direction = self._direction_normal_to(axis)  # drawn before the radius: older datasets replay
         beside = hole_pos + direction * self.rng.uniform(MIN_MISS_RADIUS, self.config.reach_miss_radius)
         return _Waypoint(beside - axis * 0.002, leg_quat, grip, 0.003, True, patience=6)
 

@@ -40,6 +40,7 @@ train:
   frame: hole                     # observations and actions read in the hole's frame (torchrl_test.transforms.to_hole_frame); or world
   standardize_actions: true       # actions standardized per dimension (evaluation.methods.action_stats)
   ema_decay: null                 # checkpoints hold a moving average of the weights with this decay (trainers.WeightAveragingHook); null: the last weights
+  history_dropout: 0.0            # share of training windows whose history is cut to a random length (trainers.ContextWindows)
 models:
   test: {embed_dim: 64, num_layers: 2, num_heads: 4}
   test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4}

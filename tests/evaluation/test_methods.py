@@ -60,12 +60,17 @@ def test_same_seed_same_checkpoint(steps, tmp_path):
 
 
 def test_ema_checkpoint_holds_the_average_of_the_weights_reproducibly(steps, tmp_path):
-    def train(name, ema, batches=6):
+    def train(name, ema, batches=6, history_dropout=0.0):
         return read_checkpoint(train_method("lstm_gmm", steps, tmp_path / name, num_batches=batches, batch_size=4,
-                                            model=TINY["lstm_gmm"], seed=1, ema_decay=ema))
+                                            model=TINY["lstm_gmm"], seed=1, ema_decay=ema,
+                                            history_dropout=history_dropout))
 
     last, averaged, again = train("last.pt", None), train("ema.pt", 0.9), train("again.pt", 0.9)
     assert last["train"]["ema_decay"] is None and averaged["train"]["ema_decay"] == 0.9
+    assert last["train"]["history_dropout"] == 0.0
+    cut = train("cut.pt", None, history_dropout=0.5)  # other batches, so other weights; recorded
+    assert cut["train"]["history_dropout"] == 0.5
+    assert any(not torch.equal(v, cut["state_dict"][k]) for k, v in last["state_dict"].items())
     assert any(not torch.equal(v, averaged["state_dict"][k]) for k, v in last["state_dict"].items())
     for k, v in averaged["state_dict"].items():
         assert torch.equal(v, again["state_dict"][k]), k

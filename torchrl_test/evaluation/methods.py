@@ -402,7 +402,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
                  progress: bool = False, dataset_schema: int | None = None,
                  squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
-                 frame: str = "hole", standardize_actions: bool = True, ema_decay: float | None = None) -> Path:
+                 frame: str = "hole", standardize_actions: bool = True, ema_decay: float | None = None,
+                 history_dropout: float = 0.0) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
     ``model`` holds the network's keyword arguments (TEST: ``embed_dim``, ``num_layers``, ...;
@@ -421,7 +422,9 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     (default True): train on actions standardized per dimension (:func:`action_stats`, recorded
     in the checkpoint); ``ema_decay``: the checkpoint holds an exponential moving average of the
     weights with this decay (:class:`~torchrl_test.trainers.WeightAveragingHook`; None: the last
-    weights). Same ``seed``, same weights and batches. Returns ``path``.
+    weights); ``history_dropout``: the share of training windows whose history is cut to a random
+    length (:class:`~torchrl_test.trainers.ContextWindows`). Same ``seed``, same weights and
+    batches. Returns ``path``.
     """
     check_method(method)
     check_frame(frame)
@@ -443,7 +446,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed, beta)
     if isinstance(net, GSAPolicyNet):
         net.fit_abstraction(steps, seed=seed)
-    windows = ContextWindows(steps, context_length, batch_size)
+    windows = ContextWindows(steps, context_length, batch_size, history_dropout=history_dropout)
     start = time.perf_counter()
     trainer = make_offline_trainer(loss, windows, num_batches=num_batches, lr=lr, warmup_steps=warmup_steps,
                                    progress_bar=progress, seed=seed, log_interval=max(1, num_batches))
@@ -471,7 +474,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
         "target_return": target_return_of(steps, target_quantile),
         "policy": policy_kwargs,
         "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "beta": float(beta),
-                  "ema_decay": ema_decay, "seconds": seconds, "final": final},
+                  "ema_decay": ema_decay, "history_dropout": float(history_dropout), "seconds": seconds,
+                  "final": final},
         "state_dict": net.state_dict(),
         "observation_stats": stats,
         "dataset_schema": dataset_schema,

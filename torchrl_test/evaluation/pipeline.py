@@ -82,7 +82,7 @@ _DEFAULTS = {
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS),
               "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "hole",
-              "standardize_actions": True, "ema_decay": None},
+              "standardize_actions": True, "ema_decay": None, "history_dropout": 0.0},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
@@ -365,6 +365,7 @@ def run_pipeline(cfg: Mapping) -> dict:
         shared = dict(ignore=ignored_entries(t["ignore"]), squash=squashed_entries(t["squash"]),
                       frame=t["frame"], standardize_actions=bool(t["standardize_actions"]),
                       ema_decay=None if t.get("ema_decay") is None else float(t["ema_decay"]),
+                      history_dropout=float(t.get("history_dropout") or 0.0),
                       dataset_schema=_dataset_schema(cfg))  # the same for every training
         for i, (m, s) in enumerate(pending):
             start = time.perf_counter()

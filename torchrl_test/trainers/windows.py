@@ -38,6 +38,10 @@ class ContextWindows:
         episode_key: the entry identifying episodes.
         mask_key: the entry written with True at real steps and False at padding.
         generator: random generator of :meth:`sample` (see :meth:`set_rng`).
+        history_dropout: probability that :meth:`sample` cuts a window's history to a random
+            length (uniform over 1 to ``H`` steps, the earlier ones padded as before an episode's
+            start), so a policy cannot lean on a long history alone (a learner that copies what
+            its window shows it doing keeps doing it).
 
     Padding positions hold zeros (and ``mask`` False); a window never crosses an episode start.
 
@@ -58,6 +62,7 @@ class ContextWindows:
         episode_key: NestedKey = "episode",
         mask_key: NestedKey = "mask",
         generator: torch.Generator | None = None,
+        history_dropout: float = 0.0,
     ) -> None:
         if not isinstance(steps, TensorDictBase):
             steps = steps[:]
@@ -65,6 +70,8 @@ class ContextWindows:
             raise ValueError(f"ContextWindows needs a flat [N] TensorDict of steps, got batch_size {steps.batch_size}")
         if context_length < 1 or batch_size < 1:
             raise ValueError("context_length and batch_size must be positive")
+        if not 0.0 <= history_dropout < 1.0:
+            raise ValueError(f"history_dropout must lie in [0, 1), got {history_dropout}")
         episode = steps.get(episode_key, None)
         if episode is None:
             raise KeyError(f"ContextWindows: the steps have no entry {episode_key!r}")
@@ -78,6 +85,7 @@ class ContextWindows:
         self.context_length = int(context_length)
         self.batch_size = int(batch_size)
         self.mask_key = mask_key
+        self.history_dropout = float(history_dropout)
         self._rng = generator
 
     def __len__(self) -> int:
@@ -89,10 +97,16 @@ class ContextWindows:
 
     def __getitem__(self, ends: torch.Tensor) -> TensorDictBase:
         """The windows ending at step indices ``ends`` ``[B]`` -> ``[B, H]``."""
-        ends = torch.as_tensor(ends, dtype=torch.long).reshape(-1)
+        return self._windows(torch.as_tensor(ends, dtype=torch.long).reshape(-1))
+
+    def _windows(self, ends: torch.Tensor, history: torch.Tensor | None = None) -> TensorDictBase:
+        """The windows ending at ``ends``, each holding at most ``history`` steps (``[B]``; None: ``H``)."""
         offsets = torch.arange(-self.context_length + 1, 1)
         index = ends[:, None] + offsets
-        valid = index >= self.episode_start[ends][:, None]
+        first = self.episode_start[ends]
+        if history is not None:
+            first = torch.maximum(first, ends - history + 1)
+        valid = index >= first[:, None]
         index = torch.where(valid, index, ends[:, None])
         windows = self.steps[index.reshape(-1)].reshape(*index.shape)
 
@@ -108,4 +122,8 @@ class ContextWindows:
         """``batch_size`` windows ending at uniformly drawn steps."""
         batch_size = self.batch_size if batch_size is None else batch_size
         ends = torch.randint(len(self), (batch_size,), generator=self._rng)
-        return self[ends]
+        if self.history_dropout == 0:  # no further draws: the batches of runs before the option
+            return self._windows(ends)
+        cut = torch.rand(batch_size, generator=self._rng) < self.history_dropout
+        shorter = torch.randint(1, self.context_length + 1, (batch_size,), generator=self._rng)
+        return self._windows(ends, torch.where(cut, shorter, torch.full_like(shorter, self.context_length)))

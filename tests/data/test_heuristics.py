@@ -89,21 +89,28 @@ def test_grasp_tilt_holds_the_bar_at_a_slant_in_the_pads_and_still_assembles():
     assert again == plain
 
 
+def _skill_axis_turns(heuristic, skill, episodes=3):
+    """Per square-table episode (seed 11): its rows, its ``skill`` rows, and the leg's turn off the
+    hole's axis (degrees) before the skill's first step and after its last."""
+    from torchrl_test.envs.task import VISION_AXIS_TURN
+
+    out = []
+    for k in range(episodes):
+        rows = EpisodeRunner("square_table", seed=11, heuristic=heuristic)(k)
+        segment = rows[rows["skill"] == skill]
+        before = segment["observation", "vision"][0, VISION_AXIS_TURN].norm()
+        after = segment["next", "observation", "vision"][-1, VISION_AXIS_TURN].norm()
+        out.append((rows, segment, math.degrees(float(before)), math.degrees(float(after))))
+    return out
+
+
 def test_lift_tilt_starts_the_reach_off_the_hole_axis_and_its_first_step_turns_back():
     # The stool's reach starts about 8 degrees off its hole's axis (slanted bars, tilted holes);
     # the square table's starts aligned unless the pick lifts the leg tilted.
-    from torchrl_test.envs.task import VISION_AXIS_TURN
-
-    def reach_turns(heuristic, episodes=3):
-        turns, first = [], None
-        for k in range(episodes):
-            rows = EpisodeRunner("square_table", seed=11, heuristic=heuristic)(k)
-            first = rows if first is None else first
-            reach = rows[rows["skill"] == Skill.REACH]
-            before = reach["observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)
-            after = reach["next", "observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)
-            turns.append((math.degrees(float(before[0])), math.degrees(float(after[-1])), bool(rows["next", "success"][-1])))
-        return turns, first
+    def reach_turns(heuristic):
+        episodes = _skill_axis_turns(heuristic, Skill.REACH)
+        turns = [(before, after, bool(rows["next", "success"][-1])) for rows, _, before, after in episodes]
+        return turns, episodes[0][0]
 
     plain, plain_first = reach_turns({})
     tilted, _ = reach_turns({"lift_tilt": 0.25})
@@ -117,22 +124,15 @@ def test_hover_tilt_starts_the_insert_off_the_hole_axis_and_the_insert_turns_it_
     # A learner's fast descent onto the stool's hole arrives 3-5 degrees off its axis, where the
     # default data's inserts (aligned at the hover) never are, and it jams pressing on. The tilt is
     # executed by the reach, labelled (perturb_label="planned") as the aligned plan.
-    from torchrl_test.envs.task import VISION_AXIS_TURN
-
-    def insert_tilts(heuristic, episodes=3):
-        tilts, first = [], None
-        for k in range(episodes):
-            rows = EpisodeRunner("square_table", seed=11, heuristic=heuristic)(k)
-            first = rows if first is None else first
-            insert, reach = rows[rows["skill"] == Skill.INSERT], rows[rows["skill"] == Skill.REACH]
-            start = insert["observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)[0]
-            end = insert["next", "observation", "vision"][:, VISION_AXIS_TURN].norm(dim=-1)[-1]
+    def insert_tilts(heuristic):
+        tilts, episodes = [], _skill_axis_turns(heuristic, Skill.INSERT)
+        for rows, insert, start, end in episodes:
+            reach = rows[rows["skill"] == Skill.REACH]
             turned = float(insert["action"][:, 3:6].abs().max())
             relabeled = (float((reach["executed_action"] - reach["action"])[:, 3:6].abs().max())
                          if "executed_action" in rows.keys() else 0.0)
-            tilts.append((math.degrees(float(start)), math.degrees(float(end)), turned, relabeled,
-                          bool(rows["next", "success"][-1])))
-        return tilts, first
+            tilts.append((start, end, turned, relabeled, bool(rows["next", "success"][-1])))
+        return tilts, episodes[0][0]
 
     plain, plain_first = insert_tilts({})
     tilted, _ = insert_tilts({"hover_tilt": 0.1, "perturb_label": "planned"})

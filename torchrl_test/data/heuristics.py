@@ -298,7 +298,7 @@ class SkillFSM:
             if c.hover_tilt > 0:  # executed to a tilted hover, planned (the label) to the aligned one
                 tilt = self._direction_normal_to(axis) * self.rng.uniform(0.0, c.hover_tilt)
                 tilted = quat_mul(axis_angle_quat(tilt), leg_quat)
-                plan[2].miss = _Waypoint(hover, tilted, grip, 0.0015, True)
+                plan[2].miss = dataclasses.replace(plan[2], quat=tilted)
             return plan
         if self.skill == Skill.INSERT:
             self.attempts += 1

@@ -31,7 +31,8 @@ from torchrl_test.objectives import TESTLoss
 from torchrl_test.trainers import ContextWindows, WarmupCosine, make_offline_trainer, make_optimizer
 
 # The recipe's defaults (recipes/config/train_test.yaml).
-MODEL = dict(embed_dim=128, num_layers=3, num_heads=4, dropout=0.1, modality_dropout=0.1, ensemble_size=5)
+MODEL = dict(embed_dim=128, num_layers=3, num_heads=4, dropout=0.1, modality_dropout=0.1, ensemble_size=5,
+             skill_heads=True)
 CONTEXT, BATCH = 10, 64
 
 

@@ -4,12 +4,15 @@
 #   python -m recipes.train_test resume=true                      # continue from checkpoint.path
 #   python -m recipes.train_test model.modalities=[proprio,vision]   # the w/o-TEPO ablation
 #   torchrun --nproc_per_node=2 -m recipes.train_test             # DDP: 2 ranks, batch_size per rank
+# The run ends with ${policy.path}, a policy checkpoint for torchrl_test.evaluation.load_policy.
+# The reproduction's TEST (recipes/config/reproduce.yaml) is data.batch_size=32 model.embed_dim=64
+# model.num_layers=2 optim.lr=1e-3 optim.warmup_steps=100 train.num_batches=6000.
 seed: 0
 device: auto                 # auto | cpu | cuda
 dataset: synthetic           # a dataset directory (torchrl_test.data.load_dataset) or "synthetic"
 synthetic:
   num_episodes: 64
-run_dir: outputs/train_test  # logs and checkpoint go here
+run_dir: outputs/train_test  # logs and checkpoints go here
 
 data:
   context_length: 10         # H steps per window
@@ -18,6 +21,12 @@ data:
   relabel: null              # hindsight relabeling of every sampled window: null | future | final | uniform
                              #   (needs traj_key=segment: one relabeled goal per skill segment)
   relabel_ratio: 0.8         # fraction of the windows relabeled
+
+preprocess:                  # as the reproduction's train.* entries (evaluation.methods.preprocess_steps)
+  frame: hole                # observations and actions read in the hole's frame; or world
+  standardize_actions: true  # actions standardized per dimension
+  squash: {tip_offset: 0.005}                 # field: scale (m), squashed tanh(x / scale) before standardization
+  ignore: [tcp_pos, hole_pos, hole_from_tool]  # observation fields the model never reads (evaluation.methods.OBSERVATION_FIELDS)
 
 model:
   modalities: [proprio, vision, tactile]   # one token each per step, in this order
@@ -31,6 +40,7 @@ model:
   drop_modalities: []        # always masked (e.g. a failed sensor)
   ensemble_size: 5           # K TEPO heads
   covariance: diag           # diag | full
+  skill_heads: true          # each skill its own TEPO output layers
   distribution: normal       # normal | tanh_normal (diag only)
 
 loss:
@@ -62,7 +72,11 @@ logger:
   exp_name: train_test
   log_interval: 10           # batches
 
-checkpoint:
+policy:                      # what the run ends with: the deployable policy
+  path: ${run_dir}/policy.pt
+  target_quantile: 0.9       # target return R_0: this quantile of the dataset's episode returns
+
+checkpoint:                  # the trainer's state, for resume=true
   path: ${run_dir}/checkpoint.pt
   interval: 500              # batches (0: only at the end)
 resume: false
@@ -70,7 +84,10 @@ resume: false
 distributed:
   backend: auto              # under torchrun: auto (nccl on GPU, gloo on CPU) | gloo | nccl
 
-eval_interval: 0             # batches between evaluations (the evaluation issue plugs in here)
+eval:                        # rollouts of the policy being trained, logged under eval/ (rank 0)
+  interval: 0                # batches between evaluations (0: none)
+  furniture: square_table    # square_table | stool
+  episodes: 5                # the same seeded initial states at every evaluation
 
 hydra:
   run:

@@ -150,7 +150,7 @@ def test_bad_inputs(steps, tmp_path):
 
 
 def test_observations_are_standardized_with_the_dataset_statistics(steps, tmp_path):
-    from torchrl_test.evaluation.methods import ObservationNormalizer
+    from torchrl_test.evaluation.normalization import ObservationNormalizer
 
     path = train_method("bc_gsa", steps, tmp_path / "gsa.pt", num_batches=1, batch_size=4, model=TINY["bc_gsa"],
                         frame="world")
@@ -170,7 +170,7 @@ def test_standardized_actions_are_trained_on_and_turned_back_into_the_cells_unit
     from tensordict import TensorDict
     from tensordict.nn import TensorDictModule
 
-    from torchrl_test.evaluation.methods import ObservationNormalizer, action_stats
+    from torchrl_test.evaluation.normalization import ObservationNormalizer, action_stats
     from torchrl_test.transforms import to_hole_frame
 
     constant = steps.clone()
@@ -198,7 +198,7 @@ def test_standardized_actions_are_trained_on_and_turned_back_into_the_cells_unit
 
 
 def test_taxel_grids_are_standardized_per_channel(steps):
-    from torchrl_test.evaluation.methods import observation_stats
+    from torchrl_test.evaluation.normalization import observation_stats
 
     stats = observation_stats(steps, ["proprio", "tactile"])
     tactile = steps["observation", "tactile"]  # [N, pads, channels, rows, cols]
@@ -213,7 +213,7 @@ def test_features_the_data_holds_constant_enter_the_network_as_zero(steps):
     # The square table's holes are all upright: the x and y parts of their quaternions never move
     # in its data. Divided by a floor they would turn the stool's 8-degree tilt into dozens of
     # standard deviations; with an infinite scale they are 0 everywhere.
-    from torchrl_test.evaluation.methods import ObservationNormalizer, _Identity, observation_stats
+    from torchrl_test.evaluation.normalization import observation_stats, standardize
 
     steps = steps.clone()
     vision = steps["observation", "vision"]
@@ -223,14 +223,14 @@ def test_features_the_data_holds_constant_enter_the_network_as_zero(steps):
     assert torch.isinf(stats["scale"][11:14]).all() and torch.isfinite(stats["scale"][:11]).all()
     deployed = steps[:3].clone()
     deployed["observation", "vision"][:, 11:14] = torch.tensor([0.07, -0.05, 0.9])
-    z = ObservationNormalizer(_Identity(), {"vision": stats}).normalize(deployed)["observation", "vision"]
+    z = standardize(deployed, {"vision": stats})["observation", "vision"]
     assert torch.equal(z[:, 11:14], torch.zeros(3, 3))
     torch.testing.assert_close(z[:, :11], (deployed["observation", "vision"][:, :11] - stats["loc"][:11]) / stats["scale"][:11])
 
 
 def test_squashed_entries_are_resolved_near_zero_and_travel_in_the_checkpoint(steps, tmp_path):
     from torchrl_test.envs.task import VISION_TIP_OFFSET
-    from torchrl_test.evaluation.methods import DEFAULT_SQUASH, observation_stats
+    from torchrl_test.evaluation.normalization import DEFAULT_SQUASH, observation_stats
 
     stats = observation_stats(steps, ["vision"], squash=DEFAULT_SQUASH)["vision"]
     squash = stats["squash"]
@@ -257,7 +257,7 @@ def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
     # position would head there on the stool; by default they enter as 0, the offsets between
     # the parts as they are (the hole's offset to the tool too: it depends on the furniture's grasp).
     from torchrl_test.envs.task import PROPRIO_TCP_POS, VISION_HOLE_FROM_TOOL, VISION_HOLE_POS
-    from torchrl_test.evaluation.methods import DEFAULT_IGNORE, observation_stats
+    from torchrl_test.evaluation.normalization import DEFAULT_IGNORE, observation_stats
 
     stats = observation_stats(steps, ["proprio", "vision"], ignore=DEFAULT_IGNORE)
     assert torch.isinf(stats["proprio"]["scale"][PROPRIO_TCP_POS]).all()
@@ -267,7 +267,7 @@ def test_positions_in_the_cell_never_reach_the_network(steps, tmp_path):
         kept[field] = False
     plain = observation_stats(steps, ["vision"])["vision"]["scale"]
     assert torch.equal(stats["vision"]["scale"][kept], plain[kept]) and torch.isfinite(plain[VISION_HOLE_POS]).all()
-    from torchrl_test.evaluation.methods import OBSERVATION_FIELDS, ignored_entries
+    from torchrl_test.evaluation.normalization import OBSERVATION_FIELDS, ignored_entries
 
     assert ignored_entries(["tcp_pos", "hole_pos", "hole_from_tool"]) == DEFAULT_IGNORE
     assert ignored_entries(["hole_pos", "hole_from_tool"]) == {"vision": [VISION_HOLE_POS, OBSERVATION_FIELDS["hole_from_tool"][1]]}
@@ -292,7 +292,7 @@ def test_a_radial_squash_keeps_the_direction_and_travels_in_the_checkpoint(steps
     # Element by element, any far offset reads as a diagonal; squashed as one vector its length
     # saturates and its direction stays.
     from torchrl_test.envs.task import VISION_AXIS_TURN, VISION_TIP_OFFSET
-    from torchrl_test.evaluation.methods import observation_stats, squashed_entries
+    from torchrl_test.evaluation.normalization import observation_stats, squashed_entries
 
     radial = squashed_entries({"tip_offset": {"scale": 0.005, "mode": "radial"}, "axis_turn": 0.05})
     stats = observation_stats(steps, ["vision"], squash=radial)["vision"]
@@ -315,7 +315,7 @@ def test_a_radial_squash_keeps_the_direction_and_travels_in_the_checkpoint(steps
 
 
 def test_squash_refuses_bad_specifications(steps):
-    from torchrl_test.evaluation.methods import observation_stats
+    from torchrl_test.evaluation.normalization import observation_stats
 
     with pytest.raises(ValueError, match="squash scale must be > 0"):
         observation_stats(steps, ["vision"], squash={"vision": [(slice(0, 3), 0.0)]})
@@ -327,7 +327,7 @@ def test_squash_refuses_bad_specifications(steps):
 
 def test_squashed_entries_name_their_fields():
     from torchrl_test.envs.task import VISION_TIP_OFFSET
-    from torchrl_test.evaluation.methods import DEFAULT_SQUASH, squashed_entries
+    from torchrl_test.evaluation.normalization import DEFAULT_SQUASH, squashed_entries
 
     assert squashed_entries({"tip_offset": 0.005}) == DEFAULT_SQUASH == {"vision": [(VISION_TIP_OFFSET, 0.005)]}
     assert squashed_entries({"tip_offset": None}) == {}
@@ -345,7 +345,7 @@ def test_squashed_entries_name_their_fields():
 
 def test_observation_fields_are_disjoint_entries_of_the_layout():
     from torchrl_test.envs.task import PROPRIO_DIM, VISION_DIM
-    from torchrl_test.evaluation.methods import OBSERVATION_FIELDS
+    from torchrl_test.evaluation.normalization import OBSERVATION_FIELDS
 
     dims = {"proprio": PROPRIO_DIM, "vision": VISION_DIM}
     taken = {m: torch.zeros(d, dtype=torch.long) for m, d in dims.items()}

@@ -49,14 +49,34 @@ def test_recipe_ablation_without_tactile(tmp_path):
     assert "tactile" not in trainer.loss_module.actor_network.module[0].encoder.modalities
 
 
-def test_recipe_on_a_collected_dataset(tmp_path):
+def test_recipe_on_a_collected_dataset_ends_with_the_policy_it_trained(tmp_path):
     from torchrl_test.data import collect_dataset
+    from torchrl_test.evaluation import load_policy, make_eval_env
+    from torchrl_test.evaluation.methods import deployed_policy, policy_kwargs_of, read_checkpoint
 
     collect_dataset(tmp_path / "dataset", num_episodes=1, seed=0, progress=False)
-    trainer = train(config(tmp_path / "run", f"dataset={tmp_path / 'dataset'}", "train.num_batches=2"))
+    run = tmp_path / "run"
+    trainer = train(config(run, f"dataset={tmp_path / 'dataset'}", "train.num_batches=2", "eval.interval=2",
+                           "eval.episodes=1"))
     assert trainer.collector.batches_done == 2
-    rows = (tmp_path / "run" / "logs" / "train_test" / "scalars" / "loss_nll.csv").read_text().splitlines()
+    rows = (run / "logs" / "train_test" / "scalars" / "loss_nll.csv").read_text().splitlines()
     assert len(rows) == 2
+    assert len((run / "logs" / "train_test" / "scalars" / "eval" / "success.csv").read_text().splitlines()) == 1
+
+    ckpt = read_checkpoint(run / "policy.pt")
+    assert ckpt["method"] == "test" and ckpt["frame"] == "hole" and ckpt["action_stats"] is not None
+    assert ckpt["dataset_schema"] is not None and ckpt["train"]["num_batches"] == 2
+    assert "tcp_pos" not in ckpt["build"] and ckpt["build"]["skill_heads"] is True
+    # The loaded checkpoint acts as the trained model does behind the same preprocessing.
+    model = trainer.loss_module.actor_network.module[0].eval()
+    trained = deployed_policy(model.make_actor(), {k: ckpt[k] for k in ("observation_stats", "action_stats", "frame")},
+                              context_length=ckpt["context_length"], target_return=ckpt["target_return"],
+                              modalities=list(ckpt["layout"]), **policy_kwargs_of("test"))
+    env = make_eval_env("square_table", seed=0)
+    loaded = load_policy(run / "policy.pt", env=env)
+    td = env.reset()
+    torch.testing.assert_close(loaded(td.clone())["action"], trained(td.clone())["action"])
+    env.close()
 
 
 def test_recipe_relabels_its_windows_in_hindsight(tmp_path):

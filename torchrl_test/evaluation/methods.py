@@ -4,7 +4,9 @@
 (the TorchRL offline :class:`~torchrl.trainers.Trainer` of :mod:`torchrl_test.trainers`, context
 windows of :class:`~torchrl_test.trainers.ContextWindows`) and writes a checkpoint that
 :func:`load_policy` turns back into a :class:`~torchrl_test.evaluation.HierarchicalPolicy`
-(loaded with ``weights_only=True``; another observation layout than the env's is refused).
+(loaded with ``weights_only=True``; another observation layout than the env's is refused). Its
+two halves serve any other training loop (``recipes/train_test.py``): :func:`preprocess_steps`
+gives the steps a method trains on, :func:`write_policy_checkpoint` writes what it learned.
 
 - ``test``: TEST (STM + TEPO heads on the tactile skill transformer), STM switching;
 - ``test_wo_tepo``: the same without the tactile modality (skill structure kept);
@@ -33,21 +35,17 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test._atomic import write_atomically
-from torchrl_test.envs.task import (
-    PROPRIO_TCP_POS,
-    PROPRIO_TCP_QUAT,
-    VISION_AXIS_TURN,
-    VISION_HOLE_FROM_TOOL,
-    VISION_HOLE_POS,
-    VISION_HOLE_QUAT,
-    VISION_LEG_FROM_TOOL,
-    VISION_LEG_QUAT,
-    VISION_TIP_IN_HOLE,
-    VISION_TIP_OFFSET,
+from torchrl_test.evaluation.normalization import (
+    DEFAULT_IGNORE,
+    DEFAULT_SQUASH,
+    ObservationNormalizer,
+    action_stats,
+    observation_stats,
+    standardize,
 )
 from torchrl_test.evaluation.policy import HierarchicalPolicy
 from torchrl_test.modules import TESTModel
@@ -57,11 +55,9 @@ from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, WeightAveragingHook, make_offline_trainer
 from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
 
-__all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "ObservationNormalizer",
-           "check_method", "observation_stats", "DEFAULT_SQUASH", "DEFAULT_SQUASH_FIELDS", "DEFAULT_IGNORE",
-           "DEFAULT_IGNORE_FIELDS", "OBSERVATION_FIELDS", "SQUASH_MODES", "ignored_entries", "squashed_entries",
-           "action_stats", "check_layout", "env_layout", "load_policy", "read_checkpoint", "target_return_of",
-           "train_method"]
+__all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "check_layout", "check_method",
+           "deployed_policy", "env_layout", "load_policy", "policy_kwargs_of", "preprocess_steps", "read_checkpoint",
+           "target_return_of", "train_method", "write_policy_checkpoint"]
 
 #: method -> label in the paper's tables, in the tables' row order.
 METHODS = {
@@ -80,272 +76,6 @@ _TEST_DEFAULTS = dict(embed_dim=64, num_layers=2, num_heads=4, dropout=0.1, ense
 
 class LayoutError(ValueError):
     """A checkpoint's observation layout differs from the env's."""
-
-
-#: Feature rank -> the feature dimension that holds channels: images (C, H, W) and taxel grids
-#: (pads, C, rows, cols) are standardized per channel, vectors per element.
-_CHANNEL_DIM = {3: 0, 4: 1}
-
-
-#: Per-element squashing ``tanh(x / scale)`` applied before standardization, by modality:
-#: ``{modality: [(slice of the feature vector, scale), ...]}``. The tracked tip's offset to the hole
-#: spans decimetres during a pick and must be resolved to a millimetre at the end of a reach;
-#: standardized by its spread, a millimetre is a hundredth of a unit. Squashed at 5 mm it is
-#: linear near the hole and saturates far from it (beyond about 15 mm the tip's position in the
-#: hole's frame, ``tip_in_hole``, read unsquashed, still says how far).
-#: Probes: 20 square-table episodes, seed 0: 16 past reach at 1 cm against 6 unsquashed; TEST,
-#: 3 seeds x 50 states, reach-miss data: 5 mm assembled 123 square tables of 150 against 94 at
-#: 1 cm, and 11 stools against 20 (docs/heuristics.rst, "Missed descents").
-#: :func:`squashed_entries` builds it from field names (the reproduction's ``train.squash``).
-DEFAULT_SQUASH_FIELDS = {"tip_offset": 0.005}
-
-#: How :func:`squashed_entries` squashes a field: element by element, or as one vector.
-SQUASH_MODES = ("element", "radial")
-
-#: Named observation fields, ``name: (modality, slice)``, that :func:`ignored_entries` (and the
-#: reproduction's ``train.ignore``) can keep from the learned methods and :func:`squashed_entries`
-#: (``train.squash``) can squash.
-OBSERVATION_FIELDS = {
-    "tcp_pos": ("proprio", PROPRIO_TCP_POS),
-    "tcp_quat": ("proprio", PROPRIO_TCP_QUAT),
-    "hole_pos": ("vision", VISION_HOLE_POS),
-    "hole_quat": ("vision", VISION_HOLE_QUAT),
-    "hole_from_tool": ("vision", VISION_HOLE_FROM_TOOL),
-    "leg_from_tool": ("vision", VISION_LEG_FROM_TOOL),
-    "leg_quat": ("vision", VISION_LEG_QUAT),
-    "tip_in_hole": ("vision", VISION_TIP_IN_HOLE),
-    "axis_turn": ("vision", VISION_AXIS_TURN),
-    "tip_offset": ("vision", VISION_TIP_OFFSET),
-}
-
-
-def _field(name: str, option: str) -> tuple:
-    if name not in OBSERVATION_FIELDS:
-        raise ValueError(f"unknown observation field {name!r} to {option}; known: {sorted(OBSERVATION_FIELDS)}")
-    return OBSERVATION_FIELDS[name]
-
-
-def squashed_entries(scales: Mapping) -> dict:
-    """The ``squash`` mapping of :func:`observation_stats` (``{modality: [(slice, scale[, mode]), ...]}``)
-    for ``{field: scale}`` over the fields of :data:`OBSERVATION_FIELDS` (scales in the field's
-    units; a scale of None leaves its field unsquashed). ``{field: {"scale": s, "mode": "radial"}}``
-    squashes the field as one vector, ``x tanh(|x| / s) / |x|``: its length saturates, its
-    direction stays (element by element, ``tanh(x / s)``, a far offset reads as a diagonal).
-
-    Examples:
-        >>> squashed_entries({"tip_offset": 0.005})
-        {'vision': [(slice(25, 28, None), 0.005)]}
-        >>> squashed_entries({"tip_offset": {"scale": 0.005, "mode": "radial"}})
-        {'vision': [(slice(25, 28, None), 0.005, 'radial')]}
-    """
-    squash: dict = {}
-    for name, scale in scales.items():
-        modality, index = _field(name, "squash")
-        mode = "element"
-        if isinstance(scale, Mapping):
-            unknown = set(scale) - {"scale", "mode"}
-            if unknown or "scale" not in scale:
-                raise ValueError(f"squash of {name!r} takes a scale or {{scale, mode}}, got {dict(scale)!r}")
-            scale, mode = scale["scale"], scale.get("mode", "element")
-            if mode not in SQUASH_MODES:
-                raise ValueError(f"squash mode of {name!r} must be one of {SQUASH_MODES}, got {mode!r}")
-        if scale is None:
-            continue
-        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0:
-            raise ValueError(f"squash scale of {name!r} must be a number > 0, got {scale!r}")
-        squash.setdefault(modality, []).append((index, float(scale)) if mode == "element" else (index, float(scale), mode))
-    return squash
-
-
-DEFAULT_SQUASH = squashed_entries(DEFAULT_SQUASH_FIELDS)
-
-
-def ignored_entries(names) -> dict:
-    """The ``ignore`` mapping of :func:`observation_stats` (``{modality: [slice, ...]}``) for the
-    fields ``names`` of :data:`OBSERVATION_FIELDS`.
-
-    Examples:
-        >>> ignored_entries(["tcp_pos", "hole_pos"])
-        {'proprio': [slice(0, 3, None)], 'vision': [slice(7, 10, None)]}
-    """
-    ignore: dict = {}
-    for name in names:
-        modality, index = _field(name, "ignore")
-        ignore.setdefault(modality, []).append(index)
-    return ignore
-
-
-#: Observation entries the learned methods never read, by modality: ``{modality: [slice, ...]}``.
-#: They enter the network as 0, like a feature the data holds constant (:func:`observation_stats`).
-#: The tool's and the hole's positions in the cell: every reach in the data goes to where the
-#: square table's holes stand, and a policy that reads where it is rather than how far it has to
-#: go heads there on the stool too (its holes sit 5 cm farther from the leg's rack). The hole's
-#: offset to the tool: it places the held tip only through the grasp, which differs per furniture
-#: (the stool's slanted bars hold the tip 15 mm beside the tool's axis, the square table's 1 mm),
-#: and a policy that aligns the tool stops beside the stool's hole (the tip's offset stays read).
-DEFAULT_IGNORE_FIELDS = ("tcp_pos", "hole_pos", "hole_from_tool")
-DEFAULT_IGNORE = ignored_entries(DEFAULT_IGNORE_FIELDS)
-
-
-def _squash_scales(x: torch.Tensor, spec) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """The per-element scale vector of ``spec`` for features ``x`` (0: not squashed) and the
-    per-element radial group (0: squashed element by element; ``k > 0``: the ``k``-th radial
-    entry of ``spec``), or None."""
-    if not spec:
-        return None
-    if x.ndim != 2:
-        raise ValueError(f"squash applies to vector observations, got per-step shape {tuple(x.shape[1:])}")
-    scales, groups = torch.zeros(x.shape[-1]), torch.zeros(x.shape[-1])
-    for entry in spec:
-        index, scale, mode = (*entry, "element") if len(entry) == 2 else entry
-        if not float(scale) > 0:
-            raise ValueError(f"squash scale must be > 0, got {scale!r}")
-        if mode not in SQUASH_MODES:
-            raise ValueError(f"squash mode must be one of {SQUASH_MODES}, got {mode!r}")
-        scales[index] = float(scale)
-        groups[index] = float(groups.max() + 1) if mode == "radial" else 0.0
-    return scales, groups
-
-
-def _apply_squash(x: torch.Tensor, scales: torch.Tensor, groups: torch.Tensor | None = None) -> torch.Tensor:
-    on = scales > 0 if groups is None else (scales > 0) & (groups == 0)  # radial groups: below
-    out = torch.where(on, torch.tanh(x / torch.where(on, scales, 1.0)), x)
-    if groups is None:
-        return out
-    for g in groups.unique():
-        if g > 0:
-            index = groups == g
-            part, scale = x[..., index], scales[index][0]
-            norm = part.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            out[..., index] = part * (torch.tanh(norm / scale) / norm)
-    return out
-
-
-def observation_stats(steps: TensorDictBase, modalities, observation_key: str = "observation", *,
-                      squash: Mapping | None = None, ignore: Mapping | None = None, min_std: float = 1e-3) -> dict:
-    """Mean and standard deviation of each modality over flat ``[N]`` steps.
-
-    Vectors get per-element statistics. Images and taxel grids get per-channel ones, broadcast
-    over the other feature dimensions: a taxel that is almost always untouched would otherwise get
-    a tiny scale, and its rare contacts would enter the network at dozens of standard deviations.
-    A feature that the data holds (nearly) constant, spread under ``min_std``, gets an infinite
-    scale: it enters the network as 0 wherever it is deployed. It taught the network nothing, and
-    divided by its tiny spread any change of it on another furniture (the square table's holes
-    are all upright, the stool's tilted: their quaternions' x and y parts) would enter at dozens
-    of standard deviations. ``squash`` (see :data:`DEFAULT_SQUASH`) adds a per-element
-    ``"squash"`` scale to a modality's statistics (and a ``"squash_group"`` per element when an
-    entry is squashed radially, :func:`squashed_entries`); its statistics are those of the squashed
-    features.
-    ``ignore`` (see :data:`DEFAULT_IGNORE`) gives the vector entries that get an infinite scale too.
-    """
-    squash, ignore = dict(squash or {}), dict(ignore or {})
-    for name, spec in (("squash", squash), ("ignore", ignore)):
-        unknown = set(spec) - set(modalities)
-        if unknown:
-            raise ValueError(f"{name} names modalities {sorted(unknown)} that are not among {list(modalities)}")
-    stats = {}
-    for m in modalities:
-        x = steps.get((observation_key, m)).float()
-        squashing = _squash_scales(x, squash.get(m))
-        if squashing is not None:
-            x = _apply_squash(x, *squashing)
-        rank = x.ndim - 1
-        if rank in _CHANNEL_DIM:
-            keep = 1 + _CHANNEL_DIM[rank]
-            dims = [d for d in range(x.ndim) if d != keep]
-            loc, scale = x.mean(dims, keepdim=True)[0], x.std(dims, keepdim=True)[0]
-        else:
-            loc, scale = x.mean(0), x.std(0)
-        scale = torch.where(scale < min_std, torch.inf, scale)
-        for index in ignore.get(m, ()):
-            if rank != 1:
-                raise ValueError(f"ignore applies to vector observations; {m!r} has per-step shape {tuple(x.shape[1:])}")
-            scale[index] = torch.inf
-        stats[m] = {"loc": loc, "scale": scale}
-        if squashing is not None:
-            stats[m]["squash"] = squashing[0]
-            if squashing[1].any():
-                stats[m]["squash_group"] = squashing[1]
-    return stats
-
-
-def action_stats(steps: TensorDictBase, action_key: NestedKey = "action", *, min_std: float = 1e-3) -> dict:
-    """Per-dimension mean and standard deviation of the actions of flat ``[N]`` steps (a dimension
-    the data holds nearly constant keeps scale 1: a policy must still act on it).
-
-    Standardized actions give every dimension the same weight in a beta-NLL loss, whose per-
-    dimension weight is the predicted spread: in raw units the tool's tilts (spread 0.019-0.024,
-    under 2 degrees) weigh a third to a seventh of its moves (0.07-0.15).
-    """
-    a = steps.get(action_key).float()
-    a = a.reshape(-1, a.shape[-1])
-    loc, scale = a.mean(0), a.std(0)
-    return {"loc": loc, "scale": torch.where(scale < min_std, torch.ones_like(scale), scale)}
-
-
-class ObservationNormalizer(TensorDictModuleBase):
-    """Standardizes the ``("observation", m)`` entries with dataset statistics, then calls ``actor``.
-
-    Every learned method trains on standardized observations (as Decision Transformer and
-    robomimic do: raw positions in metres differ by millimetres); the statistics travel in the
-    checkpoint and this wrapper applies them at deployment. Entries with a ``"squash"`` scale in
-    their statistics (:func:`observation_stats`) are squashed first. With ``action_stats``
-    (:func:`action_stats`) it also standardizes the input's ``action_key`` (a context window's
-    past actions) and turns the action the actor writes back into the cell's units. The input
-    is not modified.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from tensordict.nn import TensorDictModule
-        >>> actor = TensorDictModule(lambda x: x * 1, in_keys=[("observation", "proprio")], out_keys=["y"])
-        >>> norm = ObservationNormalizer(actor, {"proprio": {"loc": torch.ones(2), "scale": 2 * torch.ones(2)}})
-        >>> norm(TensorDict({("observation", "proprio"): torch.full((1, 2), 3.0)}, [1]))["y"].tolist()
-        [[1.0, 1.0]]
-    """
-
-    def __init__(self, actor: TensorDictModuleBase, stats: Mapping, observation_key: str = "observation", *,
-                 action_stats: Mapping | None = None, action_key: NestedKey = "action") -> None:
-        super().__init__()
-        self.actor = actor
-        self.observation_key, self.action_key = observation_key, action_key
-        self.standardize_actions = action_stats is not None
-        if self.standardize_actions:
-            self.register_buffer("_action_loc", torch.as_tensor(action_stats["loc"]).float())
-            self.register_buffer("_action_scale", torch.as_tensor(action_stats["scale"]).float())
-        self.modalities = list(stats)
-        self._squashed = [m for m in self.modalities if stats[m].get("squash") is not None]
-        for m in self.modalities:
-            self.register_buffer(f"_loc_{m}", torch.as_tensor(stats[m]["loc"]).float())
-            self.register_buffer(f"_scale_{m}", torch.as_tensor(stats[m]["scale"]).float())
-        for m in self._squashed:
-            self.register_buffer(f"_squash_{m}", torch.as_tensor(stats[m]["squash"]).float())
-            if stats[m].get("squash_group") is not None:
-                self.register_buffer(f"_squash_group_{m}", torch.as_tensor(stats[m]["squash_group"]).float())
-        self.in_keys = list(actor.in_keys)
-        self.out_keys = list(actor.out_keys)
-
-    def normalize(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """A shallow copy of ``tensordict`` with standardized observation entries."""
-        td = tensordict.copy()
-        for m in self.modalities:
-            key = (self.observation_key, m)
-            x = td.get(key, None)
-            if x is not None:
-                x = x.float()
-                if m in self._squashed:
-                    x = _apply_squash(x, getattr(self, f"_squash_{m}"), getattr(self, f"_squash_group_{m}", None))
-                td.set(key, (x - getattr(self, f"_loc_{m}")) / getattr(self, f"_scale_{m}"))
-        action = td.get(self.action_key, None) if self.standardize_actions else None
-        if action is not None:
-            td.set(self.action_key, (action.float() - self._action_loc) / self._action_scale)
-        return td
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = self.actor(self.normalize(tensordict))
-        if self.standardize_actions:
-            out.set(self.action_key, out.get(self.action_key) * self._action_scale + self._action_loc)
-        return out
 
 
 def check_method(method: str) -> str:
@@ -371,21 +101,31 @@ def _modalities(method: str, model: Mapping) -> list[str]:
     return modalities
 
 
+def policy_kwargs_of(method: str) -> dict:
+    """The :class:`HierarchicalPolicy` arguments ``method`` deploys with: the TEST variants with a
+    skill transition model switch skills by it and condition their policy on the skill; the others
+    follow the skill chain unconditioned."""
+    if check_method(method) in ("test", "test_wo_tepo"):
+        return dict(skill_source="stm", condition_on_skill=True)
+    return dict(skill_source="chain", condition_on_skill=False)
+
+
 def _build(method: str, example: TensorDictBase, build: Mapping, context_length: int, seed: int, beta: float = 0.0):
-    """(network, actor for the loss, loss, policy keyword arguments) of a learned method.
+    """(network, actor for the loss, loss) of a learned method.
 
     ``beta`` is the beta-NLL weight of the methods with a diagonal Gaussian policy (the TEST
-    variants and BC+GSA); LSTM+GMM keeps its mixture's plain likelihood.
+    variants and BC+GSA); LSTM+GMM keeps its mixture's plain likelihood. A TEST build may name the
+    actor's ``distribution`` (:meth:`~torchrl_test.modules.TESTModel.make_actor`; default normal).
     """
     kwargs = dict(build)
     modalities = kwargs.pop("modalities")
     if method.startswith("test"):
         kwargs = {**_TEST_DEFAULTS, **kwargs}
+        distribution = kwargs.pop("distribution", "normal")
         net = TESTModel.from_example(example, modalities=modalities, context_length=context_length, seed=seed, **kwargs)
-        no_stm = method == "test_wo_stm"
-        loss = TESTLoss(net.make_actor(ensemble=True), stm_coef=0.0 if no_stm else 1.0, beta=beta)
-        policy_kwargs = dict(skill_source="chain" if no_stm else "stm", condition_on_skill=not no_stm)
-        return net, net.make_actor(), loss, policy_kwargs
+        loss = TESTLoss(net.make_actor(distribution, ensemble=True), stm_coef=0.0 if method == "test_wo_stm" else 1.0,
+                        beta=beta)
+        return net, net.make_actor(distribution), loss
     if method == "lstm_gmm":
         net = LSTMGMMNet.from_example(example, modalities=modalities, seed=seed, **kwargs)
     elif method == "bc_gsa":
@@ -393,8 +133,85 @@ def _build(method: str, example: TensorDictBase, build: Mapping, context_length:
     else:
         raise ValueError(f"method {method!r} is not trained (learned methods: {list(LEARNED_METHODS)})")
     actor = net.make_actor()
-    loss = BCLoss(actor, beta=beta if method == "bc_gsa" else 0.0)
-    return net, actor, loss, dict(skill_source="chain", condition_on_skill=False)
+    return net, actor, BCLoss(actor, beta=beta if method == "bc_gsa" else 0.0)
+
+
+def preprocess_steps(method: str, steps: TensorDictBase, modalities, *, frame: str = "hole",
+                     squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
+                     standardize_actions: bool = True) -> tuple[TensorDictBase, dict]:
+    """The flat ``[N]`` steps ``method`` trains on, and the preprocessing its policy checkpoint records.
+
+    ``test_wo_stm``'s skill labels are zeroed (no skill information reaches its network or loss);
+    with ``frame="hole"`` observations and actions are read in the hole's frame
+    (:func:`~torchrl_test.transforms.to_hole_frame`); the ``modalities`` are squashed and
+    standardized (:func:`observation_stats`; ``squash`` and ``ignore`` entries of other modalities
+    are skipped) and, with ``standardize_actions``, the actions too (:func:`action_stats`). The
+    preprocessing, ``{"frame", "observation_stats", "action_stats"}``, goes to
+    :func:`write_policy_checkpoint`; :func:`load_policy` applies it at deployment. ``steps`` is
+    not modified.
+
+    Examples:
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> steps, preprocessing = preprocess_steps("test", synthetic_trajectories(2, seed=0), ["proprio", "vision"])
+        >>> sorted(preprocessing), sorted(preprocessing["observation_stats"])
+        (['action_stats', 'frame', 'observation_stats'], ['proprio', 'vision'])
+        >>> round(float(steps["action"][:, 0].std()), 3)
+        1.0
+    """
+    check_method(method)
+    check_frame(frame)
+    if steps.batch_dims != 1:
+        raise ValueError(f"{method} trains on flat [N] steps, got batch size {tuple(steps.batch_size)}")
+    modalities = list(modalities)
+    if method == "test_wo_stm":
+        steps = steps.clone(False)
+        steps.set("skill", torch.zeros_like(steps.get("skill")))
+        steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
+    if frame == "hole":
+        steps = to_hole_frame(steps)
+    squash, ignore = ({m: v for m, v in (spec or {}).items() if m in modalities} for spec in (squash, ignore))
+    stats = observation_stats(steps, modalities, squash=squash, ignore=ignore)
+    actions = action_stats(steps) if standardize_actions else None
+    steps = standardize(steps, stats, actions)
+    return steps, {"frame": frame, "observation_stats": stats, "action_stats": actions}
+
+
+def write_policy_checkpoint(path: str | Path, method: str, net: torch.nn.Module, steps: TensorDictBase, *,
+                            preprocessing: Mapping, build: Mapping, context_length: int, seed: int,
+                            target_quantile: float = 0.9, train: Mapping | None = None,
+                            dataset_schema: int | None = None) -> Path:
+    """Write ``net`` (built from ``build``, trained on ``steps`` from :func:`preprocess_steps`) as the
+    policy checkpoint :func:`load_policy` reads; atomically, so an interrupted write leaves no file.
+
+    ``build`` holds the network's keyword arguments and ``modalities``, as :func:`train_method`
+    takes them (``model``): :func:`load_policy` rebuilds the network from it, so it must name every
+    argument the network was built with. The target return is the ``target_quantile`` of the
+    steps' episode returns; ``train`` is recorded as it is (run length, losses, timing);
+    ``dataset_schema`` lets :func:`load_policy` refuse the checkpoint once the cell's observations
+    mean something else. Returns ``path``.
+    """
+    build = {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in build.items()}
+    checkpoint = {
+        "format": POLICY_CHECKPOINT_FORMAT,
+        "version": 1,
+        "method": check_method(method),
+        "seed": int(seed),
+        "layout": {m: list(s) for m, s in observation_shapes(steps[:2], build["modalities"]).items()},
+        "build": build,
+        "context_length": int(context_length),
+        "target_return": target_return_of(steps, target_quantile),
+        "policy": policy_kwargs_of(method),
+        "train": dict(train or {}),
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "observation_stats": preprocessing["observation_stats"],
+        "dataset_schema": dataset_schema,
+        "frame": preprocessing["frame"],
+        "action_stats": preprocessing["action_stats"],
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(path, lambda tmp: torch.save(checkpoint, tmp))
+    return path
 
 
 def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: int = 0, num_batches: int = 1000,
@@ -426,24 +243,12 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     length (:class:`~torchrl_test.trainers.ContextWindows`). Same ``seed``, same weights and
     batches. Returns ``path``.
     """
-    check_method(method)
-    check_frame(frame)
-    if steps.batch_dims != 1:
-        raise ValueError(f"train_method needs flat [N] steps, got batch size {tuple(steps.batch_size)}")
     model = dict(model or {})
     build = {**model, "modalities": _modalities(method, model)}
-    if method == "test_wo_stm":  # no skill information reaches the network or its loss
-        steps = steps.clone(False)
-        steps.set("skill", torch.zeros_like(steps.get("skill")))
-        steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
-    if frame == "hole":
-        steps = to_hole_frame(steps)
-    squash, ignore = ({m: v for m, v in (spec or {}).items() if m in build["modalities"]} for spec in (squash, ignore))
-    stats = observation_stats(steps, build["modalities"], squash=squash, ignore=ignore)
-    actions = action_stats(steps) if standardize_actions else None
-    steps = ObservationNormalizer(_Identity(), stats, action_stats=actions).normalize(steps)
+    steps, preprocessing = preprocess_steps(method, steps, build["modalities"], frame=frame, squash=squash,
+                                            ignore=ignore, standardize_actions=standardize_actions)
     torch.manual_seed(seed)
-    net, _, loss, policy_kwargs = _build(method, steps[:2], build, context_length, seed, beta)
+    net, _, loss = _build(method, steps[:2], build, context_length, seed, beta)
     if isinstance(net, GSAPolicyNet):
         net.fit_abstraction(steps, seed=seed)
     windows = ContextWindows(steps, context_length, batch_size, history_dropout=history_dropout)
@@ -461,37 +266,11 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     with torch.no_grad():
         probe = windows.sample(min(256, len(windows)))
         final = {k: float(v) for k, v in loss(probe).items() if v.numel() == 1}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    checkpoint = {
-        "format": POLICY_CHECKPOINT_FORMAT,
-        "version": 1,
-        "method": method,
-        "seed": int(seed),
-        "layout": {m: list(s) for m, s in observation_shapes(steps[:2], build["modalities"]).items()},
-        "build": {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in build.items()},
-        "context_length": int(context_length),
-        "target_return": target_return_of(steps, target_quantile),
-        "policy": policy_kwargs,
-        "train": {"num_batches": int(num_batches), "batch_size": int(batch_size), "beta": float(beta),
-                  "ema_decay": ema_decay, "history_dropout": float(history_dropout), "seconds": seconds,
-                  "final": final},
-        "state_dict": net.state_dict(),
-        "observation_stats": stats,
-        "dataset_schema": dataset_schema,
-        "frame": frame,
-        "action_stats": actions,
-    }
-    write_atomically(path, lambda tmp: torch.save(checkpoint, tmp))
-    return path
-
-
-class _Identity(TensorDictModuleBase):
-    in_keys: list = []
-    out_keys: list = []
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict
+    train = {"num_batches": int(num_batches), "batch_size": int(batch_size), "beta": float(beta),
+             "ema_decay": ema_decay, "history_dropout": float(history_dropout), "seconds": seconds, "final": final}
+    return write_policy_checkpoint(path, method, net, steps, preprocessing=preprocessing, build=build,
+                                   context_length=context_length, seed=seed, target_quantile=target_quantile,
+                                   train=train, dataset_schema=dataset_schema)
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -546,16 +325,29 @@ def load_policy(path: str | Path, *, env=None, target_return: float | None = Non
     from torchrl_test.envs.task import ACTION_DIM
 
     example = TensorDict({**example_fields, "action": torch.zeros(2, ACTION_DIM)}, batch_size=[2])
-    net, actor, _, policy_kwargs = _build(ckpt["method"], example, ckpt["build"], ckpt["context_length"], ckpt["seed"])
+    net, actor, _ = _build(ckpt["method"], example, ckpt["build"], ckpt["context_length"], ckpt["seed"])
     net.load_state_dict(ckpt["state_dict"])
     net.eval()
     ret = ckpt["target_return"] if target_return is None else float(target_return)
-    if not math.isfinite(ret):
-        raise ValueError(f"target return {ret} is not finite")
-    keys = [("observation", m) for m in ckpt["layout"]]
-    if ckpt.get("observation_stats") or ckpt.get("action_stats"):
-        actor = ObservationNormalizer(actor, ckpt.get("observation_stats") or {}, action_stats=ckpt.get("action_stats"))
-    if check_frame(ckpt.get("frame", "world")) == "hole":  # checkpoints before the option: world
+    preprocessing = {k: ckpt.get(k) for k in ("observation_stats", "action_stats")}
+    preprocessing["frame"] = ckpt.get("frame", "world")  # checkpoints before the option: world
+    return deployed_policy(actor, preprocessing, context_length=ckpt["context_length"], target_return=ret,
+                           modalities=list(ckpt["layout"]), record_keys=record_keys, **ckpt["policy"])
+
+
+def deployed_policy(actor: TensorDictModuleBase, preprocessing: Mapping, *, context_length: int, target_return: float,
+                    modalities, record_keys=(), **policy_kwargs) -> HierarchicalPolicy:
+    """The :class:`HierarchicalPolicy` over ``actor``, a network trained on steps of
+    :func:`preprocess_steps` with this ``preprocessing``: it reads the cell's world-frame, raw
+    observations and writes the cell's actions. ``policy_kwargs``: :func:`policy_kwargs_of`.
+    """
+    if not math.isfinite(target_return):
+        raise ValueError(f"target return {target_return} is not finite")
+    if preprocessing.get("observation_stats") or preprocessing.get("action_stats"):
+        actor = ObservationNormalizer(actor, preprocessing.get("observation_stats") or {},
+                                      action_stats=preprocessing.get("action_stats"))
+    if check_frame(preprocessing["frame"]) == "hole":
         actor = HoleFrameActor(actor)
-    return HierarchicalPolicy(actor, context_length=ckpt["context_length"], target_return=ret, observation_keys=keys,
-                              record_keys=record_keys, **ckpt["policy"])
+    return HierarchicalPolicy(actor, context_length=context_length, target_return=float(target_return),
+                              observation_keys=[("observation", m) for m in modalities], record_keys=record_keys,
+                              **policy_kwargs)

@@ -43,15 +43,17 @@ from torchrl_test.evaluation.harness import (
     initial_state_list,
 )
 from torchrl_test.evaluation.methods import (
-    DEFAULT_IGNORE_FIELDS,
-    DEFAULT_SQUASH_FIELDS,
     LEARNED_METHODS,
     METHODS,
     check_method,
-    ignored_entries,
     load_policy,
-    squashed_entries,
     train_method,
+)
+from torchrl_test.evaluation.normalization import (
+    DEFAULT_IGNORE_FIELDS,
+    DEFAULT_SQUASH_FIELDS,
+    ignored_entries,
+    squashed_entries,
 )
 from torchrl_test.evaluation.report import (
     barplot_steps_per_skill,

@@ -14,6 +14,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_test.data import ContextWindowSampler
 from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.evaluation import read_checkpoint
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.trainers import ContextWindows, load_checkpoint, make_offline_trainer
@@ -202,5 +203,6 @@ def test_torchrun_recipe_trains_and_resumes(tmp_path):
         assert done.returncode == 0, done.stderr[-3000:]
     payload = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert [r["collector"]["batches_done"] for r in payload["ranks"]] == [3, 3]
+    assert read_checkpoint(tmp_path / "policy.pt")["train"]["world_size"] == 2  # rank 0 writes the policy
     rows = (tmp_path / "logs" / "train_test" / "scalars" / "loss_nll.csv").read_text().splitlines()
     assert len(rows) == 3  # rank 0 alone logs: one row per batch

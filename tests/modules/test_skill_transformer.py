@@ -252,6 +252,30 @@ def test_skill_heads_give_each_skill_its_own_output_layer(batch):
     assert shared.tepo.module.layer2.weight.shape[0] == 3  # one output layer (per member) for all skills
 
 
+def test_skill_heads_gradients_are_the_same_on_every_run_on_several_threads():
+    # Indexing the output layers by skill scatters their gradient with atomic adds on several CPU
+    # threads, in another order on each run: the same seed gave other weights.
+    from torchrl_test.modules.heads import EnsembleGaussianHead
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(2, threads))
+    try:
+        head = EnsembleGaussianHead(16, 7, 5, ensemble_size=5, skill_heads=True)
+        hidden = torch.randn(64, 10, 16, generator=torch.Generator().manual_seed(0))
+        skill = torch.arange(640).reshape(64, 10) % 5
+
+        def gradient():
+            head.zero_grad()
+            loc, scale = head(hidden, skill)[:2]
+            (loc.square().sum() + scale.sum()).backward()
+            return [p.grad.clone() for p in head.parameters()]
+
+        first = gradient()
+        assert all(all(map(torch.equal, first, gradient())) for _ in range(5))
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_unbatched_window_and_plain_backbone(model, batch):
     out = model(batch[2].copy())  # a single [H] window
     torch.testing.assert_close(out["loc"], model(batch.copy())["loc"][2], atol=1e-5, rtol=1e-5)

@@ -150,9 +150,12 @@ class EnsembleGaussianHead(nn.Module):
             x = torch.cat([hidden, self.skill_embedding(skill.long())], dim=-1)
         y = F.gelu(self.layer1(x)).unflatten(-1, (self.ensemble_size, -1))
         if self.skill_heads:  # each sample through its skill's K output layers
-            k = self.ensemble_size
-            weight = self.layer2.weight.unflatten(0, (self.num_skills, k))[skill.long()]
-            bias = self.layer2.bias.unflatten(0, (self.num_skills, k))[skill.long()]
+            # index_select, not indexing: its backward sums in a fixed order (indexing's
+            # accumulating scatter does not on several CPU threads: the same seed, other weights).
+            k, index = self.ensemble_size, skill.long()
+            weight = self.layer2.weight.unflatten(0, (self.num_skills, k)).index_select(0, index.reshape(-1))
+            bias = self.layer2.bias.unflatten(0, (self.num_skills, k)).index_select(0, index.reshape(-1))
+            weight, bias = weight.reshape(*index.shape, *weight.shape[1:]), bias.reshape(*index.shape, *bias.shape[1:])
             y = torch.einsum("...ki,...kio->...ko", y, weight) + bias
         else:
             y = self.layer2(y)

@@ -33,14 +33,15 @@ _METRICS = (("AR", "{:.2f}"), ("ASR", "{:.2f}"), ("AS", "{:.1f}"))
 
 
 def table1_rows(episodes: Mapping[tuple[str, str], Sequence[Mapping]], references: Mapping[str, float],
-                furniture: Sequence[str] = ("square_table", "stool")) -> list[dict]:
+                furniture: Sequence[str] = ("square_table", "stool"), labels: Mapping[str, str] = METHODS) -> list[dict]:
     """One row per method (paper order) with mean and CI of AR, ASR, AS per furniture.
 
     ``episodes[(method, furniture)]`` holds per-episode metrics; ``references[furniture]`` the
-    heuristic's mean return on the same initial states.
+    heuristic's mean return on the same initial states; ``labels`` (default :data:`METHODS`) names
+    the rows' keys, in the rows' order.
     """
     rows = []
-    for method, label in METHODS.items():
+    for method, label in labels.items():
         if not any((method, f) in episodes for f in furniture):
             continue
         row = {"method": label, "key": method}

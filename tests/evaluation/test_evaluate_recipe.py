@@ -1,0 +1,57 @@
+"""recipes/evaluate.py: checkpoints and the heuristic on the same states, Table 1's layout, resumed."""
+
+import json
+import pathlib
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+import recipes.evaluate as evaluate_recipe
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.evaluation import train_method
+
+CONFIG_DIR = str(pathlib.Path(__file__).resolve().parents[2] / "recipes" / "config")
+TINY = {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2}
+
+
+def config(tmp_path, *overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return compose("evaluate", overrides=[f"out_dir={tmp_path / 'eval_run'}", "episodes=1",
+                                              "furniture=[square_table]", "progress=false", *overrides])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "policy.pt"
+    return train_method("test", synthetic_trajectories(4, seed=0), path, num_batches=2, batch_size=4, context_length=4,
+                        model=TINY)
+
+
+def test_recipe_tables_the_checkpoints_against_the_heuristic_and_reuses_its_files(checkpoint, tmp_path, monkeypatch):
+    rows = evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]"))
+    assert [r["key"] for r in rows] == ["00_policy", "heuristic"]
+    assert rows[0]["method"] == f"TEST (Ours) ({checkpoint})" and rows[0]["episodes_square_table"] == 1
+    assert rows[1]["AR_square_table"] == pytest.approx(1.0)  # the heuristic is its own reference
+    out = tmp_path / "eval_run"
+    table = (out / "table.md").read_text()
+    assert "TEST (Ours)" in table and "Heuristic Policy" in table and (out / "table.csv").is_file()
+    recorded = json.loads((out / "eval" / "00_policy__square_table.json").read_text())
+    assert len(recorded["episodes"]) == 1 and recorded["vision_noise_cm"] == 0.0
+
+    def no_rollouts(*args, **kwargs):
+        raise AssertionError("an evaluation already written ran again")
+
+    monkeypatch.setattr(evaluate_recipe, "evaluate_policy", no_rollouts)
+    assert evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]")) == rows
+    with pytest.raises(AssertionError, match="ran again"):  # other noise: other episodes
+        evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "vision_noise_cm=0.5"))
+
+
+def test_recipe_refuses_bad_input_before_any_episode(checkpoint, tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint},{tmp_path / 'missing.pt'}]"))
+    with pytest.raises(ValueError, match="policies is empty"):
+        evaluate_recipe.evaluate(config(tmp_path, "policies=[]"))
+    with pytest.raises(ValueError, match="chair"):
+        evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "furniture=[chair]"))
+    assert not (tmp_path / "eval_run" / "eval").exists() or not list((tmp_path / "eval_run" / "eval").iterdir())

@@ -44,10 +44,9 @@ def evaluate(cfg: DictConfig) -> list[dict]:
     paths = [Path(p) for p in cfg.policies]
     if not paths:
         raise ValueError("policies is empty: name at least one policy checkpoint, e.g. policies=[outputs/train_test/policy.pt]")
-    labels = {}
-    for i, path in enumerate(paths):  # every checkpoint is read before any episode runs
-        labels[f"{i:02d}_{path.stem}"] = f"{METHODS[read_checkpoint(path)['method']]} ({path})"
-    labels["heuristic"] = METHODS["heuristic"]
+    sources = {f"{i:02d}_{path.stem}": path for i, path in enumerate(paths)}  # row key -> checkpoint
+    labels = {key: f"{METHODS[read_checkpoint(path)['method']]} ({path})" for key, path in sources.items()}
+    labels["heuristic"] = METHODS["heuristic"]  # every checkpoint was read before any episode runs
     heuristic = pace_config(OmegaConf.to_container(cfg.heuristic))
     noise_cm = float(cfg.vision_noise_cm)
     root = Path(cfg.out_dir)
@@ -56,13 +55,13 @@ def evaluate(cfg: DictConfig) -> list[dict]:
     for f in furniture:
         states = initial_state_list(f, cfg.episodes, cfg.state_seed)
         env = make_eval_env(f, seed=cfg.env_seed)  # checks each checkpoint's observation layout against the cell's
-        policies = {key: load_policy(path, env=env) for key, path in zip(labels, paths)}
+        policies = {key: load_policy(path, env=env) for key, path in sources.items()}
         env.close()
         policies["heuristic"] = HeuristicPolicy(f, seed=0, config=heuristic)
         for key, policy in policies.items():
             file = root / "eval" / f"{key}__{f}.json"
             asked = {"initial_states": states, "env_seed": int(cfg.env_seed), "vision_noise_cm": noise_cm,
-                     "source": _sha256(paths[list(labels).index(key)]) if key != "heuristic" else dataclasses.asdict(heuristic)}
+                     "source": _sha256(sources[key]) if key != "heuristic" else dataclasses.asdict(heuristic)}
             asked = json.loads(json.dumps(asked))  # as a file holds it
             if file.exists() and {k: v for k, v in json.loads(file.read_text()).items() if k in asked} == asked:
                 episodes[(key, f)] = json.loads(file.read_text())["episodes"]

@@ -5,7 +5,9 @@ Every checkpoint (a :func:`torchrl_test.evaluation.load_policy` file: the ``poli
 meet the same fixed, seeded initial states on each furniture. The table, in Table 1's layout (AR,
 ASR, AS with 95% confidence intervals; AR normalized by the heuristic's mean return on the same
 states), is printed and written to ``out_dir`` as ``table.md`` and ``table.csv``; every episode's
-metrics go to ``out_dir/eval/``. Rerunning skips each evaluation already written for the same
+metrics go to ``out_dir/eval/``. An entry that is itself a list of checkpoints (the seeds of one
+method: ``'policies=[[a.pt,b.pt,c.pt]]'``) is evaluated as one policy over their
+:class:`~torchrl_test.evaluation.methods.ActorEnsemble`. Rerunning skips each evaluation already written for the same
 checkpoint file, states, seed and noise. Configuration: ``recipes/config/evaluate.yaml``.
 """
 
@@ -34,19 +36,34 @@ from torchrl_test.evaluation import (
 from torchrl_test.evaluation.report import markdown_table1, table1_rows, write_csv
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def _sha256(paths: list[Path]) -> str:
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _label(paths: list[Path]) -> str:
+    method = METHODS[read_checkpoint(paths[0])["method"]]
+    for path in paths[1:]:
+        read_checkpoint(path)
+    if len(paths) == 1:
+        return f"{method} ({paths[0]})"
+    return f"{method}, ensemble of {len(paths)} ({', '.join(map(str, paths))})"
 
 
 def evaluate(cfg: DictConfig) -> list[dict]:
     """Evaluate ``cfg.policies`` and the heuristic on ``cfg.furniture``; returns the table's rows."""
     furniture = [check_furniture(f) for f in cfg.furniture]
-    paths = [Path(p) for p in cfg.policies]
-    if not paths:
+    entries = [[Path(p)] if isinstance(p, str) else [Path(q) for q in p] for p in cfg.policies]
+    if not entries:
         raise ValueError("policies is empty: name at least one policy checkpoint, e.g. policies=[outputs/train_test/policy.pt]")
-    sources = {f"{i:02d}_{path.stem}": path for i, path in enumerate(paths)}  # row key -> checkpoint
-    labels = {key: f"{METHODS[read_checkpoint(path)['method']]} ({path})" for key, path in sources.items()}
-    labels["heuristic"] = METHODS["heuristic"]  # every checkpoint was read before any episode runs
+    if not all(entries):
+        raise ValueError(f"policies holds an empty ensemble: {OmegaConf.to_container(cfg.policies)}")
+    # row key -> its checkpoints
+    sources = {f"{i:02d}_{e[0].stem}" + (f"_x{len(e)}" if len(e) > 1 else ""): e for i, e in enumerate(entries)}
+    labels = {key: _label(paths) for key, paths in sources.items()}  # every checkpoint is read before any episode
+    labels["heuristic"] = METHODS["heuristic"]
     heuristic = pace_config(OmegaConf.to_container(cfg.heuristic))
     noise_cm = float(cfg.vision_noise_cm)
     root = Path(cfg.out_dir)
@@ -55,7 +72,7 @@ def evaluate(cfg: DictConfig) -> list[dict]:
     for f in furniture:
         states = initial_state_list(f, cfg.episodes, cfg.state_seed)
         env = make_eval_env(f, seed=cfg.env_seed)  # checks each checkpoint's observation layout against the cell's
-        policies = {key: load_policy(path, env=env) for key, path in sources.items()}
+        policies = {key: load_policy(paths, env=env) for key, paths in sources.items()}
         env.close()
         policies["heuristic"] = HeuristicPolicy(f, seed=0, config=heuristic)
         for key, policy in policies.items():

@@ -47,11 +47,22 @@ def test_recipe_tables_the_checkpoints_against_the_heuristic_and_reuses_its_file
         evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "vision_noise_cm=0.5"))
 
 
+def test_an_entry_of_several_checkpoints_is_one_ensemble_row(checkpoint, tmp_path, monkeypatch):
+    evaluated = []
+    monkeypatch.setattr(evaluate_recipe, "evaluate_policy", lambda policy, *a, **k: evaluated.append(policy) or
+                        [{"success": 1.0, "steps": 50.0, "return": -5.0}])
+    rows = evaluate_recipe.evaluate(config(tmp_path, f"policies=[[{checkpoint},{checkpoint}]]"))
+    assert rows[0]["key"] == "00_policy_x2" and rows[0]["method"].startswith("TEST (Ours), ensemble of 2")
+    assert len(evaluated[0].actor.actors) == 2
+
+
 def test_recipe_refuses_bad_input_before_any_episode(checkpoint, tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint},{tmp_path / 'missing.pt'}]"))
     with pytest.raises(ValueError, match="policies is empty"):
         evaluate_recipe.evaluate(config(tmp_path, "policies=[]"))
+    with pytest.raises(ValueError, match="empty ensemble"):
+        evaluate_recipe.evaluate(config(tmp_path, "policies=[[]]"))
     with pytest.raises(ValueError, match="chair"):
         evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "furniture=[chair]"))
     assert not (tmp_path / "eval_run" / "eval").exists() or not list((tmp_path / "eval_run" / "eval").iterdir())

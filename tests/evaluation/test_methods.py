@@ -385,3 +385,28 @@ def test_checkpoint_of_another_dataset_schema(steps, tmp_path):
     ok = train_method("lstm_gmm", steps, tmp_path / "ok.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"],
                       dataset_schema=SCHEMA_VERSION)
     assert load_policy(ok).context_length == 10
+
+
+def test_a_list_of_checkpoints_deploys_as_their_ensemble(steps, tmp_path):
+    paths = [train_method("test", steps, tmp_path / f"t{s}.pt", num_batches=2, batch_size=4, context_length=5,
+                          model=TINY["test"], seed=s) for s in (0, 1)]
+    env = make_eval_env("square_table", seed=0)
+    td = env.reset()
+    singles = [load_policy(p, env=env) for p in paths]
+    ensemble = load_policy(paths, env=env)
+    assert ensemble.target_return == pytest.approx(sum(p.target_return for p in singles) / 2)
+    # The first step's windows are the same for every policy: the ensemble acts with the mean action.
+    actions = [p(td.clone())["action"] for p in singles]
+    assert not torch.allclose(actions[0], actions[1])
+    torch.testing.assert_close(ensemble(td.clone())["action"], (actions[0] + actions[1]) / 2)
+    window = ContextWindows(steps, 5, 2)[torch.tensor([3, 10])]  # any two windows of the dataset's schema
+    logits = [m(window.copy())["skill_logits"] for m in ensemble.actor.actors]
+    mixed = torch.stack([x.softmax(-1) for x in logits]).mean(0)
+    torch.testing.assert_close(ensemble.actor(window.copy())["skill_logits"].softmax(-1), mixed)
+    short = train_method("test", steps, tmp_path / "short.pt", num_batches=1, batch_size=4, context_length=3,
+                         model=TINY["test"])
+    with pytest.raises(ValueError, match="context_length"):
+        load_policy([paths[0], short])
+    with pytest.raises(ValueError, match="non-empty"):
+        load_policy([])
+    env.close()

@@ -31,11 +31,11 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test._atomic import write_atomically
@@ -55,8 +55,8 @@ from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, WeightAveragingHook, make_offline_trainer
 from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
 
-__all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "LayoutError", "check_layout", "check_method",
-           "deployed_policy", "env_layout", "load_policy", "policy_kwargs_of", "preprocess_steps", "read_checkpoint",
+__all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "ActorEnsemble", "LayoutError", "check_layout",
+           "check_method", "deployed_actor", "deployed_policy", "env_layout", "load_policy", "policy_kwargs_of", "preprocess_steps", "read_checkpoint",
            "target_return_of", "train_method", "write_policy_checkpoint"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -302,14 +302,8 @@ def check_layout(checkpoint_layout: Mapping, layout: Mapping, source: str = "che
                               f"gives {name!r} with shape {list(layout[name])} instead of {list(shape)}")
 
 
-def load_policy(path: str | Path, *, env=None, target_return: float | None = None,
-                record_keys=()) -> HierarchicalPolicy:
-    """The :class:`HierarchicalPolicy` of a checkpoint written by :func:`train_method`.
-
-    With ``env`` given, its observation layout must match the checkpoint's (else
-    :class:`LayoutError`). ``target_return`` overrides the checkpoint's; ``record_keys`` are actor
-    outputs copied to the env's tensordict at each step (e.g. ``["hidden"]`` for the t-SNE).
-    """
+def _checkpoint_actor(path: str | Path, env=None) -> tuple[TensorDictModuleBase, dict]:
+    """The deployed actor of one checkpoint (:func:`deployed_actor`) and the checkpoint."""
     ckpt = read_checkpoint(path)
     from torchrl_test.data.dataset import SCHEMA_VERSION
 
@@ -328,26 +322,102 @@ def load_policy(path: str | Path, *, env=None, target_return: float | None = Non
     net, actor, _ = _build(ckpt["method"], example, ckpt["build"], ckpt["context_length"], ckpt["seed"])
     net.load_state_dict(ckpt["state_dict"])
     net.eval()
-    ret = ckpt["target_return"] if target_return is None else float(target_return)
     preprocessing = {k: ckpt.get(k) for k in ("observation_stats", "action_stats")}
     preprocessing["frame"] = ckpt.get("frame", "world")  # checkpoints before the option: world
-    return deployed_policy(actor, preprocessing, context_length=ckpt["context_length"], target_return=ret,
-                           modalities=list(ckpt["layout"]), record_keys=record_keys, **ckpt["policy"])
+    return deployed_actor(actor, preprocessing), ckpt
 
 
-def deployed_policy(actor: TensorDictModuleBase, preprocessing: Mapping, *, context_length: int, target_return: float,
-                    modalities, record_keys=(), **policy_kwargs) -> HierarchicalPolicy:
-    """The :class:`HierarchicalPolicy` over ``actor``, a network trained on steps of
-    :func:`preprocess_steps` with this ``preprocessing``: it reads the cell's world-frame, raw
-    observations and writes the cell's actions. ``policy_kwargs``: :func:`policy_kwargs_of`.
+def load_policy(path: str | Path | Sequence[str | Path], *, env=None, target_return: float | None = None,
+                record_keys=()) -> HierarchicalPolicy:
+    """The :class:`HierarchicalPolicy` of a checkpoint written by :func:`train_method`.
+
+    A list of checkpoints (e.g. the seeds of one method) deploys as one policy over their
+    :class:`ActorEnsemble`; they must agree on the context length, the policy's arguments and
+    the observation layout, and the target return is the mean of theirs. With ``env`` given, its
+    observation layout must match the checkpoint's (else :class:`LayoutError`). ``target_return``
+    overrides the checkpoint's; ``record_keys`` are actor outputs copied to the env's tensordict
+    at each step (e.g. ``["hidden"]`` for the t-SNE; of the first checkpoint in an ensemble).
     """
-    if not math.isfinite(target_return):
-        raise ValueError(f"target return {target_return} is not finite")
+    paths = [path] if isinstance(path, (str, Path)) else list(path)
+    if not paths:
+        raise ValueError("load_policy needs a checkpoint path (or a non-empty list of them)")
+    loaded = [_checkpoint_actor(p, env) for p in paths]
+    first = loaded[0][1]
+    for p, (_, ckpt) in zip(paths[1:], loaded[1:], strict=True):
+        for field in ("context_length", "policy", "layout"):
+            if ckpt[field] != first[field]:
+                raise ValueError(f"checkpoint {p} has {field} {ckpt[field]!r}, {paths[0]} {first[field]!r}: the "
+                                 "checkpoints of an ensemble must deploy alike")
+    actor = loaded[0][0] if len(loaded) == 1 else ActorEnsemble([a for a, _ in loaded])
+    if target_return is None:
+        target_return = sum(ckpt["target_return"] for _, ckpt in loaded) / len(loaded)
+    return _hierarchical(actor, context_length=first["context_length"], target_return=float(target_return),
+                         modalities=list(first["layout"]), record_keys=record_keys, **first["policy"])
+
+
+def deployed_actor(actor: TensorDictModuleBase, preprocessing: Mapping) -> TensorDictModuleBase:
+    """``actor``, a network trained on steps of :func:`preprocess_steps` with this
+    ``preprocessing``, behind it: the result reads the cell's world-frame, raw observations and
+    writes the cell's actions."""
     if preprocessing.get("observation_stats") or preprocessing.get("action_stats"):
         actor = ObservationNormalizer(actor, preprocessing.get("observation_stats") or {},
                                       action_stats=preprocessing.get("action_stats"))
     if check_frame(preprocessing["frame"]) == "hole":
         actor = HoleFrameActor(actor)
+    return actor
+
+
+def deployed_policy(actor: TensorDictModuleBase, preprocessing: Mapping, *, context_length: int, target_return: float,
+                    modalities, record_keys=(), **policy_kwargs) -> HierarchicalPolicy:
+    """The :class:`HierarchicalPolicy` over :func:`deployed_actor` of ``actor``.
+    ``policy_kwargs``: :func:`policy_kwargs_of`."""
+    return _hierarchical(deployed_actor(actor, preprocessing), context_length=context_length,
+                         target_return=target_return, modalities=modalities, record_keys=record_keys, **policy_kwargs)
+
+
+def _hierarchical(actor, *, context_length: int, target_return: float, modalities, record_keys=(),
+                  **policy_kwargs) -> HierarchicalPolicy:
+    if not math.isfinite(target_return):
+        raise ValueError(f"target return {target_return} is not finite")
     return HierarchicalPolicy(actor, context_length=context_length, target_return=float(target_return),
                               observation_keys=[("observation", m) for m in modalities], record_keys=record_keys,
                               **policy_kwargs)
+
+
+class ActorEnsemble(TensorDictModuleBase):
+    """Several deployed actors acting as one: the mean of their actions and, where every member
+    writes skill logits, the log of the mean of their skill probabilities.
+
+    The members read the same input (each its own shallow copy); the other outputs (embeddings)
+    are the first member's. :func:`load_policy` builds one from a list of checkpoints, such as the
+    training seeds of one method: a deep ensemble over independently trained networks, where
+    TEPO's heads share one encoder.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> members = [TensorDictModule(lambda x, c=c: x + c, in_keys=["x"], out_keys=["action"]) for c in (0.0, 2.0)]
+        >>> ActorEnsemble(members)(TensorDict({"x": torch.zeros(1, 2)}, [1]))["action"].tolist()
+        [[1.0, 1.0]]
+    """
+
+    def __init__(self, actors: Sequence[TensorDictModuleBase], *, action_key: NestedKey = "action",
+                 skill_logits_key: NestedKey = "skill_logits") -> None:
+        super().__init__()
+        if len(actors) < 1:
+            raise ValueError("ActorEnsemble needs at least one actor")
+        self.actors = torch.nn.ModuleList(actors)
+        self.action_key, self.skill_logits_key = action_key, skill_logits_key
+        self.in_keys = list(dict.fromkeys(k for a in actors for k in a.in_keys))
+        self.out_keys = list(actors[0].out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        outs = [actor(tensordict.copy()) for actor in self.actors]
+        out = outs[0]
+        out.set(self.action_key, torch.stack([o.get(self.action_key) for o in outs]).mean(0))
+        logits = [o.get(self.skill_logits_key, None) for o in outs]
+        if all(x is not None for x in logits):
+            log_p = torch.stack([x.log_softmax(-1) for x in logits])
+            out.set(self.skill_logits_key, log_p.logsumexp(0) - math.log(len(logits)))
+        return out

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import hydra
 import numpy as np
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_test._atomic import write_json_atomically
@@ -54,6 +55,7 @@ def _label(paths: list[Path]) -> str:
 
 def evaluate(cfg: DictConfig) -> list[dict]:
     """Evaluate ``cfg.policies`` and the heuristic on ``cfg.furniture``; returns the table's rows."""
+    torch.set_num_threads(int(cfg.threads))
     furniture = [check_furniture(f) for f in cfg.furniture]
     entries = [[Path(p)] if isinstance(p, str) else [Path(q) for q in p] for p in cfg.policies]
     if not entries:

@@ -11,6 +11,7 @@ vision_noise_cm: 0.0                       # pose-estimate noise of the robustne
 heuristic:                                 # the heuristic row's pace (data.heuristics.pace_config): the demonstrator's
   max_turn: 1.3089969                      #   as the reproduction's dataset was collected
 out_dir: outputs/evaluate                  # table.md, table.csv, eval/*.json
+threads: 1                                 # torch threads (the simulation steps on one core)
 progress: true
 
 hydra:

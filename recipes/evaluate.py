@@ -70,20 +70,22 @@ def evaluate(cfg: DictConfig) -> list[dict]:
     noise_cm = float(cfg.vision_noise_cm)
     root = Path(cfg.out_dir)
     (root / "eval").mkdir(parents=True, exist_ok=True)
+    env = make_eval_env(furniture[0], seed=cfg.env_seed)  # checks each checkpoint's observation layout against the cell's
+    learned = {key: load_policy(paths, env=env) for key, paths in sources.items()}
+    env.close()
+    source = {key: _sha256(paths) for key, paths in sources.items()}
+    source["heuristic"] = dataclasses.asdict(heuristic)
     episodes = {}
     for f in furniture:
         states = initial_state_list(f, cfg.episodes, cfg.state_seed)
-        env = make_eval_env(f, seed=cfg.env_seed)  # checks each checkpoint's observation layout against the cell's
-        policies = {key: load_policy(paths, env=env) for key, paths in sources.items()}
-        env.close()
-        policies["heuristic"] = HeuristicPolicy(f, seed=0, config=heuristic)
-        for key, policy in policies.items():
+        for key, policy in {**learned, "heuristic": HeuristicPolicy(f, seed=0, config=heuristic)}.items():
             file = root / "eval" / f"{key}__{f}.json"
             asked = {"initial_states": states, "env_seed": int(cfg.env_seed), "vision_noise_cm": noise_cm,
-                     "source": _sha256(sources[key]) if key != "heuristic" else dataclasses.asdict(heuristic)}
+                     "source": source[key]}
             asked = json.loads(json.dumps(asked))  # as a file holds it
-            if file.exists() and {k: v for k, v in json.loads(file.read_text()).items() if k in asked} == asked:
-                episodes[(key, f)] = json.loads(file.read_text())["episodes"]
+            recorded = json.loads(file.read_text()) if file.exists() else {}
+            if {k: v for k, v in recorded.items() if k in asked} == asked:
+                episodes[(key, f)] = recorded["episodes"]
                 continue
             episodes[(key, f)] = evaluate_policy(policy, f, states, seed=cfg.env_seed,
                                                  vision_noise=noise_cm / 100.0 if noise_cm else None,

@@ -46,8 +46,6 @@ def _sha256(paths: list[Path]) -> str:
 
 def _label(paths: list[Path]) -> str:
     method = METHODS[read_checkpoint(paths[0])["method"]]
-    for path in paths[1:]:
-        read_checkpoint(path)
     if len(paths) == 1:
         return f"{method} ({paths[0]})"
     return f"{method}, ensemble of {len(paths)} ({', '.join(map(str, paths))})"
@@ -64,13 +62,14 @@ def evaluate(cfg: DictConfig) -> list[dict]:
         raise ValueError(f"policies holds an empty ensemble: {OmegaConf.to_container(cfg.policies)}")
     # row key -> its checkpoints
     sources = {f"{i:02d}_{e[0].stem}" + (f"_x{len(e)}" if len(e) > 1 else ""): e for i, e in enumerate(entries)}
-    labels = {key: _label(paths) for key, paths in sources.items()}  # every checkpoint is read before any episode
+    labels = {key: _label(paths) for key, paths in sources.items()}
     labels["heuristic"] = METHODS["heuristic"]
     heuristic = pace_config(OmegaConf.to_container(cfg.heuristic))
     noise_cm = float(cfg.vision_noise_cm)
     root = Path(cfg.out_dir)
     (root / "eval").mkdir(parents=True, exist_ok=True)
-    env = make_eval_env(furniture[0], seed=cfg.env_seed)  # checks each checkpoint's observation layout against the cell's
+    # Every checkpoint is read, and its observation layout checked against the cell's, before any episode.
+    env = make_eval_env(furniture[0], seed=cfg.env_seed)
     learned = {key: load_policy(paths, env=env) for key, paths in sources.items()}
     env.close()
     source = {key: _sha256(paths) for key, paths in sources.items()}

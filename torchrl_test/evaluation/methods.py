@@ -56,8 +56,8 @@ from torchrl_test.trainers import ContextWindows, WeightAveragingHook, make_offl
 from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "ActorEnsemble", "LayoutError", "check_layout",
-           "check_method", "deployed_actor", "deployed_policy", "env_layout", "load_policy", "policy_kwargs_of", "preprocess_steps", "read_checkpoint",
-           "target_return_of", "train_method", "write_policy_checkpoint"]
+           "check_method", "deployed_actor", "deployed_policy", "env_layout", "load_policy", "policy_kwargs_of",
+           "preprocess_steps", "read_checkpoint", "target_return_of", "train_method", "write_policy_checkpoint"]
 
 #: method -> label in the paper's tables, in the tables' row order.
 METHODS = {

@@ -27,6 +27,8 @@ dataset:
 methods: [bc_gsa, lstm_gmm, test_wo_stm, test_wo_tepo, test, heuristic]
 furniture: [square_table, stool]  # the stool is never in the training data (zero-shot)
 seeds: [0, 1, 2]                  # training seeds (the heuristic: policy seeds)
+ensembles: [test]                 # also deployed as one policy over all seeds (evaluation.methods.ActorEnsemble):
+                                  #   Table 1's row 'TEST (Ours), ensemble of seeds 0, 1, 2'; none with one seed
 train:
   num_batches: 6000
   batch_size: 32

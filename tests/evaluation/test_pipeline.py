@@ -33,6 +33,8 @@ def test_an_empty_mapping_replaces_the_default():
 @pytest.mark.parametrize("override, match", [({"methods": ["test", "ppo", "heuristic"]}, "unknown method"),
                                              ({"furniture": ["square_table", "chair"]}, "unknown furniture"),
                                              ({"methods": ["test"]}, "heuristic"),
+                                             ({"ensembles": ["ppo"]}, "unknown method"),
+                                             ({"ensembles": ["heuristic"]}, "only learned methods"),
                                              ({"train": {"ignore": ["tcp_pos", "hole_xyz"]}}, "hole_xyz"),
                                              ({"train": {"squash": {"tip_xyz": 0.01}}}, "tip_xyz"),
                                              ({"train": {"squash": {"tip_offset": 0}}}, "must be a number > 0")])
@@ -82,6 +84,31 @@ def test_pipeline_resumes_from_its_outputs(tmp_path, capsys):
     other = {**cfg, "results_dir": str(tmp_path / "other"), "dataset": {**cfg["dataset"], "num_episodes": 3}}
     with pytest.raises(FileExistsError, match="num_episodes"):
         run_pipeline(other)
+
+
+def test_the_seeds_deployed_as_one_ensemble_are_a_row_of_table1(tmp_path):
+    from torchrl_test.evaluation.harness import evaluate_policy, initial_state_list
+    from torchrl_test.evaluation.methods import load_policy
+
+    cfg = _tiny(tmp_path, seeds=[0, 1], ensembles=["lstm_gmm"], noise={"method": "lstm_gmm", "levels_cm": []})
+    report = run_pipeline(cfg)
+    root = tmp_path / "results"
+    keys = [r["key"] for r in report["table1"]]
+    assert keys == ["lstm_gmm", "lstm_gmm_ensemble", "heuristic"]
+    assert report["table1"][1]["method"] == "LSTM+GMM, ensemble of seeds 0, 1"
+    assert report["table1"][0]["episodes_square_table"] == 2 and report["table1"][1]["episodes_square_table"] == 1
+    record = json.loads((root / "eval" / "lstm_gmm__square_table__ensemble0-1.json").read_text())
+    assert record["ensemble"] and record["seed"] == [0, 1]
+    # the episode is the two checkpoints' ActorEnsemble on the first state
+    policy = load_policy([root / "checkpoints" / f"lstm_gmm_seed{s}.pt" for s in (0, 1)])
+    episode = evaluate_policy(policy, "square_table", initial_state_list("square_table", 1, 1234), seed=0,
+                              progress=False)[0]
+    assert episode["return"] == pytest.approx(record["episodes"][0]["return"])
+    # a run of one seed has no ensemble row (and ignores the other seeds' ensemble file)
+    assert [r["key"] for r in write_report(default_config(**{**cfg, "seeds": [0]}))["table1"]] == ["lstm_gmm",
+                                                                                                   "heuristic"]
+    # nor has a configuration whose ensembles are not among its methods
+    assert "lstm_gmm_ensemble" not in [r["key"] for r in write_report(default_config(**{**cfg, "ensembles": []}))["table1"]]
 
 
 @pytest.mark.slow

@@ -6,8 +6,10 @@ Stages, each skipped when its output exists (so an interrupted run resumes where
    resumes an interrupted collection);
 2. ``train``: every learned method x training seed -> ``checkpoints/<method>_seed<s>.pt``;
 3. ``eval``: every method x furniture x seed on the fixed initial states ->
-   ``eval/<method>__<furniture>__seed<s>.json``; the noise sweep of TEST on the square table ->
-   ``eval/<method>__square_table__noise<cm>__seed<s>.json``;
+   ``eval/<method>__<furniture>__seed<s>.json``; each method of ``ensembles`` with its seeds
+   deployed as one policy (their :class:`~torchrl_test.evaluation.methods.ActorEnsemble`) ->
+   ``eval/<method>__<furniture>__ensemble<s1>-<s2>-....json``; the noise sweep of TEST on the
+   square table -> ``eval/<method>__square_table__noise<cm>__seed<s>.json``;
 4. ``report``: ``table1.md|csv``, ``table2.md|csv``, ``barplot_steps_per_skill.png`` (rebuilt from
    the evaluation files, cheap), ``tsne_skills.png`` and ``videos/`` (skipped when present),
    ``summary.json``.
@@ -81,6 +83,7 @@ _DEFAULTS = {
     "methods": list(METHODS),
     "furniture": list(FURNITURE),
     "seeds": [0, 1, 2],
+    "ensembles": ["test"],
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS),
               "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "hole",
@@ -132,6 +135,9 @@ def _check(cfg: Mapping) -> None:
         raise ValueError("the methods must include 'heuristic': AR is normalized by its return")
     if not cfg["seeds"]:
         raise ValueError("give at least one training seed")
+    for m in cfg["ensembles"]:  # those not in methods are not run
+        if check_method(m) not in LEARNED_METHODS:
+            raise ValueError(f"ensembles names {m!r}: only learned methods {list(LEARNED_METHODS)} deploy as ensembles")
     ignored_entries(cfg["train"]["ignore"])
     squashed_entries(cfg["train"]["squash"])
     check_frame(cfg["train"]["frame"])
@@ -162,9 +168,24 @@ def _dataset_schema(cfg: Mapping) -> int:
     return int(read_manifest(cfg["dataset"]["path"])["schema_version"])
 
 
-def _eval_path(root: Path, method: str, furniture: str, seed: int, noise_cm: float = 0.0) -> Path:
+def _eval_path(root: Path, method: str, furniture: str, seed: int | tuple[int, ...], noise_cm: float = 0.0) -> Path:
     noise = f"__noise{noise_cm:g}" if noise_cm else ""
-    return root / "eval" / f"{method}__{furniture}{noise}__seed{seed}.json"
+    policy = f"ensemble{'-'.join(map(str, seed))}" if isinstance(seed, tuple) else f"seed{seed}"
+    return root / "eval" / f"{method}__{furniture}{noise}__{policy}.json"
+
+
+def _ensemble_key(method: str) -> str:
+    return f"{method}_ensemble"
+
+
+def _row_labels(cfg: Mapping) -> dict:
+    """Table 1's row keys and labels, in order: each ensemble right after its method."""
+    labels = {}
+    for m, label in METHODS.items():
+        labels[m] = label
+        if m in cfg["ensembles"] and m in cfg["methods"] and len(cfg["seeds"]) > 1:
+            labels[_ensemble_key(m)] = f"{label}, ensemble of seeds {', '.join(map(str, cfg['seeds']))}"
+    return labels
 
 
 def _heuristic_config(cfg: Mapping):
@@ -182,11 +203,14 @@ def _heuristic_pace(cfg: Mapping) -> dict:
     return {k: getattr(pace, k) for k in PACE_FIELDS}
 
 
-def _policy(cfg: Mapping, method: str, root: Path, seed: int, furniture: str):
+def _policy(cfg: Mapping, method: str, root: Path, seed: int | tuple[int, ...], furniture: str):
+    """The policy of ``method``'s training ``seed``, or the ensemble of a tuple of seeds (the heuristic: its seed)."""
     if method == "heuristic":
         from torchrl_test.data.heuristics import HeuristicPolicy
 
         return HeuristicPolicy(furniture, seed=seed, config=_heuristic_config(cfg))
+    if isinstance(seed, tuple):
+        return load_policy([root / "checkpoints" / f"{method}_seed{s}.pt" for s in seed])
     return load_policy(root / "checkpoints" / f"{method}_seed{seed}.pt")
 
 
@@ -210,17 +234,19 @@ def _evaluate(cfg, root, method, furniture, seed, states, noise_cm=0.0) -> None:
     start = time.perf_counter()
     # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
     env_seed = cfg["eval"]["env_seed"] + (1000 * seed if method == "heuristic" else 0)
+    name = f"ensemble {'-'.join(map(str, seed))}" if isinstance(seed, tuple) else f"seed {seed}"
     episodes = evaluate_policy(_policy(cfg, method, root, seed, furniture), furniture, states, seed=env_seed,
                                vision_noise=noise_cm / 100.0 if noise_cm else None,
-                               progress=f"{method} {furniture} s{seed}" + (f" noise {noise_cm}cm" if noise_cm else "")
+                               progress=f"{method} {furniture} {name}" + (f" noise {noise_cm}cm" if noise_cm else "")
                                if cfg["progress"] else False)
     seconds = time.perf_counter() - start
     pace = {"heuristic_pace": _heuristic_pace(cfg)} if method == "heuristic" else {}
-    _write_json(path, {"method": method, "furniture": furniture, "seed": seed, "noise_cm": noise_cm,
+    ensemble = {"ensemble": True, "seed": list(seed)} if isinstance(seed, tuple) else {"seed": seed}
+    _write_json(path, {"method": method, "furniture": furniture, **ensemble, "noise_cm": noise_cm,
                        "seconds": seconds, "initial_states": states, **pace, "episodes": episodes})
     asr = np.mean([e["success"] for e in episodes])
     steps = np.mean([e["steps"] for e in episodes])
-    _log(f"eval {method} {furniture} seed {seed} noise {noise_cm}cm: ASR {asr:.2f} AS {steps:.1f} ({seconds:.0f} s)")
+    _log(f"eval {method} {furniture} {name} noise {noise_cm}cm: ASR {asr:.2f} AS {steps:.1f} ({seconds:.0f} s)")
 
 
 def load_evaluations(results_dir: str | Path) -> list[dict]:
@@ -250,8 +276,14 @@ def write_report(cfg: Mapping) -> dict:
     records = load_evaluations(root)
     table1: dict = {}
     noise: dict = {}
+    labels = _row_labels(cfg)
     for r in records:
         if r["method"] not in cfg["methods"] or r["furniture"] not in cfg["furniture"]:
+            continue
+        if r.get("ensemble"):  # only the ensemble of this configuration's seeds
+            key = _ensemble_key(r["method"])
+            if key in labels and not r["noise_cm"] and r["seed"] == list(cfg["seeds"]):
+                table1.setdefault((key, r["furniture"]), []).extend(r["episodes"])
             continue
         if r["noise_cm"]:
             if r["method"] == cfg["noise"]["method"] and r["furniture"] == "square_table":
@@ -264,7 +296,7 @@ def write_report(cfg: Mapping) -> dict:
         if not eps:
             raise FileNotFoundError(f"{root}: no heuristic evaluation on {f!r}, which AR is normalized by")
         references[f] = float(np.mean([e["return"] for e in eps]))
-    rows = table1_rows(table1, references, cfg["furniture"])
+    rows = table1_rows(table1, references, cfg["furniture"], labels=labels)
     (root / "table1.md").write_text(markdown_table1(rows, cfg["furniture"]))
     write_csv(rows, root / "table1.csv")
     out = {"table1": rows, "references": references}
@@ -388,6 +420,8 @@ def run_pipeline(cfg: Mapping) -> dict:
         for f in cfg["furniture"]:
             for s in cfg["seeds"]:
                 _evaluate(cfg, root, m, f, s, states[f])
+            if _ensemble_key(m) in _row_labels(cfg):
+                _evaluate(cfg, root, m, f, tuple(cfg["seeds"]), states[f])
     nm = cfg["noise"]["method"]
     if "square_table" in cfg["furniture"] and nm in cfg["methods"]:
         for level in cfg["noise"]["levels_cm"]:

@@ -3,8 +3,9 @@
 Reuses (or collects) the dataset, trains every method for every seed, evaluates them on the square
 table and the stool (TEST's seeds also deployed as one ensemble), runs TEST's vision-noise sweep,
 and writes Table 1 / Table 2 (Markdown + CSV), the t-SNE of TEST's skill embeddings, the
-steps-per-skill bar plot and a few videos into ``results_dir``. Resumable: each stage is skipped when its output exists. Configuration:
-``recipes/config/reproduce.yaml``; the stages: :mod:`torchrl_test.evaluation.pipeline`.
+steps-per-skill bar plot and a few videos into ``results_dir``. Resumable: each stage is skipped
+when its output exists. Configuration: ``recipes/config/reproduce.yaml``; the stages:
+:mod:`torchrl_test.evaluation.pipeline`.
 """
 
 from __future__ import annotations

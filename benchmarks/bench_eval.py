@@ -5,7 +5,9 @@ is a checkpoint when ``--checkpoint`` is given (e.g. ``results/reproduce/checkpo
 else a TEST model of the reproduction's size trained for a few batches on synthetic data (its
 speed does not depend on training, its episode lengths do: compare ``policy_steps_per_s``).
 Printed: episodes/s and policy steps/s of each, the per-step decision latency of the learned
-policy, and the cost ratio of a learned step over a heuristic step (env included).
+policy, and the cost ratio of a learned step over a heuristic step (env included); and the
+decision latency of an ensemble of ``--ensemble-size`` checkpoints (the reproduction's TEST row
+"ensemble of seeds": ``--ensemble`` paths, else synthetic-trained seeds) against the one policy's.
 """
 
 from __future__ import annotations
@@ -35,13 +37,17 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--ensemble", nargs="*", default=None, help="checkpoints deployed as one ensemble")
+    parser.add_argument("--ensemble-size", type=int, default=3, help="synthetic seeds when --ensemble is not given")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     states = initial_state_list("square_table", args.episodes, seed=1234)
-    path = args.checkpoint
-    if path is None:
-        path = train_method("test", synthetic_trajectories(8, seed=0), tempfile.mkdtemp() + "/test.pt",
-                            num_batches=2, batch_size=8)
+    def synthetic(seed: int) -> str:
+        return train_method("test", synthetic_trajectories(8, seed=0), f"{tempfile.mkdtemp()}/test_seed{seed}.pt",
+                            num_batches=2, batch_size=8, seed=seed)
+
+    path = args.checkpoint or synthetic(0)
+    members = args.ensemble or [path] + [synthetic(s) for s in range(1, args.ensemble_size)]
     policy = load_policy(path)
     heuristic = _timed(HeuristicPolicy("square_table", seed=0), states)
     learned = _timed(policy, states)
@@ -52,11 +58,17 @@ def main(argv=None) -> None:
     td = env.reset()
     for _ in range(policy.context_length):
         td = env.step(policy(td))["next"].clone()
-    start = time.perf_counter()
-    n = 50
-    for _ in range(n):
-        policy(td.clone())
-    latency = (time.perf_counter() - start) / n
+    env.close()
+
+    def decision_latency(p, n: int = 50) -> float:
+        p(td.clone())  # warm-up
+        start = time.perf_counter()
+        for _ in range(n):
+            p(td.clone())
+        return (time.perf_counter() - start) / n
+
+    latency = decision_latency(policy)
+    ensemble_latency = decision_latency(load_policy(members))
     report("eval", furniture="square_table", episodes=args.episodes, threads=1,
            checkpoint=args.checkpoint or "synthetic-trained TEST (embed 64, 2 layers)",
            learned_episodes_per_s=round(learned["episodes_per_s"], 3),
@@ -66,6 +78,9 @@ def main(argv=None) -> None:
            heuristic_policy_steps_per_s=round(heuristic["policy_steps_per_s"], 2),
            heuristic_success=heuristic["success"],
            learned_decision_latency_ms=round(1e3 * latency, 3),
+           ensemble_size=len(members),
+           ensemble_decision_latency_ms=round(1e3 * ensemble_latency, 3),
+           latency_ratio_ensemble_over_one=round(ensemble_latency / latency, 3),
            step_cost_ratio_learned_over_heuristic=round(heuristic["policy_steps_per_s"] / learned["policy_steps_per_s"], 3),
            peak_rss_mib=round(peak_rss_mib(), 1))
 

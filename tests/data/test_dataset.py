@@ -195,3 +195,18 @@ def test_a_foreign_directory_is_never_written(tmp_path, small_config):
         with pytest.raises(FileExistsError, match="without manifest.json"):
             collect_dataset(tmp_path, **SMALL, overwrite=overwrite)
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_a_dataset_of_another_simulator_release(dataset_copy, small_config):
+    # mujoco 4.0.1 and 4.1.0 give other episodes for the same seed: a complete dataset is reused
+    # with a warning; an unfinished one is not resumed into a mix of the two, and nothing is lost.
+    manifest = json.loads((dataset_copy / "manifest.json").read_text())
+    manifest["versions"]["mujoco"] = "0.0.1"
+    (dataset_copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.warns(UserWarning, match=r"collected under mujoco 0\.0\.1.*collecting it again here would give other"):
+        assert len(collect_dataset(dataset_copy, **small_config)) == manifest["counts"]["steps"]
+    _edit_manifest(dataset_copy, status="collecting")
+    before = sorted(p.name for p in dataset_copy.rglob("*"))
+    with pytest.raises(DatasetError, match=r"ran under mujoco 0\.0\.1, dm-control .*this run has mujoco "):
+        collect_dataset(dataset_copy, **small_config)
+    assert sorted(p.name for p in dataset_copy.rglob("*")) == before

@@ -44,6 +44,7 @@ import logging
 import math
 import platform
 import shutil
+import warnings
 import zlib
 from pathlib import Path
 
@@ -55,8 +56,8 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.skills import SKILL_NAMES
 
-__all__ = ["DatasetError", "SCHEMA_VERSION", "REQUIRED_KEYS", "FURNITURE_IDS", "furniture_id",
-           "read_manifest", "load_dataset", "dataset_checksum", "DatasetWriter"]
+__all__ = ["DatasetError", "SCHEMA_VERSION", "SIMULATION_PACKAGES", "REQUIRED_KEYS", "FURNITURE_IDS", "furniture_id",
+           "read_manifest", "load_dataset", "dataset_checksum", "simulation_versions", "DatasetWriter"]
 
 FORMAT = "torchrl_test.offline_dataset"
 #: Bumped whenever what a key means changes. 2: ``("observation", "vision")`` holds the target
@@ -74,6 +75,9 @@ MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"
 _CHUNK = 4096
+#: The packages whose release decides which episodes a seed gives: mujoco 4.0.1 and 4.1.0 step
+#: the same seeded collection into different contacts (docs/results.rst, "Reproduction v22").
+SIMULATION_PACKAGES = ("mujoco", "dm-control")
 
 #: Keys every dataset has (the downstream stages read them), in the manifest's "a.b" notation.
 REQUIRED_KEYS: tuple[str, ...] = (
@@ -139,6 +143,24 @@ def dataset_checksum(td: TensorDictBase, rows: int | None = None) -> tuple[str, 
         per_key[name] = h.hexdigest()
     total = hashlib.sha256("".join(f"{k}={v};" for k, v in sorted(per_key.items())).encode()).hexdigest()
     return total, per_key
+
+
+def simulation_versions(manifest: dict | None = None) -> dict[str, str]:
+    """The releases of :data:`SIMULATION_PACKAGES` installed (or recorded in ``manifest``; ``{}``
+    for a manifest that recorded none).
+
+    Examples:
+        >>> sorted(simulation_versions())
+        ['dm-control', 'mujoco']
+        >>> simulation_versions({"versions": {"mujoco": "4.0.1", "dm-control": "1.0.52", "torch": "2.13.0"}})
+        {'mujoco': '4.0.1', 'dm-control': '1.0.52'}
+    """
+    versions = software_versions() if manifest is None else manifest.get("versions", {})
+    return {k: versions[k] for k in SIMULATION_PACKAGES if k in versions}
+
+
+def _named(versions: dict[str, str]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in versions.items())
 
 
 def software_versions() -> dict[str, str]:
@@ -330,7 +352,9 @@ class DatasetWriter:
     same ``furniture`` and ``config`` resumes it (rows past the last commit are dropped) or, if
     complete, is left as is (:attr:`complete`); anything else raises :class:`FileExistsError`
     unless ``overwrite=True`` (which still never deletes a non-empty directory that has no
-    manifest).
+    manifest). The manifest records the software versions: an unfinished collection is not
+    resumed under another release of :data:`SIMULATION_PACKAGES` (the episodes would come from
+    two simulations), and a complete one reused under another release warns.
 
     Args:
         path: dataset directory.
@@ -381,9 +405,18 @@ class DatasetWriter:
             self._commit()
             return
         self.manifest = manifest
+        recorded, running = simulation_versions(manifest), simulation_versions()
         if manifest["status"] == "complete":
             self.complete = True
+            if recorded and recorded != running:
+                warnings.warn(f"{self.path} was collected under {_named(recorded)}, this run has {_named(running)}: "
+                              "it is reused as it is, but collecting it again here would give other episodes",
+                              stacklevel=3)
             return
+        if recorded and recorded != running:
+            raise DatasetError(f"{self.path / MANIFEST}: the collection so far ran under {_named(recorded)}, this run "
+                               f"has {_named(running)}; resuming would mix two simulations in one dataset. Finish it "
+                               "under those versions, or collect it again (overwrite=True)")
         shutil.rmtree(self.path / DATA_DIR, ignore_errors=True)  # a finalize that was interrupted
         rows = int(manifest["counts"]["steps"])
         root = self.path / COLLECT_DIR

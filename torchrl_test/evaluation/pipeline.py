@@ -416,11 +416,12 @@ def run_pipeline(cfg: Mapping) -> dict:
     states = {f: initial_state_list(f, e["episodes"], e["state_seed"]) for f in cfg["furniture"]}
     # the heuristic first (AR's reference), then TEST, then the others: a partial run reports early
     order = sorted(cfg["methods"], key=lambda m: (m != "heuristic", m != "test"))
+    rows = _row_labels(cfg)
     for m in order:
         for f in cfg["furniture"]:
             for s in cfg["seeds"]:
                 _evaluate(cfg, root, m, f, s, states[f])
-            if _ensemble_key(m) in _row_labels(cfg):
+            if _ensemble_key(m) in rows:
                 _evaluate(cfg, root, m, f, tuple(cfg["seeds"]), states[f])
     nm = cfg["noise"]["method"]
     if "square_table" in cfg["furniture"] and nm in cfg["methods"]:

@@ -6,8 +6,9 @@ else a TEST model of the reproduction's size trained for a few batches on synthe
 speed does not depend on training, its episode lengths do: compare ``policy_steps_per_s``).
 Printed: episodes/s and policy steps/s of each, the per-step decision latency of the learned
 policy, and the cost ratio of a learned step over a heuristic step (env included); and the
-decision latency of an ensemble of ``--ensemble-size`` checkpoints (the reproduction's TEST row
-"ensemble of seeds": ``--ensemble`` paths, else synthetic-trained seeds) against the one policy's.
+decision latency of an ensemble (the reproduction's TEST row "ensemble of seeds": the
+``--ensemble`` paths, else ``--ensemble-size`` copies of the one policy's checkpoint, which cost
+the same per step) against the one policy's.
 """
 
 from __future__ import annotations
@@ -38,16 +39,15 @@ def main(argv=None) -> None:
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--ensemble", nargs="*", default=None, help="checkpoints deployed as one ensemble")
-    parser.add_argument("--ensemble-size", type=int, default=3, help="synthetic seeds when --ensemble is not given")
+    parser.add_argument("--ensemble-size", type=int, default=3, help="copies of the checkpoint when --ensemble is not given")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     states = initial_state_list("square_table", args.episodes, seed=1234)
-    def synthetic(seed: int) -> str:
-        return train_method("test", synthetic_trajectories(8, seed=0), f"{tempfile.mkdtemp()}/test_seed{seed}.pt",
-                            num_batches=2, batch_size=8, seed=seed)
-
-    path = args.checkpoint or synthetic(0)
-    members = args.ensemble or [path] + [synthetic(s) for s in range(1, args.ensemble_size)]
+    path = args.checkpoint
+    if path is None:
+        path = train_method("test", synthetic_trajectories(8, seed=0), tempfile.mkdtemp() + "/test.pt",
+                            num_batches=2, batch_size=8)
+    members = args.ensemble or [path] * args.ensemble_size
     policy = load_policy(path)
     heuristic = _timed(HeuristicPolicy("square_table", seed=0), states)
     learned = _timed(policy, states)

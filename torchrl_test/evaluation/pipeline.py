@@ -170,8 +170,12 @@ def _dataset_schema(cfg: Mapping) -> int:
 
 def _eval_path(root: Path, method: str, furniture: str, seed: int | tuple[int, ...], noise_cm: float = 0.0) -> Path:
     noise = f"__noise{noise_cm:g}" if noise_cm else ""
-    policy = f"ensemble{'-'.join(map(str, seed))}" if isinstance(seed, tuple) else f"seed{seed}"
-    return root / "eval" / f"{method}__{furniture}{noise}__{policy}.json"
+    return root / "eval" / f"{method}__{furniture}{noise}__{_policy_name(seed)}.json"
+
+
+def _policy_name(seed: int | tuple[int, ...], sep: str = "") -> str:
+    """``seed<s>``, or ``ensemble<s1>-<s2>-...`` for a tuple of seeds deployed as one policy."""
+    return f"ensemble{sep}{'-'.join(map(str, seed))}" if isinstance(seed, tuple) else f"seed{sep}{seed}"
 
 
 def _ensemble_key(method: str) -> str:
@@ -234,7 +238,7 @@ def _evaluate(cfg, root, method, furniture, seed, states, noise_cm=0.0) -> None:
     start = time.perf_counter()
     # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
     env_seed = cfg["eval"]["env_seed"] + (1000 * seed if method == "heuristic" else 0)
-    name = f"ensemble {'-'.join(map(str, seed))}" if isinstance(seed, tuple) else f"seed {seed}"
+    name = _policy_name(seed, sep=" ")
     episodes = evaluate_policy(_policy(cfg, method, root, seed, furniture), furniture, states, seed=env_seed,
                                vision_noise=noise_cm / 100.0 if noise_cm else None,
                                progress=f"{method} {furniture} {name}" + (f" noise {noise_cm}cm" if noise_cm else "")

@@ -410,3 +410,19 @@ def test_a_list_of_checkpoints_deploys_as_their_ensemble(steps, tmp_path):
     with pytest.raises(ValueError, match="non-empty"):
         load_policy([])
     env.close()
+
+
+def test_skill_embeddings_are_the_deployed_encoders_of_the_first_member(steps, tmp_path):
+    from torchrl_test.evaluation.pipeline import skill_embeddings
+
+    paths = [train_method("test", steps, tmp_path / f"t{s}.pt", num_batches=2, batch_size=4, context_length=5,
+                          model=TINY["test"], seed=s) for s in (0, 1)]
+    env = make_eval_env("square_table", seed=0)
+    rollout = env.rollout(6, load_policy(paths[1], env=env))
+    first, second = (skill_embeddings(load_policy(p), rollout) for p in paths)
+    assert first.shape == (6, TINY["test"]["embed_dim"]) and not (first == second).all()
+    assert (skill_embeddings(load_policy(paths), rollout) == first).all()
+    lstm = train_method("lstm_gmm", steps, tmp_path / "l.pt", num_batches=1, batch_size=4, model=TINY["lstm_gmm"])
+    with pytest.raises(ValueError, match="no 'hidden'"):
+        skill_embeddings(load_policy(lstm), rollout)
+    env.close()

@@ -67,7 +67,7 @@ from torchrl_test.evaluation.report import (
     tsne_embedding,
     write_csv,
 )
-from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
+from torchrl_test.transforms.hole_frame import check_frame
 
 __all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddings", "write_report"]
 
@@ -322,22 +322,22 @@ def skill_embeddings(policy, rollout) -> np.ndarray:
     """TEST's skill-token embeddings (``"hidden"``) along one episode ``rollout`` of any policy.
 
     The episode's observations, skills, actions and reward-to-go (suffix sums of its rewards) are
-    laid out as the model's context windows and read by the model's encoder, so heuristic
-    trajectories (which visit every skill) can be embedded as well as TEST's own.
+    laid out as ``policy``'s context windows and read by its deployed actor (standardization and
+    frame as in deployment), so heuristic trajectories (which visit every skill) can be embedded
+    as well as TEST's own.
     """
     from torchrl_test.trainers import ContextWindows
 
+    if "hidden" not in policy.actor.out_keys:
+        raise ValueError(f"the policy's actor writes {policy.actor.out_keys}, no 'hidden' skill-token embedding "
+                         "(a TEST-family checkpoint has one)")
     steps = rollout.select("observation", "skill", "action", "timestep").clone()
     reward = rollout.get(("next", "reward")).reshape(-1, 1)
     steps.set("return_to_go", reward.flip(0).cumsum(0).flip(0))
     steps.set("episode", torch.zeros(steps.shape[0], dtype=torch.long))
     windows = ContextWindows(steps, policy.context_length, 1)[torch.arange(steps.shape[0])]
-    normalizer = policy.actor
-    if isinstance(normalizer, HoleFrameActor):  # read as the policy reads them
-        windows, normalizer = to_hole_frame(windows), normalizer.actor
-    model = normalizer.actor.module[0]
     with torch.no_grad():
-        hidden = model.encoder(normalizer.normalize(windows))["hidden"][:, -1]
+        hidden = policy.actor(windows)["hidden"][:, -1]
     return hidden.numpy()
 
 

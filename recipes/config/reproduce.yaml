@@ -9,7 +9,7 @@ results_dir: results/reproduce
 report_only: false
 dataset:
   path: datasets/square_table    # reused if it holds this collection, else collected (or resumed); another is refused
-  num_segments: 8000             # 4x the paper's 2,000 segments (reach needs them: docs/results.rst)
+  num_segments: 16000            # 8x the paper's 2,000 segments (the stool needs them: docs/results.rst, v23)
   num_episodes: null
   seed: 0
   num_workers: 1
@@ -47,7 +47,7 @@ models:
   test: {embed_dim: 64, num_layers: 2, num_heads: 4}
   test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4}
   test_wo_stm: {embed_dim: 64, num_layers: 2, num_heads: 4}
-  lstm_gmm: {hidden_size: 128, num_layers: 2, num_modes: 5}
+  lstm_gmm: {hidden_size: 128, num_layers: 2, num_modes: 5, min_scale: 0.1}  # in standardized action units (docs/results.rst, v23)
   bc_gsa: {num_clusters: 5, hidden: 128}
 eval:
   episodes: 50                    # fixed initial states per furniture, shared by every method and seed

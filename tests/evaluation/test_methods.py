@@ -123,6 +123,15 @@ def test_gmm_mode_and_log_prob():
     assert float(lp) == pytest.approx(float(expected), abs=1e-5)
 
 
+def test_mixture_scales_keep_a_floor_of_a_tenth_of_a_standardized_action(steps):
+    # a collapsed mixture (scales near 0) acts with the wrong mode: the floor keeps them apart
+    net = LSTMGMMNet.from_example(steps[:10].unsqueeze(0), hidden_size=8, seed=0)
+    with torch.no_grad():
+        net.head.bias.fill_(-30.0)
+    scale = net(steps[:10].unsqueeze(0).copy())["gmm", "scale"]
+    torch.testing.assert_close(scale, torch.full_like(scale, 0.1))
+
+
 def test_checkpoint_of_another_observation_layout(steps, tmp_path):
     other = steps.clone()
     other.set(("observation", "proprio"), other["observation", "proprio"][:, :8].clone())

@@ -73,7 +73,7 @@ __all__ = ["default_config", "load_evaluations", "run_pipeline", "skill_embeddin
 
 _DEFAULTS = {
     "results_dir": "results/reproduce",
-    "dataset": {"path": "datasets/square_table", "num_segments": 8000, "num_episodes": None, "seed": 0,
+    "dataset": {"path": "datasets/square_table", "num_segments": 16000, "num_episodes": None, "seed": 0,
                 "num_workers": 1,
                 # corrective approaches, DART recovery data, 75-degree screw turns (docs/heuristics.rst)
                 "heuristic": {"approach_noise": 0.006, "approach_angle_noise": 0.052, "perturb_prob": 0.3,
@@ -92,7 +92,7 @@ _DEFAULTS = {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
         "test_wo_stm": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
-        "lstm_gmm": {"hidden_size": 128, "num_layers": 2, "num_modes": 5},
+        "lstm_gmm": {"hidden_size": 128, "num_layers": 2, "num_modes": 5, "min_scale": 0.1},
         "bc_gsa": {"num_clusters": 5, "hidden": 128},
     },
     "eval": {"episodes": 50, "state_seed": 1234, "env_seed": 0},

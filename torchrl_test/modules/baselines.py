@@ -223,7 +223,11 @@ class LSTMGMMNet(TensorDictModuleBase):
         hidden_size: LSTM width (robomimic: 400; smaller here for CPU).
         num_layers: LSTM layers (2).
         num_modes: mixture components (5).
-        min_scale: lower bound of each component's standard deviation.
+        min_scale: lower bound of each component's standard deviation, in the units of the actions
+            it is trained on (:func:`~torchrl_test.evaluation.train_method` standardizes them).
+            With robomimic's tiny floor the mixture's likelihood is maximized by modes collapsed
+            onto the dataset's exact action values, and the mean of the most likely mode acts
+            badly: in the cell a floor of 0.001 assembles no leg, 0.1 most (docs/results.rst, v23).
         observation_key, mask_key, gmm_key: keys.
 
     Examples:
@@ -235,7 +239,7 @@ class LSTMGMMNet(TensorDictModuleBase):
     """
 
     def __init__(self, feature_shapes: Mapping[str, Sequence[int]], action_dim: int, *, hidden_size: int = 128,
-                 num_layers: int = 2, num_modes: int = 5, min_scale: float = 1e-3, observation_key: str = "observation",
+                 num_layers: int = 2, num_modes: int = 5, min_scale: float = 0.1, observation_key: str = "observation",
                  mask_key: NestedKey = "mask", gmm_key: str = "gmm") -> None:
         super().__init__()
         self.feature_shapes = {m: tuple(int(s) for s in v) for m, v in feature_shapes.items()}

@@ -5,7 +5,8 @@
 #   python -m recipes.collect num_segments=null num_episodes=10 path=/tmp/tiny
 #   python -m recipes.collect backend=ray num_workers=8 ray.address=auto   # on a Ray cluster
 # Rerunning the same command after an interrupt (even kill -9) resumes the collection; a finished
-# dataset is reopened; another configuration in an existing directory needs overwrite=true.
+# dataset is reopened, or extended when only num_segments (num_episodes) grew; another configuration
+# in an existing directory needs overwrite=true.
 path: datasets/${furniture}  # dataset directory
 furniture: square_table      # the stool is never in the default training data (zero-shot)
 num_segments: 2000           # the paper's 2,000 skill-segment trajectories

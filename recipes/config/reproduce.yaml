@@ -8,7 +8,7 @@
 results_dir: results/reproduce
 report_only: false
 dataset:
-  path: datasets/square_table    # reused if it holds this collection, else collected (or resumed); another is refused
+  path: datasets/square_table    # reused if it holds this collection, else collected, resumed or extended; another is refused
   num_segments: 16000            # 8x the paper's 2,000 segments (the stool needs them: docs/results.rst, v23)
   num_episodes: null
   seed: 0

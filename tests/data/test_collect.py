@@ -132,6 +132,21 @@ def test_segment_target_stops_at_the_first_episode_reaching_it(tmp_path):
     assert len(td["segment"][td["episode"] < td["episode"].max()].unique()) < 9
 
 
+def test_a_larger_target_extends_a_dataset_into_what_one_collection_gives(tmp_path):
+    collect_dataset(tmp_path / "grown", num_segments=5, seed=0, progress=False)
+    small = read_manifest(tmp_path / "grown")
+    rb = collect_dataset(tmp_path / "grown", num_segments=12, seed=0, progress=False)
+    grown = read_manifest(tmp_path / "grown")
+    collect_dataset(tmp_path / "fresh", num_segments=12, seed=0, progress=False)
+    fresh = read_manifest(tmp_path / "fresh")
+    assert grown["checksums"] == fresh["checksums"] and grown["counts"] == fresh["counts"]
+    assert grown["config"] == fresh["config"] and len(rb) == fresh["counts"]["steps"] > small["counts"]["steps"]
+    assert grown["extended_from"] == [{"config": small["config"], "episodes": small["counts"]["episodes"],
+                                       "sha256": small["checksums"]["sha256"]}]
+    assert [s["start_episode"] for s in grown["sessions"]] == [0, small["counts"]["episodes"]]
+    assert not (tmp_path / "grown" / "collecting").exists()
+
+
 def test_task_overrides_set_the_initial_states_and_are_recorded(tmp_path):
     # The top placed in a narrow band far from the default range: every episode starts there, the
     # manifest records the override, and a list from a Hydra or JSON config is taken as a tuple.

@@ -177,6 +177,20 @@ def test_an_existing_dataset_is_never_overwritten_unless_asked(dataset_copy, sma
     assert after["config"]["seed"] == 1 and after["counts"]["episodes"] == 1
 
 
+def test_a_dataset_is_extended_only_from_intact_rows_and_never_cut(dataset_copy, small_config):
+    before = read_manifest(dataset_copy)
+    with pytest.raises(FileExistsError, match=r"differs in \['num_episodes'\] \(a dataset is extended to a larger "
+                                              r"target, never cut\)"):
+        collect_dataset(dataset_copy, **{**small_config, "num_episodes": 1})
+    file = dataset_copy / "data" / "action.memmap"
+    raw = bytearray(file.read_bytes())
+    raw[5] ^= 0xFF
+    file.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="checksum of key 'action'"):
+        collect_dataset(dataset_copy, **{**small_config, "num_episodes": 3})
+    assert read_manifest(dataset_copy) == before  # still the complete dataset it was
+
+
 def test_a_dataset_written_before_an_option_existed_is_reopened(dataset_copy, small_config):
     # A manifest without a later-added heuristic field (at its behaviour-preserving default)
     # still identifies the same collection; the same field at another value does not.
@@ -205,6 +219,9 @@ def test_a_dataset_of_another_simulator_release(dataset_copy, small_config):
     (dataset_copy / "manifest.json").write_text(json.dumps(manifest))
     with pytest.warns(UserWarning, match=r"collected under mujoco 0\.0\.1.*collecting it again here would give other"):
         assert len(collect_dataset(dataset_copy, **small_config)) == manifest["counts"]["steps"]
+    with pytest.raises(DatasetError, match=r"ran under mujoco 0\.0\.1"):  # nor extended
+        collect_dataset(dataset_copy, **{**small_config, "num_episodes": 3})
+    assert read_manifest(dataset_copy) == manifest
     _edit_manifest(dataset_copy, status="collecting")
     before = sorted(p.name for p in dataset_copy.rglob("*"))
     with pytest.raises(DatasetError, match=r"ran under mujoco 0\.0\.1, dm-control .*this run has mujoco "):

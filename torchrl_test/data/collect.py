@@ -327,8 +327,10 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
     finished episodes are written to the memmap storage and committed to the manifest atomically;
     a rerun after an interrupt (even ``kill -9``) with the same configuration drops any rows past
     the last commit and continues from the next episode, so the result equals an uninterrupted
-    run. A finished dataset with the same configuration is returned as is; any other existing
-    directory raises :class:`FileExistsError` unless ``overwrite=True``.
+    run. A finished dataset with the same configuration is returned as is; one that differs only
+    by a smaller target is extended from its next episode, into the dataset one collection to
+    the larger target gives (each episode's seed is its index); any other existing directory
+    raises :class:`FileExistsError` unless ``overwrite=True``.
 
     Args:
         path: dataset directory (created).

@@ -328,6 +328,20 @@ def load_dataset(path: str | Path, furniture: str | None = None, *, batch_size: 
                                   batch_size=batch_size, transform=transform)
 
 
+_TARGETS = ("num_segments", "num_episodes")
+
+
+def _target_grows(stored: dict, config: dict) -> bool:
+    """``config`` is ``stored`` with a larger collection target (the same one of :data:`_TARGETS`)."""
+    rest = [k for k in set(stored) | set(config) if k not in _TARGETS]
+    if any(stored.get(k) != config.get(k) for k in rest):
+        return False
+    for key, other in (_TARGETS, _TARGETS[::-1]):
+        if stored.get(key) is not None and config.get(key) is not None:
+            return stored.get(other) is None and config.get(other) is None and int(config[key]) > int(stored[key])
+    return False
+
+
 def _empty_counts() -> dict:
     return {"episodes": 0, "steps": 0, "segments": 0, "successes": 0,
             "segments_terminated": 0, "segments_per_skill": dict.fromkeys(SKILL_NAMES, 0),
@@ -350,11 +364,15 @@ class DatasetWriter:
 
     Opening a directory: a missing or empty one starts a collection; one whose manifest has the
     same ``furniture`` and ``config`` resumes it (rows past the last commit are dropped) or, if
-    complete, is left as is (:attr:`complete`); anything else raises :class:`FileExistsError`
-    unless ``overwrite=True`` (which still never deletes a non-empty directory that has no
-    manifest). The manifest records the software versions: an unfinished collection is not
-    resumed under another release of :data:`SIMULATION_PACKAGES` (the episodes would come from
-    two simulations), and a complete one reused under another release warns.
+    complete, is left as is (:attr:`complete`); one whose ``config`` differs only by a larger
+    target (``num_segments`` or ``num_episodes``) is extended: its committed rows are kept and
+    the collection goes on from its next episode (a complete one is checked against its
+    checksums first, and stays complete until the extension's first commit); anything else
+    raises :class:`FileExistsError` unless ``overwrite=True`` (which still never deletes a
+    non-empty directory that has no manifest). The manifest records the software versions: an
+    unfinished collection is neither resumed nor extended under another release of
+    :data:`SIMULATION_PACKAGES` (the episodes would come from two simulations), and a complete
+    one reused under another release warns.
 
     Args:
         path: dataset directory.
@@ -406,7 +424,8 @@ class DatasetWriter:
             return
         self.manifest = manifest
         recorded, running = simulation_versions(manifest), simulation_versions()
-        if manifest["status"] == "complete":
+        extend = _target_grows(_with_defaults(manifest["config"], self.defaults), self.config)
+        if manifest["status"] == "complete" and not extend:
             self.complete = True
             if recorded and recorded != running:
                 warnings.warn(f"{self.path} was collected under {_named(recorded)}, this run has {_named(running)}: "
@@ -417,6 +436,8 @@ class DatasetWriter:
             raise DatasetError(f"{self.path / MANIFEST}: the collection so far ran under {_named(recorded)}, this run "
                                f"has {_named(running)}; resuming would mix two simulations in one dataset. Finish it "
                                "under those versions, or collect it again (overwrite=True)")
+        if extend:
+            self._reopen()
         shutil.rmtree(self.path / DATA_DIR, ignore_errors=True)  # a finalize that was interrupted
         rows = int(manifest["counts"]["steps"])
         root = self.path / COLLECT_DIR
@@ -444,7 +465,7 @@ class DatasetWriter:
                 return self._wipe()
             raise
         stored = _with_defaults(manifest["config"], self.defaults)
-        same = manifest["furniture"] == self.furniture and stored == self.config
+        same = manifest["furniture"] == self.furniture and (stored == self.config or _target_grows(stored, self.config))
         if same and not overwrite:
             return manifest
         if overwrite:
@@ -452,8 +473,35 @@ class DatasetWriter:
         differ = sorted(k for k in set(stored) | set(self.config) if stored.get(k) != self.config.get(k))
         if manifest["furniture"] != self.furniture:
             differ.insert(0, "furniture")
-        raise FileExistsError(f"{path / MANIFEST} holds a dataset of another configuration (differs in {differ}); "
-                              "pass overwrite=True to replace it, or choose another directory")
+        hint = " (a dataset is extended to a larger target, never cut)" if set(differ) <= set(_TARGETS) else ""
+        raise FileExistsError(f"{path / MANIFEST} holds a dataset of another configuration (differs in {differ}"
+                              f"{hint}); pass overwrite=True to replace it, or choose another directory")
+
+    def _reopen(self) -> None:
+        """Turn the stored dataset into an unfinished collection of this larger target.
+
+        A complete one's rows are verified and copied into ``collecting/`` before the manifest
+        changes: an interruption before that commit leaves the complete dataset as it was.
+        """
+        manifest = self.manifest
+        rows = int(manifest["counts"]["steps"])
+        previous = {"config": manifest["config"], "episodes": manifest["counts"]["episodes"]}
+        if manifest["status"] == "complete":
+            source = load_dataset(self.path, verify=True).storage
+            previous["sha256"] = manifest["checksums"]["sha256"]
+            root = self.path / COLLECT_DIR
+            shutil.rmtree(root, ignore_errors=True)
+            rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(self.capacity, scratch_dir=root))
+            with _quiet_torchrl():
+                for start in range(0, rows, _CHUNK):
+                    rb.extend(source[start:min(rows, start + _CHUNK)].exclude("index"))
+            for name in ("success_rate", "mean_steps"):
+                manifest["counts"].pop(name, None)
+            manifest.pop("checksums", None)
+        manifest.setdefault("extended_from", []).append(previous)
+        manifest.update(status="collecting", config=self.config,
+                        storage={"dir": COLLECT_DIR, "rows": rows, "capacity": self.capacity})
+        self._commit()
 
     def _wipe(self) -> None:
         for name in (COLLECT_DIR, DATA_DIR):

@@ -3,7 +3,7 @@
 Stages, each skipped when its output exists (so an interrupted run resumes where it stopped):
 
 1. ``dataset``: reuse the dataset directory or collect it (:func:`~torchrl_test.data.collect_dataset`
-   resumes an interrupted collection);
+   resumes an interrupted collection and extends one to a larger target);
 2. ``train``: every learned method x training seed -> ``checkpoints/<method>_seed<s>.pt``;
 3. ``eval``: every method x furniture x seed on the fixed initial states ->
    ``eval/<method>__<furniture>__seed<s>.json``; each method of ``ensembles`` with its seeds

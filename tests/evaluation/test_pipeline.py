@@ -80,9 +80,10 @@ def test_pipeline_resumes_from_its_outputs(tmp_path, capsys):
     assert (root / "eval" / "heuristic__square_table__seed0.json").exists()
     runs = json.loads((root / "summary.json").read_text())["runs"]
     assert len(runs) == 3 and all(r["methods"] == ["lstm_gmm", "heuristic"] for r in runs)
-    # the dataset folder holds another collection than the one asked for: refused, not reused
-    other = {**cfg, "results_dir": str(tmp_path / "other"), "dataset": {**cfg["dataset"], "num_episodes": 3}}
-    with pytest.raises(FileExistsError, match="num_episodes"):
+    # the dataset folder holds another collection than the one asked for (a larger one would be
+    # extended): refused, not reused
+    other = {**cfg, "results_dir": str(tmp_path / "other"), "dataset": {**cfg["dataset"], "num_episodes": 1}}
+    with pytest.raises(FileExistsError, match=r"num_episodes'\] \(a dataset is extended to a larger target, never cut"):
         run_pipeline(other)
 
 

@@ -4,7 +4,8 @@
 #   python -m recipes.reproduce train.num_batches=1000 eval.episodes=20     # scaled down
 #   python -m recipes.reproduce report_only=true                  # rebuild tables from eval/*.json
 # Rerunning the same command after an interrupt resumes: every finished checkpoint, evaluation,
-# figure and video is kept; the tables are rebuilt from the evaluation files.
+# figure and video is kept; the tables are rebuilt from the evaluation files. A results folder holds
+# one dataset/train/models configuration (another one is refused: its checkpoints are not reused).
 results_dir: results/reproduce
 report_only: false
 dataset:

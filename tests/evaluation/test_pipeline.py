@@ -80,6 +80,10 @@ def test_pipeline_resumes_from_its_outputs(tmp_path, capsys):
     assert (root / "eval" / "heuristic__square_table__seed0.json").exists()
     runs = json.loads((root / "summary.json").read_text())["runs"]
     assert len(runs) == 3 and all(r["methods"] == ["lstm_gmm", "heuristic"] for r in runs)
+    # the folder's checkpoints were trained with 2 batches: they never pass for those of 3
+    with pytest.raises(ValueError, match=r"another configuration \(train.num_batches: 2 -> 3; recorded in"):
+        run_pipeline({**cfg, "train": {**cfg["train"], "num_batches": 3}})
+    run_pipeline({**cfg, "noise": {"method": "lstm_gmm", "levels_cm": []}, "progress": True})  # free to differ
     # the dataset folder holds another collection than the one asked for (a larger one would be
     # extended): refused, not reused
     other = {**cfg, "results_dir": str(tmp_path / "other"), "dataset": {**cfg["dataset"], "num_episodes": 1}}

@@ -383,12 +383,50 @@ def _videos(cfg, root: Path, states: Mapping[str, list]) -> None:
             _log(f"wrote {written}")
 
 
+#: What a results folder's checkpoints were trained with. Invocations sharing a folder may differ
+#: in the rest (methods, seeds, ensembles, noise levels, figures; an evaluation on other initial
+#: states is redone) and in the fields of _FREE.
+_EXPERIMENT, _FREE = ("dataset", "train", "models"), {"dataset.path", "dataset.num_workers"}
+
+
+def _flat(tree: Mapping, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping) and value:
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _check_results_dir(cfg: Mapping, root: Path) -> None:
+    """Refuse a folder whose summary records another experiment: its checkpoints would pass for this one's."""
+    path = root / "summary.json"
+    if not path.exists():
+        return
+    recorded = json.loads(path.read_text()).get("config", {})
+    before = {k: v for k, v in _flat({k: recorded.get(k, {}) for k in _EXPERIMENT}).items() if k not in _FREE}
+    now = json.loads(json.dumps({k: cfg[k] for k in _EXPERIMENT}, default=float))  # as the summary reads back
+    now = {k: v for k, v in _flat(now).items() if k not in _FREE}
+    differ = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
+    if differ:
+        changes = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in differ)
+        raise ValueError(f"{root} holds the results of another configuration ({changes}; recorded in {path}): its "
+                         "checkpoints and evaluations would be reused as this run's. Choose another results_dir, "
+                         "or pass the recorded values")
+
+
 def run_pipeline(cfg: Mapping) -> dict:
-    """Run every stage of ``cfg`` (see :func:`default_config`), skipping finished ones; returns the report."""
+    """Run every stage of ``cfg`` (see :func:`default_config`), skipping finished ones; returns the report.
+
+    A results folder holds one experiment: a configuration that differs from the one its
+    ``summary.json`` records in the dataset, training or models raises ``ValueError``.
+    """
     cfg = default_config(**dict(cfg))
     _check(cfg)
     torch.set_num_threads(int(cfg["threads"]))
     root = Path(cfg["results_dir"])
+    _check_results_dir(cfg, root)
     root.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
     commit = _git_commit()  # the code this invocation runs

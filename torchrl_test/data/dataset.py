@@ -342,6 +342,15 @@ def _target_grows(stored: dict, config: dict) -> bool:
     return False
 
 
+def _copy_rows(source, rows: int, capacity: int, root: Path) -> TensorDictReplayBuffer:
+    """The first ``rows`` rows of ``source`` in a new memmap storage of ``capacity`` rows in ``root``."""
+    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(capacity, scratch_dir=root))
+    with _quiet_torchrl():
+        for start in range(0, rows, _CHUNK):
+            rb.extend(source[start:min(rows, start + _CHUNK)].exclude("index"))
+    return rb
+
+
 def _empty_counts() -> dict:
     return {"episodes": 0, "steps": 0, "segments": 0, "successes": 0,
             "segments_terminated": 0, "segments_per_skill": dict.fromkeys(SKILL_NAMES, 0),
@@ -489,12 +498,8 @@ class DatasetWriter:
         if manifest["status"] == "complete":
             source = load_dataset(self.path, verify=True).storage
             previous["sha256"] = manifest["checksums"]["sha256"]
-            root = self.path / COLLECT_DIR
-            shutil.rmtree(root, ignore_errors=True)
-            rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(self.capacity, scratch_dir=root))
-            with _quiet_torchrl():
-                for start in range(0, rows, _CHUNK):
-                    rb.extend(source[start:min(rows, start + _CHUNK)].exclude("index"))
+            shutil.rmtree(self.path / COLLECT_DIR, ignore_errors=True)
+            _copy_rows(source, rows, self.capacity, self.path / COLLECT_DIR)
             for name in ("success_rate", "mean_steps"):
                 manifest["counts"].pop(name, None)
             manifest.pop("checksums", None)
@@ -561,11 +566,7 @@ class DatasetWriter:
         rows = int(self.counts["steps"])
         if rows == 0 or self.rb is None:
             raise DatasetError(f"{self.path}: nothing was collected; cannot finalize an empty dataset")
-        source = self.rb.storage[:rows]
-        final = TensorDictReplayBuffer(storage=LazyMemmapStorage(rows, scratch_dir=self.path / DATA_DIR))
-        with _quiet_torchrl():
-            for start in range(0, rows, _CHUNK):
-                final.extend(source[start:min(rows, start + _CHUNK)].exclude("index"))
+        final = _copy_rows(self.rb.storage[:rows], rows, rows, self.path / DATA_DIR)
         final.storage.dumps(self.path / DATA_DIR)
         total, per_key = dataset_checksum(final.storage[:], rows)
         root = self.path / DATA_DIR

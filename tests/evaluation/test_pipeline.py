@@ -7,6 +7,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from torchrl_test.data import read_manifest
 from torchrl_test.evaluation.pipeline import default_config, run_pipeline, write_report
 
 
@@ -89,6 +90,10 @@ def test_pipeline_resumes_from_its_outputs(tmp_path, capsys):
     other = {**cfg, "results_dir": str(tmp_path / "other"), "dataset": {**cfg["dataset"], "num_episodes": 1}}
     with pytest.raises(FileExistsError, match=r"num_episodes'\] \(a dataset is extended to a larger target, never cut"):
         run_pipeline(other)
+    capsys.readouterr()
+    run_pipeline({**other, "dataset": {**cfg["dataset"], "num_episodes": 3}})  # a larger one, into another folder
+    assert "holds num_episodes=2: extending its collection to 3" in capsys.readouterr().out
+    assert read_manifest(tmp_path / "data")["counts"]["episodes"] == 3
 
 
 def test_the_seeds_deployed_as_one_ensemble_are_a_row_of_table1(tmp_path):

@@ -148,15 +148,20 @@ def _dataset_steps(cfg: Mapping):
 
     d = cfg["dataset"]
     path = Path(d["path"])
+    kwargs = {"num_segments": d.get("num_segments")} if d.get("num_episodes") is None else {"num_episodes": d["num_episodes"]}
+    (target, value), = kwargs.items()
     if (path / "manifest.json").exists():
         from torchrl_test.data.dataset import read_manifest
 
         # raises on another schema version; a dataset of another configuration is refused below
-        if read_manifest(path)["status"] != "complete":
+        manifest = read_manifest(path)
+        stored = manifest["config"].get(target)
+        if stored is not None and value is not None and value > stored:
+            _log(f"dataset {path} holds {target}={stored}: extending its collection to {value}")
+        elif manifest["status"] != "complete":
             _log(f"dataset {path} is unfinished: resuming its collection")
     else:
         _log(f"collecting the dataset into {path}")
-    kwargs = {"num_segments": d.get("num_segments")} if d.get("num_episodes") is None else {"num_episodes": d["num_episodes"]}
     rb = collect_dataset(path, seed=d["seed"], num_workers=d["num_workers"], progress=cfg["progress"],
                          heuristic=dict(d.get("heuristic") or {}), task=dict(d.get("task") or {}), **kwargs)
     return rb[:]

@@ -409,10 +409,11 @@ def _check_results_dir(cfg: Mapping, root: Path) -> None:
     path = root / "summary.json"
     if not path.exists():
         return
-    recorded = json.loads(path.read_text()).get("config", {})
-    before = {k: v for k, v in _flat({k: recorded.get(k, {}) for k in _EXPERIMENT}).items() if k not in _FREE}
-    now = json.loads(json.dumps({k: cfg[k] for k in _EXPERIMENT}, default=float))  # as the summary reads back
-    now = {k: v for k, v in _flat(now).items() if k not in _FREE}
+    def experiment(config: Mapping) -> dict:
+        return {k: v for k, v in _flat({k: config.get(k, {}) for k in _EXPERIMENT}).items() if k not in _FREE}
+
+    before = experiment(json.loads(path.read_text()).get("config", {}))
+    now = experiment(json.loads(json.dumps(cfg, default=float)))  # as the summary reads back
     differ = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
     if differ:
         changes = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in differ)

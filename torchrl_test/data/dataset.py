@@ -433,7 +433,8 @@ class DatasetWriter:
             return
         self.manifest = manifest
         recorded, running = simulation_versions(manifest), simulation_versions()
-        extend = _target_grows(_with_defaults(manifest["config"], self.defaults), self.config)
+        # _existing let the configuration differ only by a larger target
+        extend = _with_defaults(manifest["config"], self.defaults) != self.config
         if manifest["status"] == "complete" and not extend:
             self.complete = True
             if recorded and recorded != running:

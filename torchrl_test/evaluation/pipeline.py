@@ -409,6 +409,7 @@ def _check_results_dir(cfg: Mapping, root: Path) -> None:
     path = root / "summary.json"
     if not path.exists():
         return
+
     def experiment(config: Mapping) -> dict:
         return {k: v for k, v in _flat({k: config.get(k, {}) for k in _EXPERIMENT}).items() if k not in _FREE}
 

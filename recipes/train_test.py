@@ -126,6 +126,7 @@ def train(cfg: DictConfig):
         drop_modalities=list(m.drop_modalities),
         ensemble_size=m.ensemble_size,
         covariance=m.covariance,
+        min_scale=m.min_scale,
         skill_heads=m.skill_heads,
     )
     model = TESTModel.from_example(steps[:2], context_length=cfg.data.context_length, seed=cfg.seed, device=device,

@@ -45,9 +45,10 @@ train:
   ema_decay: null                 # checkpoints hold a moving average of the weights with this decay (trainers.WeightAveragingHook); null: the last weights
   history_dropout: 0.0            # share of training windows whose history is cut to a random length (trainers.ContextWindows)
 models:
-  test: {embed_dim: 64, num_layers: 2, num_heads: 4}
-  test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4}
-  test_wo_stm: {embed_dim: 64, num_layers: 2, num_heads: 4}
+  # min_scale: the Gaussian heads' scale floor, in standardized action units (docs/results.rst, v24)
+  test: {embed_dim: 64, num_layers: 2, num_heads: 4, min_scale: 0.1}
+  test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4, min_scale: 0.1}
+  test_wo_stm: {embed_dim: 64, num_layers: 2, num_heads: 4, min_scale: 0.1}
   lstm_gmm: {hidden_size: 128, num_layers: 2, num_modes: 5, min_scale: 0.1}  # in standardized action units (docs/results.rst, v23)
   bc_gsa: {num_clusters: 5, hidden: 128}
 eval:

@@ -40,6 +40,7 @@ model:
   drop_modalities: []        # always masked (e.g. a failed sensor)
   ensemble_size: 5           # K TEPO heads
   covariance: diag           # diag | full
+  min_scale: 0.1             # floor of every TEPO scale, in standardized action units (docs/results.rst, v24)
   skill_heads: true          # each skill its own TEPO output layers
   distribution: normal       # normal | tanh_normal (diag only)
 

@@ -89,9 +89,9 @@ _DEFAULTS = {
               "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "hole",
               "standardize_actions": True, "ema_decay": None, "history_dropout": 0.0},
     "models": {
-        "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
-        "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
-        "test_wo_stm": {"embed_dim": 64, "num_layers": 2, "num_heads": 4},
+        "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4, "min_scale": 0.1},
+        "test_wo_tepo": {"embed_dim": 64, "num_layers": 2, "num_heads": 4, "min_scale": 0.1},
+        "test_wo_stm": {"embed_dim": 64, "num_layers": 2, "num_heads": 4, "min_scale": 0.1},
         "lstm_gmm": {"hidden_size": 128, "num_layers": 2, "num_modes": 5, "min_scale": 0.1},
         "bc_gsa": {"num_clusters": 5, "hidden": 128},
     },

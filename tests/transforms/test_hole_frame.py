@@ -21,11 +21,15 @@ from torchrl_test.envs.task import (
     VISION_TIP_OFFSET,
 )
 from torchrl_test.evaluation import load_policy, make_eval_env, read_checkpoint, train_method
+from torchrl_test.evaluation.methods import frame_of
+from torchrl_test.skills import Skill
 from torchrl_test.transforms.hole_frame import (
+    WORLD_FRAME_SKILLS,
     HoleFrameActor,
     action_to_world,
     hole_tilt,
     to_hole_frame,
+    world_skills_of,
 )
 
 
@@ -147,3 +151,55 @@ def test_a_hole_frame_checkpoint_is_deployed_in_the_hole_frame(tmp_path):
     assert not isinstance(load_policy(world).actor, HoleFrameActor)
     with pytest.raises(ValueError, match="frame must be one of"):
         train_method("test", steps, tmp_path / "bad.pt", num_batches=1, model=model, frame="tool")
+
+
+def test_the_skill_frame_keeps_the_pick_in_the_world_and_turns_the_other_skills():
+    td = _steps(n=6, tilt_deg=8.0)
+    td.set("skill", torch.tensor([0, 1, 2, 3, 4, 0]))
+    nxt = _steps(n=6, tilt_deg=8.0, seed=1)
+    td.set(("next", "observation"), nxt["observation"])
+    out = to_hole_frame(td, world_skills=world_skills_of("skill"))
+    hole = to_hole_frame(td)
+    pick = td["skill"] == int(Skill.PICK)
+    for key in [("observation", "vision"), ("observation", "proprio"), ("next", "observation", "vision"), "action"]:
+        assert torch.equal(out[key][pick], td[key][pick]), key  # the pick: the world's frame
+        assert torch.allclose(out[key][~pick], hole[key][~pick]), key  # the others: the hole's
+    assert not torch.allclose(hole["action"][pick], td["action"][pick], atol=1e-3)
+    back = action_to_world(out["action"], td["observation", "vision"], td["skill"], WORLD_FRAME_SKILLS)
+    assert torch.allclose(back, td["action"], atol=1e-5)
+    windows = torch.stack([td, td], 0)  # [2, 6]: each step of a window by its own skill
+    assert torch.allclose(to_hole_frame(windows, world_skills=WORLD_FRAME_SKILLS)["action"][1], out["action"])
+    with pytest.raises(KeyError, match="skill label"):
+        to_hole_frame(td.exclude("skill"), world_skills=WORLD_FRAME_SKILLS)
+    assert world_skills_of("hole") == () and world_skills_of("skill") == (int(Skill.PICK),)
+
+
+def test_the_skill_frame_actor_picks_upright_and_reaches_along_the_hole_axis():
+    down = TensorDictModule(lambda v: torch.tensor([0.0, 0.0, -0.5, 0.0, 0.0, 0.0, 1.0]).expand(v.shape[0], 7),
+                            in_keys=[("observation", "vision")], out_keys=["action"])
+    td = _steps(n=2, tilt_deg=8.0).exclude("action")
+    td.set("skill", torch.tensor([int(Skill.PICK), int(Skill.REACH)]))
+    actor = HoleFrameActor(down, world_skills=WORLD_FRAME_SKILLS)
+    assert "skill" in actor.in_keys
+    out = actor(td)
+    hole_axis = _axis(td["observation", "vision"][1, VISION_HOLE_QUAT].double()).float()
+    assert torch.allclose(out["action"][0, :3], torch.tensor([0.0, 0.0, -0.5]), atol=1e-6)  # straight down
+    assert torch.allclose(out["action"][1, :3], -0.5 * hole_axis, atol=1e-5)  # down the hole's axis
+
+
+def test_a_skill_frame_is_the_hole_frame_for_a_method_without_skills(tmp_path):
+    assert [frame_of(m, "skill") for m in ("test", "test_wo_tepo", "test_wo_stm", "lstm_gmm", "bc_gsa")] == [
+        "skill", "skill", "hole", "hole", "hole"]
+    assert frame_of("lstm_gmm", "world") == "world"
+    steps = synthetic_trajectories(4, seed=0)
+    model = {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2}
+    path = train_method("test", steps, tmp_path / "skill.pt", num_batches=2, batch_size=4, context_length=4,
+                        model=model, frame="skill")
+    assert read_checkpoint(path)["frame"] == "skill"
+    policy = load_policy(path)
+    assert isinstance(policy.actor, HoleFrameActor) and policy.actor.world_skills == WORLD_FRAME_SKILLS
+    assert make_eval_env("stool", seed=0).rollout(3, policy)["action"].abs().max() <= 1.0
+    lstm = train_method("lstm_gmm", steps, tmp_path / "lstm.pt", num_batches=2, batch_size=4, context_length=4,
+                        model={"hidden_size": 8}, frame="skill")
+    assert read_checkpoint(lstm)["frame"] == "hole"
+    assert load_policy(lstm).actor.world_skills == ()

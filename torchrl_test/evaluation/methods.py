@@ -53,10 +53,15 @@ from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet, observation
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.objectives.behavior_cloning import BCLoss
 from torchrl_test.trainers import ContextWindows, WeightAveragingHook, make_offline_trainer
-from torchrl_test.transforms.hole_frame import HoleFrameActor, check_frame, to_hole_frame
+from torchrl_test.transforms.hole_frame import (
+    HoleFrameActor,
+    check_frame,
+    to_hole_frame,
+    world_skills_of,
+)
 
 __all__ = ["METHODS", "LEARNED_METHODS", "POLICY_CHECKPOINT_FORMAT", "ActorEnsemble", "LayoutError", "check_layout",
-           "check_method", "deployed_actor", "deployed_policy", "env_layout", "load_policy", "policy_kwargs_of",
+           "check_method", "deployed_actor", "deployed_policy", "env_layout", "frame_of", "load_policy", "policy_kwargs_of",
            "preprocess_steps", "read_checkpoint", "target_return_of", "train_method", "write_policy_checkpoint"]
 
 #: method -> label in the paper's tables, in the tables' row order.
@@ -110,6 +115,16 @@ def policy_kwargs_of(method: str) -> dict:
     return dict(skill_source="chain", condition_on_skill=False)
 
 
+def frame_of(method: str, frame: str) -> str:
+    """The frame ``method`` reads when trained with ``frame``: ``"skill"`` (each skill its own:
+    :data:`~torchrl_test.transforms.hole_frame.WORLD_FRAME_SKILLS` in the world's) needs the skill
+    of every step, so a method that is not conditioned on a skill reads the hole's frame at every
+    step, the frame of every skill but the pick."""
+    if check_frame(frame) == "skill" and not policy_kwargs_of(method)["condition_on_skill"]:
+        return "hole"
+    return frame
+
+
 def _build(method: str, example: TensorDictBase, build: Mapping, context_length: int, seed: int, beta: float = 0.0):
     """(network, actor for the loss, loss) of a learned method.
 
@@ -143,7 +158,8 @@ def preprocess_steps(method: str, steps: TensorDictBase, modalities, *, frame: s
 
     ``test_wo_stm``'s skill labels are zeroed (no skill information reaches its network or loss);
     with ``frame="hole"`` observations and actions are read in the hole's frame
-    (:func:`~torchrl_test.transforms.to_hole_frame`); the ``modalities`` are squashed and
+    (:func:`~torchrl_test.transforms.to_hole_frame`), with ``"skill"`` each step in its skill's
+    (:func:`frame_of`: the hole's for a method without skills); the ``modalities`` are squashed and
     standardized (:func:`observation_stats`; ``squash`` and ``ignore`` entries of other modalities
     are skipped) and, with ``standardize_actions``, the actions too (:func:`action_stats`). The
     preprocessing, ``{"frame", "observation_stats", "action_stats"}``, goes to
@@ -158,8 +174,7 @@ def preprocess_steps(method: str, steps: TensorDictBase, modalities, *, frame: s
         >>> round(float(steps["action"][:, 0].std()), 3)
         1.0
     """
-    check_method(method)
-    check_frame(frame)
+    frame = frame_of(check_method(method), frame)
     if steps.batch_dims != 1:
         raise ValueError(f"{method} trains on flat [N] steps, got batch size {tuple(steps.batch_size)}")
     modalities = list(modalities)
@@ -167,8 +182,8 @@ def preprocess_steps(method: str, steps: TensorDictBase, modalities, *, frame: s
         steps = steps.clone(False)
         steps.set("skill", torch.zeros_like(steps.get("skill")))
         steps.set("next_skill", torch.zeros_like(steps.get("next_skill")))
-    if frame == "hole":
-        steps = to_hole_frame(steps)
+    if frame != "world":
+        steps = to_hole_frame(steps, world_skills=world_skills_of(frame))
     squash, ignore = ({m: v for m, v in (spec or {}).items() if m in modalities} for spec in (squash, ignore))
     stats = observation_stats(steps, modalities, squash=squash, ignore=ignore)
     actions = action_stats(steps) if standardize_actions else None
@@ -235,7 +250,8 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     method reads (:data:`DEFAULT_IGNORE`; None: none); ``frame``: ``"hole"`` (default) trains on
     observations and actions read in the hole's frame
     (:func:`~torchrl_test.transforms.to_hole_frame`; the checkpoint records it and
-    :func:`load_policy` deploys it so), ``"world"`` on the cell's own; ``standardize_actions``
+    :func:`load_policy` deploys it so), ``"world"`` on the cell's own, ``"skill"`` on each
+    skill's (:func:`frame_of`); ``standardize_actions``
     (default True): train on actions standardized per dimension (:func:`action_stats`, recorded
     in the checkpoint); ``ema_decay``: the checkpoint holds an exponential moving average of the
     weights with this decay (:class:`~torchrl_test.trainers.WeightAveragingHook`; None: the last
@@ -362,8 +378,9 @@ def deployed_actor(actor: TensorDictModuleBase, preprocessing: Mapping) -> Tenso
     if preprocessing.get("observation_stats") or preprocessing.get("action_stats"):
         actor = ObservationNormalizer(actor, preprocessing.get("observation_stats") or {},
                                       action_stats=preprocessing.get("action_stats"))
-    if check_frame(preprocessing["frame"]) == "hole":
-        actor = HoleFrameActor(actor)
+    frame = check_frame(preprocessing["frame"])
+    if frame != "world":
+        actor = HoleFrameActor(actor, world_skills=world_skills_of(frame))
     return actor
 
 

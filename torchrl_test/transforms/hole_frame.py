@@ -14,6 +14,13 @@ The frame comes from ``vision``'s hole orientation estimate (never the privilege
 same step; :func:`action_to_world` turns an action back; :class:`HoleFrameActor` wraps a policy
 that was trained on such data so that it reads and writes world-frame tensordicts.
 
+The pick is the one skill whose geometry is not the hole's: the leg stands upright in a level
+rack, and a pick learned on the square table descends along the hole frame's z, 8 degrees off
+the stool's upright bar (about 10 mm beside it at the grasp). The frame ``"skill"`` keeps the
+steps of :data:`WORLD_FRAME_SKILLS` in the world's frame and reads the others in the hole's:
+each step by its own skill label (``world_skills`` of :func:`to_hole_frame` and
+:class:`HoleFrameActor`).
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -53,12 +60,16 @@ from torchrl_test.envs.task import (
     VISION_LEG_QUAT,
     VISION_TIP_OFFSET,
 )
+from torchrl_test.skills import Skill
 
-__all__ = ["FRAMES", "HOLE_FRAME_QUATS", "HOLE_FRAME_VECTORS", "HoleFrameActor", "action_to_world",
-           "check_frame", "hole_tilt", "to_hole_frame"]
+__all__ = ["FRAMES", "HOLE_FRAME_QUATS", "HOLE_FRAME_VECTORS", "WORLD_FRAME_SKILLS", "HoleFrameActor",
+           "action_to_world", "check_frame", "frame_tilt", "hole_tilt", "to_hole_frame", "world_skills_of"]
 
-#: The frames a learned method can read and act in: the world's, or the hole's (this module).
-FRAMES = ("world", "hole")
+#: The frames a learned method can read and act in: the world's, the hole's (this module), or
+#: each skill's own (``"skill"``: the world's for :data:`WORLD_FRAME_SKILLS`, the hole's otherwise).
+FRAMES = ("world", "hole", "skill")
+#: The skills the frame ``"skill"`` reads in the world's frame: the pick, from a level rack.
+WORLD_FRAME_SKILLS = (int(Skill.PICK),)
 #: World-frame 3-vectors of each observation modality (positions, offsets, velocities, turns).
 HOLE_FRAME_VECTORS = {
     "proprio": (PROPRIO_TCP_POS, PROPRIO_TCP_LIN_VEL, PROPRIO_TCP_ANG_VEL),
@@ -121,14 +132,33 @@ def _turn(x: torch.Tensor, tilt: torch.Tensor, vectors, quats=()) -> torch.Tenso
     return x
 
 
-def _tilt_of(vision: torch.Tensor) -> torch.Tensor:
-    return hole_tilt(vision[..., VISION_HOLE_QUAT].double())
+def world_skills_of(frame: str) -> tuple[int, ...]:
+    """The skills whose steps ``frame`` keeps in the world's frame (``"hole"``: none)."""
+    return WORLD_FRAME_SKILLS if check_frame(frame) == "skill" else ()
 
 
-def action_to_world(action: torch.Tensor, vision: torch.Tensor) -> torch.Tensor:
+def frame_tilt(vision: torch.Tensor, skill: torch.Tensor | None = None,
+               world_skills: Sequence[int] = ()) -> torch.Tensor:
+    """The rotation (unit quaternion ``[..., 4]``, float64) from each step's frame to the world:
+    the :func:`hole_tilt` of ``vision``'s hole estimate, the identity where ``skill`` (one label
+    per step, ``vision.shape[:-1]``) is one of ``world_skills``."""
+    tilt = hole_tilt(vision[..., VISION_HOLE_QUAT].double())
+    if not world_skills:
+        return tilt
+    if skill is None:
+        raise KeyError(f"a frame that keeps the skills {list(world_skills)} in the world's needs each step's skill label")
+    if skill.numel() != tilt[..., 0].numel():
+        raise ValueError(f"the skill labels have shape {tuple(skill.shape)}, the steps {tuple(tilt.shape[:-1])}")
+    world = torch.isin(skill.reshape(tilt.shape[:-1]), torch.as_tensor(list(world_skills), device=skill.device))
+    return torch.where(world[..., None], tilt.new_tensor([1.0, 0.0, 0.0, 0.0]), tilt)
+
+
+def action_to_world(action: torch.Tensor, vision: torch.Tensor, skill: torch.Tensor | None = None,
+                    world_skills: Sequence[int] = ()) -> torch.Tensor:
     """A hole-frame ``action`` ``[..., 7]`` turned into the world frame of the step whose
-    ``vision`` ``[..., VISION_DIM]`` (unrotated) defined the frame."""
-    return _turn(action, _tilt_of(vision), _ACTION_VECTORS)
+    ``vision`` ``[..., VISION_DIM]`` (unrotated) and ``skill`` defined the frame
+    (:func:`frame_tilt`)."""
+    return _turn(action, frame_tilt(vision, skill, world_skills), _ACTION_VECTORS)
 
 
 def _check_layout(key: tuple, x: torch.Tensor) -> torch.Tensor:
@@ -156,7 +186,8 @@ def _vision_of(td: TensorDictBase, observation_key: tuple) -> torch.Tensor:
 
 
 def to_hole_frame(tensordict: TensorDictBase, *, observation_key: NestedKey = "observation",
-                  action_keys: Sequence[NestedKey] = ("action", "executed_action")) -> TensorDictBase:
+                  action_keys: Sequence[NestedKey] = ("action", "executed_action"),
+                  world_skills: Sequence[int] = (), skill_key: NestedKey = "skill") -> TensorDictBase:
     """A copy of ``tensordict`` (shallow: its other entries are shared) with its observations and
     actions read in the hole frame of their own step.
 
@@ -164,13 +195,17 @@ def to_hole_frame(tensordict: TensorDictBase, *, observation_key: NestedKey = "o
     "vision")``. The ``action_keys`` present are turned into the frame of the observation beside
     them; ``("next", observation_key)``, when present, into the frame of the next step's own
     estimate. Modalities without world-frame parts (tactile, images) are left as they are.
+    Steps whose ``skill_key`` label is one of ``world_skills`` (:func:`world_skills_of`) stay in
+    the world's frame, their next observation too (the frame of the step's transition).
     """
     observation_key = unravel_key(observation_key)
     observation_key = observation_key if isinstance(observation_key, tuple) else (observation_key,)
     td = tensordict.copy()
-    inverse = _conj(_tilt_of(_vision_of(td, observation_key)))
+    skill = td.get(skill_key, None) if world_skills else None
+    inverse = _conj(frame_tilt(_vision_of(td, observation_key), skill, world_skills))
     if td.get(("next", *observation_key), None) is not None:
-        _rotate_observations(td, ("next", *observation_key), _conj(_tilt_of(_vision_of(td, ("next", *observation_key)))))
+        next_tilt = frame_tilt(_vision_of(td, ("next", *observation_key)), skill, world_skills)
+        _rotate_observations(td, ("next", *observation_key), _conj(next_tilt))
     _rotate_observations(td, observation_key, inverse)
     for key in action_keys:
         action = td.get(key, None)
@@ -185,7 +220,8 @@ class HoleFrameActor(TensorDictModuleBase):
     Reads the window (or step) in the hole frame of each of its steps, calls ``actor``, and writes
     its outputs into the input tensordict, the ``action_key`` turned back into the world frame of
     the same step (the other outputs, skill logits or embeddings, as they are; the input's
-    observations stay in the world frame).
+    observations stay in the world frame). With ``world_skills`` (the frame ``"skill"``), the
+    steps whose ``skill_key`` entry is one of them stay in the world frame.
 
     Examples:
         >>> import torch
@@ -202,19 +238,23 @@ class HoleFrameActor(TensorDictModuleBase):
     """
 
     def __init__(self, actor: TensorDictModuleBase, *, observation_key: NestedKey = "observation",
-                 action_key: NestedKey = "action") -> None:
+                 action_key: NestedKey = "action", world_skills: Sequence[int] = (),
+                 skill_key: NestedKey = "skill") -> None:
         super().__init__()
         self.actor = actor
-        self.observation_key, self.action_key = observation_key, action_key
-        self.in_keys = list(actor.in_keys)
+        self.observation_key, self.action_key, self.skill_key = observation_key, action_key, skill_key
+        self.world_skills = tuple(int(z) for z in world_skills)
+        self.in_keys = list(dict.fromkeys([*actor.in_keys, *([skill_key] if self.world_skills else [])]))
         self.out_keys = list(actor.out_keys)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         vision = tensordict.get((self.observation_key, "vision"))
-        out = self.actor(to_hole_frame(tensordict, observation_key=self.observation_key, action_keys=[self.action_key]))
+        skill = tensordict.get(self.skill_key, None) if self.world_skills else None
+        out = self.actor(to_hole_frame(tensordict, observation_key=self.observation_key, action_keys=[self.action_key],
+                                       world_skills=self.world_skills, skill_key=self.skill_key))
         for key in self.out_keys:
             value = out.get(key, None)
             if value is not None:
                 tensordict.set(key, value)
-        tensordict.set(self.action_key, action_to_world(out.get(self.action_key), vision))
+        tensordict.set(self.action_key, action_to_world(out.get(self.action_key), vision, skill, self.world_skills))
         return tensordict

@@ -1,7 +1,7 @@
 """Train TEST offline: ``python -m recipes.train_test [hydra overrides]``.
 
 Reads a dataset (or builds synthetic trajectories), preprocesses its steps as the reproduction's
-methods do (hole frame, squashed and standardized observations, standardized actions:
+methods do (each skill's frame, squashed and standardized observations, standardized actions:
 :func:`torchrl_test.evaluation.methods.preprocess_steps`), samples them as context windows
 (optionally hindsight-relabeled: ``data.relabel=future data.traj_key=segment``), builds the TEST
 model and its loss, and trains them on :class:`torchrl.trainers.Trainer`. The run ends with a

@@ -40,8 +40,8 @@ train:
   beta: 0.5                       # beta-NLL weight of the Gaussian policies (0: plain likelihood)
   ignore: [tcp_pos, hole_pos, hole_from_tool]  # observation fields no learned method reads (evaluation.methods.OBSERVATION_FIELDS)
   squash: {tip_offset: 0.005}     # field: scale (m), squashed tanh(x / scale) before standardization; or field: {scale, mode: radial}
-  frame: hole                     # observations and actions read in the hole's frame (torchrl_test.transforms.to_hole_frame); or world;
-                                  #   or skill: the pick's in the world's, the other skills' in the hole's (methods without skills: hole)
+  frame: skill                    # the pick read in the world's frame, the other skills in the hole's (torchrl_test.transforms.to_hole_frame;
+                                  #   methods without skills: the hole's at every step); or hole (every step, v24 and before); or world
   standardize_actions: true       # actions standardized per dimension (evaluation.methods.action_stats)
   ema_decay: null                 # checkpoints hold a moving average of the weights with this decay (trainers.WeightAveragingHook); null: the last weights
   history_dropout: 0.0            # share of training windows whose history is cut to a random length (trainers.ContextWindows)

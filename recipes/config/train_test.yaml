@@ -23,7 +23,7 @@ data:
   relabel_ratio: 0.8         # fraction of the windows relabeled
 
 preprocess:                  # as the reproduction's train.* entries (evaluation.methods.preprocess_steps)
-  frame: hole                # observations and actions read in the hole's frame; or world; or skill (the pick in the world's)
+  frame: skill               # the pick read in the world's frame, the other skills in the hole's; or hole (every step); or world
   standardize_actions: true  # actions standardized per dimension
   squash: {tip_offset: 0.005}                 # field: scale (m), squashed tanh(x / scale) before standardization
   ignore: [tcp_pos, hole_pos, hole_from_tool]  # observation fields the model never reads (evaluation.methods.OBSERVATION_FIELDS)

@@ -181,6 +181,7 @@ def test_standardized_actions_are_trained_on_and_turned_back_into_the_cells_unit
 
     from torchrl_test.evaluation.normalization import ObservationNormalizer, action_stats
     from torchrl_test.transforms import to_hole_frame
+    from torchrl_test.transforms.hole_frame import WORLD_FRAME_SKILLS
 
     constant = steps.clone()
     constant["action"][:, 6] = 0.3  # a dimension the data never varies keeps scale 1
@@ -198,8 +199,9 @@ def test_standardized_actions_are_trained_on_and_turned_back_into_the_cells_unit
     path = train_method("test", steps, tmp_path / "std.pt", num_batches=1, batch_size=4, context_length=5,
                         model=TINY["test"])  # the default
     ckpt = read_checkpoint(path)
-    # the statistics of the actions it trained on: read in the hole's frame (the default)
-    assert torch.allclose(ckpt["action_stats"]["scale"], action_stats(to_hole_frame(steps))["scale"])
+    # the statistics of the actions it trained on: each skill's frame (the default)
+    turned = to_hole_frame(steps, world_skills=WORLD_FRAME_SKILLS)
+    assert torch.allclose(ckpt["action_stats"]["scale"], action_stats(turned)["scale"])
     assert load_policy(path).actor.actor.standardize_actions  # HoleFrameActor(ObservationNormalizer(...))
     plain = train_method("test", steps, tmp_path / "raw.pt", num_batches=1, batch_size=4, context_length=5,
                          model=TINY["test"], standardize_actions=False, frame="world")

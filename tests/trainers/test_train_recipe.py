@@ -64,7 +64,7 @@ def test_recipe_on_a_collected_dataset_ends_with_the_policy_it_trained(tmp_path)
     assert len((run / "logs" / "train_test" / "scalars" / "eval" / "success.csv").read_text().splitlines()) == 1
 
     ckpt = read_checkpoint(run / "policy.pt")
-    assert ckpt["method"] == "test" and ckpt["frame"] == "hole" and ckpt["action_stats"] is not None
+    assert ckpt["method"] == "test" and ckpt["frame"] == "skill" and ckpt["action_stats"] is not None
     assert ckpt["dataset_schema"] is not None and ckpt["train"]["num_batches"] == 2
     assert "tcp_pos" not in ckpt["build"] and ckpt["build"]["skill_heads"] is True
     # The loaded checkpoint acts as the trained model does behind the same preprocessing.

@@ -140,7 +140,7 @@ def test_a_hole_frame_checkpoint_is_deployed_in_the_hole_frame(tmp_path):
     steps = synthetic_trajectories(4, seed=0)
     model = {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2}
     path = train_method("test", steps, tmp_path / "hole.pt", num_batches=2, batch_size=4, context_length=4,
-                        model=model)  # the default
+                        model=model, frame="hole")
     assert read_checkpoint(path)["frame"] == "hole"
     policy = load_policy(path)
     assert isinstance(policy.actor, HoleFrameActor)
@@ -194,7 +194,7 @@ def test_a_skill_frame_is_the_hole_frame_for_a_method_without_skills(tmp_path):
     steps = synthetic_trajectories(4, seed=0)
     model = {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2}
     path = train_method("test", steps, tmp_path / "skill.pt", num_batches=2, batch_size=4, context_length=4,
-                        model=model, frame="skill")
+                        model=model)  # the default
     assert read_checkpoint(path)["frame"] == "skill"
     policy = load_policy(path)
     assert isinstance(policy.actor, HoleFrameActor) and policy.actor.world_skills == WORLD_FRAME_SKILLS

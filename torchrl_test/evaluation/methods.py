@@ -151,15 +151,15 @@ def _build(method: str, example: TensorDictBase, build: Mapping, context_length:
     return net, actor, BCLoss(actor, beta=beta if method == "bc_gsa" else 0.0)
 
 
-def preprocess_steps(method: str, steps: TensorDictBase, modalities, *, frame: str = "hole",
+def preprocess_steps(method: str, steps: TensorDictBase, modalities, *, frame: str = "skill",
                      squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
                      standardize_actions: bool = True) -> tuple[TensorDictBase, dict]:
     """The flat ``[N]`` steps ``method`` trains on, and the preprocessing its policy checkpoint records.
 
     ``test_wo_stm``'s skill labels are zeroed (no skill information reaches its network or loss);
     with ``frame="hole"`` observations and actions are read in the hole's frame
-    (:func:`~torchrl_test.transforms.to_hole_frame`), with ``"skill"`` each step in its skill's
-    (:func:`frame_of`: the hole's for a method without skills); the ``modalities`` are squashed and
+    (:func:`~torchrl_test.transforms.to_hole_frame`), with ``"skill"`` (default) each step in its
+    skill's (:func:`frame_of`: the hole's for a method without skills); the ``modalities`` are squashed and
     standardized (:func:`observation_stats`; ``squash`` and ``ignore`` entries of other modalities
     are skipped) and, with ``standardize_actions``, the actions too (:func:`action_stats`). The
     preprocessing, ``{"frame", "observation_stats", "action_stats"}``, goes to
@@ -234,7 +234,7 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
                  model: Mapping | None = None, target_quantile: float = 0.9, beta: float = 0.5,
                  progress: bool = False, dataset_schema: int | None = None,
                  squash: Mapping | None = DEFAULT_SQUASH, ignore: Mapping | None = DEFAULT_IGNORE,
-                 frame: str = "hole", standardize_actions: bool = True, ema_decay: float | None = None,
+                 frame: str = "skill", standardize_actions: bool = True, ema_decay: float | None = None,
                  history_dropout: float = 0.0) -> Path:
     """Train ``method`` on flat ``[N]`` dataset ``steps`` and write its policy checkpoint to ``path``.
 
@@ -247,11 +247,11 @@ def train_method(method: str, steps: TensorDictBase, path: str | Path, *, seed: 
     checkpoint once the cell's observations mean something else. ``squash``: per-element squashing
     of observation entries before standardization (:data:`DEFAULT_SQUASH`, for every method
     alike; None: none; modalities a method does not read are skipped); ``ignore``: the entries no
-    method reads (:data:`DEFAULT_IGNORE`; None: none); ``frame``: ``"hole"`` (default) trains on
-    observations and actions read in the hole's frame
-    (:func:`~torchrl_test.transforms.to_hole_frame`; the checkpoint records it and
-    :func:`load_policy` deploys it so), ``"world"`` on the cell's own, ``"skill"`` on each
-    skill's (:func:`frame_of`); ``standardize_actions``
+    method reads (:data:`DEFAULT_IGNORE`; None: none); ``frame``: ``"skill"`` (default) trains
+    on observations and actions read in each skill's frame (:func:`frame_of`: the pick's in the
+    world's, the others in the hole's, :func:`~torchrl_test.transforms.to_hole_frame`; the
+    checkpoint records it and :func:`load_policy` deploys it so), ``"hole"`` on every step in the
+    hole's, ``"world"`` on the cell's own; ``standardize_actions``
     (default True): train on actions standardized per dimension (:func:`action_stats`, recorded
     in the checkpoint); ``ema_decay``: the checkpoint holds an exponential moving average of the
     weights with this decay (:class:`~torchrl_test.trainers.WeightAveragingHook`; None: the last

@@ -86,7 +86,7 @@ _DEFAULTS = {
     "ensembles": ["test"],
     "train": {"num_batches": 6000, "batch_size": 32, "context_length": 10, "lr": 1e-3, "warmup_steps": 100,
               "target_quantile": 0.9, "beta": 0.5, "ignore": list(DEFAULT_IGNORE_FIELDS),
-              "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "hole",
+              "squash": dict(DEFAULT_SQUASH_FIELDS), "frame": "skill",
               "standardize_actions": True, "ema_decay": None, "history_dropout": 0.0},
     "models": {
         "test": {"embed_dim": 64, "num_layers": 2, "num_heads": 4, "min_scale": 0.1},

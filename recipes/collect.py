@@ -1,8 +1,10 @@
 """Collect heuristic demonstrations: ``python -m recipes.collect [hydra overrides]``.
 
 Runs the heuristic skill policies in the furniture cell, writes every step into the dataset's
-TensorDictReplayBuffer over LazyMemmapStorage, and prints the dataset's summary. Configuration:
-``recipes/config/collect.yaml``. Rerunning after an interrupt resumes the collection.
+TensorDictReplayBuffer over LazyMemmapStorage, and prints the dataset's summary. The dataset is
+the ``dataset`` config (``recipes/config/dataset/square_table.yaml``: the one the reproduction and
+``recipes.train`` read); the collection's own settings are ``recipes/config/collect.yaml``.
+Rerunning after an interrupt resumes the collection.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_test.data import collect_dataset
-from torchrl_test.data.inspect import format_summary, summarize
+from torchrl_test.data.summary import format_summary, summarize
 
 
 def collect(cfg: DictConfig):
@@ -21,17 +23,18 @@ def collect(cfg: DictConfig):
     or the one at ``ray.address`` (see docs/scaling.rst).
     """
     ray_init = OmegaConf.select(cfg, "ray.init", default=None)
+    d = cfg.dataset
     rb = collect_dataset(
-        cfg.path,
-        furniture=cfg.furniture,
-        num_segments=cfg.num_segments,
-        num_episodes=cfg.num_episodes,
-        seed=cfg.seed,
+        d.path,
+        furniture=d.furniture,
+        num_segments=d.num_segments,
+        num_episodes=d.num_episodes,
+        seed=d.seed,
         num_workers=cfg.num_workers,
-        heuristic=OmegaConf.to_container(cfg.heuristic),
-        max_steps=cfg.max_steps,
-        vision_noise=cfg.vision_noise,
-        task=OmegaConf.to_container(OmegaConf.select(cfg, "task", default={})),
+        heuristic=OmegaConf.to_container(d.heuristic),
+        max_steps=d.max_steps,
+        vision_noise=d.vision_noise,
+        task=OmegaConf.to_container(d.task),
         flush_every=cfg.flush_every,
         overwrite=cfg.overwrite,
         progress=cfg.progress,
@@ -40,7 +43,7 @@ def collect(cfg: DictConfig):
         ray_init=None if ray_init is None else OmegaConf.to_container(ray_init),
     )
     if cfg.summary:
-        print(format_summary(summarize(cfg.path, verify=False)))
+        print(format_summary(summarize(d.path, verify=False)))
     return rb
 
 

@@ -19,6 +19,8 @@ import time
 
 import torch
 
+from recipes.reproduce import run
+from recipes.utils import load_config
 from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.skills import SKILL_NAMES
@@ -57,24 +59,25 @@ def print_scripted(furniture: str, results: list[dict], seconds: float) -> None:
 
 
 def demo_config(args: argparse.Namespace) -> dict:
-    """The reproduction pipeline's configuration, scaled to a quickstart."""
-    return {
-        "results_dir": args.results_dir,
-        "dataset": {"path": args.dataset, "num_segments": None, "num_episodes": args.collect_episodes, "seed": 0,
-                    "num_workers": 1},
-        "methods": ["lstm_gmm", "test", "heuristic"],
-        "seeds": [args.seed],
-        "train": {"num_batches": args.batches, "batch_size": 32, "warmup_steps": min(100, args.batches // 10)},
-        "eval": {"episodes": args.eval_episodes},
-        "noise": {"levels_cm": []},
-        "figures": {"tsne_episodes": 0, "videos": False},
-        "progress": not args.quiet,
-    }
+    """The reproduction's configuration (``recipes/config/reproduce.yaml``), scaled to a quickstart."""
+    return load_config("reproduce", [
+        f"results_dir={args.results_dir}",
+        f"dataset.path={args.dataset}",
+        "dataset.num_segments=null",
+        f"dataset.num_episodes={args.collect_episodes}",
+        "methods=[lstm_gmm,test,heuristic]",
+        f"seeds=[{args.seed}]",
+        f"train.num_batches={args.batches}",
+        f"optim.warmup_steps={min(100, args.batches // 10)}",
+        f"eval.episodes={args.eval_episodes}",
+        "noise.levels_cm=[]",
+        "figures.tsne_episodes=0",
+        "figures.videos=false",
+        f"progress={not args.quiet}",
+    ])
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from torchrl_test.evaluation.pipeline import run_pipeline
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results-dir", default="results/demo")
     parser.add_argument("--dataset", default="datasets/demo")
@@ -90,7 +93,7 @@ def main(argv: list[str] | None = None) -> dict:
         t = time.perf_counter()
         print_scripted("square_table", scripted_assembly("square_table", args.scripted_episodes, args.seed),
                        time.perf_counter() - t)
-    report = run_pipeline(demo_config(args))
+    report = run(demo_config(args))
     print(f"quickstart finished in {time.perf_counter() - start:.0f} s (AR: return normalized by the heuristic's; "
           "ASR: success rate; AS: policy steps, failures at 80). Full run: python -m recipes.reproduce")
     return report

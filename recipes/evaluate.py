@@ -1,19 +1,18 @@
 """Evaluate policy checkpoints against the heuristic: ``python -m recipes.evaluate policies=[...]``.
 
-Every checkpoint (a :func:`torchrl_test.evaluation.load_policy` file: the ``policy.pt`` that
-``recipes/train_test.py`` ends with, or a reproduction's ``checkpoints/*.pt``) and the heuristic
+Every checkpoint (a :func:`torchrl_test.methods.load_policy` file: the ``policy.pt`` that
+``recipes/train.py`` ends with, or a reproduction's ``checkpoints/*.pt``) and the heuristic
 meet the same fixed, seeded initial states on each furniture. The table, in Table 1's layout (AR,
 ASR, AS with 95% confidence intervals; AR normalized by the heuristic's mean return on the same
 states), is printed and written to ``out_dir`` as ``table.md`` and ``table.csv``; every episode's
 metrics go to ``out_dir/eval/``. An entry that is itself a list of checkpoints (the seeds of one
 method: ``'policies=[[a.pt,b.pt,c.pt]]'``) is evaluated as one policy over their
-:class:`~torchrl_test.evaluation.methods.ActorEnsemble`. Rerunning skips each evaluation already written for the same
+:class:`~torchrl_test.modules.ActorEnsemble`. Rerunning skips each evaluation already written for the same
 checkpoint file, states, seed and noise. Configuration: ``recipes/config/evaluate.yaml``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -23,18 +22,16 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from recipes.utils import heuristic_pace, make_heuristic
 from torchrl_test._atomic import write_json_atomically
-from torchrl_test.data.heuristics import HeuristicPolicy, pace_config
 from torchrl_test.evaluation import (
-    METHODS,
     check_furniture,
     evaluate_policy,
     initial_state_list,
-    load_policy,
     make_eval_env,
-    read_checkpoint,
 )
 from torchrl_test.evaluation.report import markdown_table1, table1_rows, write_csv
+from torchrl_test.methods import METHODS, load_policy, read_checkpoint
 
 
 def _sha256(paths: list[Path]) -> str:
@@ -45,7 +42,7 @@ def _sha256(paths: list[Path]) -> str:
 
 
 def _label(paths: list[Path]) -> str:
-    method = METHODS[read_checkpoint(paths[0])["method"]]
+    method = METHODS[read_checkpoint(paths[0])["method"]].label
     if len(paths) == 1:
         return f"{method} ({paths[0]})"
     return f"{method}, ensemble of {len(paths)} ({', '.join(map(str, paths))})"
@@ -57,14 +54,14 @@ def evaluate(cfg: DictConfig) -> list[dict]:
     furniture = [check_furniture(f) for f in cfg.furniture]
     entries = [[Path(p)] if isinstance(p, str) else [Path(q) for q in p] for p in cfg.policies]
     if not entries:
-        raise ValueError("policies is empty: name at least one policy checkpoint, e.g. policies=[outputs/train_test/policy.pt]")
+        raise ValueError("policies is empty: name at least one policy checkpoint, e.g. policies=[outputs/train/policy.pt]")
     if not all(entries):
         raise ValueError(f"policies holds an empty ensemble: {OmegaConf.to_container(cfg.policies)}")
     # row key -> its checkpoints
     sources = {f"{i:02d}_{e[0].stem}" + (f"_x{len(e)}" if len(e) > 1 else ""): e for i, e in enumerate(entries)}
     labels = {key: _label(paths) for key, paths in sources.items()}
-    labels["heuristic"] = METHODS["heuristic"]
-    heuristic = pace_config(OmegaConf.to_container(cfg.heuristic))
+    labels["heuristic"] = METHODS["heuristic"].label
+    dataset = OmegaConf.to_container(cfg.dataset)
     noise_cm = float(cfg.vision_noise_cm)
     root = Path(cfg.out_dir)
     (root / "eval").mkdir(parents=True, exist_ok=True)
@@ -73,11 +70,11 @@ def evaluate(cfg: DictConfig) -> list[dict]:
     learned = {key: load_policy(paths, env=env) for key, paths in sources.items()}
     env.close()
     source = {key: _sha256(paths) for key, paths in sources.items()}
-    source["heuristic"] = dataclasses.asdict(heuristic)
+    source["heuristic"] = heuristic_pace(dataset)
     episodes = {}
     for f in furniture:
         states = initial_state_list(f, cfg.episodes, cfg.state_seed)
-        for key, policy in {**learned, "heuristic": HeuristicPolicy(f, seed=0, config=heuristic)}.items():
+        for key, policy in {**learned, "heuristic": make_heuristic(dataset, f)}.items():
             file = root / "eval" / f"{key}__{f}.json"
             asked = {"initial_states": states, "env_seed": int(cfg.env_seed), "vision_noise_cm": noise_cm,
                      "source": source[key]}

@@ -1,31 +1,137 @@
 """Reproduce the paper's tables and figures in simulation: ``python -m recipes.reproduce [overrides]``.
 
-Reuses (or collects) the dataset, trains every method for every seed, evaluates them on the square
-table and the stool (TEST's seeds also deployed as one ensemble), runs TEST's vision-noise sweep,
-and writes Table 1 / Table 2 (Markdown + CSV), the t-SNE of TEST's skill embeddings, the
-steps-per-skill bar plot and a few videos into ``results_dir``. Resumable: each stage is skipped
-when its output exists. Configuration: ``recipes/config/reproduce.yaml``; the stages:
-:mod:`torchrl_test.evaluation.pipeline`.
+Reuses (or collects) the dataset, trains every learned method for every seed
+(:func:`torchrl_test.methods.train_method`), evaluates every method on the square table and the
+stool on the same fixed initial states (TEST's seeds also deployed as one ensemble), runs TEST's
+vision-noise sweep, and writes Table 1 / Table 2 (Markdown + CSV), the per-skill bar plot, the
+t-SNE of TEST's skill embeddings and a few videos into ``results_dir``. Every stage is skipped
+when its output exists, so an interrupted run resumes. Configuration:
+``recipes/config/reproduce.yaml`` (with ``training.yaml`` and ``dataset/square_table.yaml``).
 """
 
 from __future__ import annotations
 
-import hydra
-from omegaconf import DictConfig, OmegaConf
+import json
+import time
+from collections.abc import Mapping
+from pathlib import Path
 
-from torchrl_test.evaluation.pipeline import default_config, run_pipeline, write_report
+import hydra
+import torch
+from omegaconf import DictConfig
+
+from recipes.utils import (
+    as_dict,
+    check_results_dir,
+    checkpoint_path,
+    ensemble_key,
+    evaluate_one,
+    git_commit,
+    log,
+    make_dataset,
+    row_labels,
+    training_sections,
+    tsne_figure,
+    videos,
+    write_json,
+    write_report,
+)
+from torchrl_test.evaluation import check_furniture, initial_state_list
+from torchrl_test.methods import get_method, train_method
+
+
+def check(cfg: Mapping) -> None:
+    """Refuse a configuration that cannot make the tables, before any work."""
+    specs = [get_method(m) for m in cfg["methods"]]
+    for f in cfg["furniture"]:
+        check_furniture(f)
+    if not any(not s.learned for s in specs):
+        raise ValueError("the methods must include 'heuristic': AR is normalized by its return")
+    if not cfg["seeds"]:
+        raise ValueError("give at least one training seed")
+    for m in cfg["ensembles"]:  # those not in methods are not run
+        if not get_method(m).learned:
+            raise ValueError(f"ensembles names {m!r}: only learned methods deploy as ensembles")
+    if cfg["noise"]["levels_cm"] and cfg["noise"]["furniture"] not in cfg["furniture"]:
+        raise ValueError(f"noise.furniture {cfg['noise']['furniture']!r} is not among furniture {cfg['furniture']}")
+
+
+def train_all(cfg: Mapping, root: Path) -> None:
+    """Train every learned method x seed whose policy checkpoint is missing (resuming a stopped one)."""
+    learned = [m for m in cfg["methods"] if get_method(m).learned]
+    pending = [(m, s) for m in learned for s in cfg["seeds"] if not checkpoint_path(root, m, s).exists()]
+    if not pending:
+        return
+    steps, schema = make_dataset(cfg["dataset"], num_workers=cfg["num_workers"], progress=cfg["progress"])
+    for i, (m, s) in enumerate(pending):
+        start = time.perf_counter()
+        trainer_state = checkpoint_path(root, m, s, kind="trainer")
+        log(f"train {m} seed {s} ({i + 1}/{len(pending)}, {cfg['train']['num_batches']} batches)")
+        train_method(m, steps, checkpoint_path(root, m, s), training_sections(cfg), seed=s, dataset_schema=schema,
+                     progress=cfg["progress"], checkpoint_path=trainer_state,
+                     checkpoint_interval=cfg["checkpoint_interval"], resume=trainer_state.exists())
+        trainer_state.unlink(missing_ok=True)
+        log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
+
+
+def evaluate_all(cfg: Mapping, root: Path, states: Mapping[str, list]) -> None:
+    """Every method x furniture x seed (and ensemble), then the noise sweep; the heuristic first (AR's reference)."""
+    order = sorted(cfg["methods"], key=lambda m: (get_method(m).learned, m != "test"))
+    rows = row_labels(cfg)
+    for m in order:
+        for f in cfg["furniture"]:
+            for s in cfg["seeds"]:
+                evaluate_one(cfg, root, m, f, s, states[f])
+            if ensemble_key(m) in rows:
+                evaluate_one(cfg, root, m, f, tuple(cfg["seeds"]), states[f])
+    sweep = cfg["noise"]
+    if sweep["method"] in cfg["methods"]:
+        for level in sweep["levels_cm"]:
+            for s in cfg["seeds"]:
+                evaluate_one(cfg, root, sweep["method"], sweep["furniture"], s, states[sweep["furniture"]],
+                             noise_cm=float(level))
+
+
+def run(cfg: Mapping) -> dict:
+    """Every stage of the reproduction ``cfg``, skipping finished ones; returns the report."""
+    check(cfg)
+    torch.set_num_threads(int(cfg["threads"]))
+    root = Path(cfg["results_dir"])
+    check_results_dir(cfg, root)
+    root.mkdir(parents=True, exist_ok=True)
+    timings, t0 = {}, time.perf_counter()
+    train_all(cfg, root)
+    timings["train_s"] = time.perf_counter() - t0
+    e = cfg["eval"]
+    states = {f: initial_state_list(f, e["episodes"], e["state_seed"]) for f in cfg["furniture"]}
+    evaluate_all(cfg, root, states)
+    timings["eval_s"] = time.perf_counter() - t0 - timings["train_s"]
+    report = write_report(cfg, root)
+    tsne_figure(cfg, root, states)
+    videos(cfg, root, states)
+    timings["total_s"] = time.perf_counter() - t0
+    summary_path = root / "summary.json"
+    previous = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    # invocations that share a folder may run different methods: each run records its own
+    runs = previous.get("runs", []) + [{"commit": git_commit(), "methods": list(cfg["methods"]), "timings": timings,
+                                        "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
+    write_json(summary_path, {"config": cfg, "runs": runs, "references": report["references"]})
+    print((root / "table1.md").read_text())
+    if (root / "table2.md").exists():
+        print((root / "table2.md").read_text())
+    log(f"done in {timings['total_s']:.0f} s; results in {root}")
+    return report
 
 
 @hydra.main(config_path="config", config_name="reproduce", version_base=None)
 def main(cfg: DictConfig) -> None:
-    config = OmegaConf.to_container(cfg, resolve=True)
-    config.pop("hydra", None)
-    report_only = config.pop("report_only", False)
-    if report_only:
-        write_report(default_config(**config))
-        print(open(f"{config['results_dir']}/table1.md").read())
+    config = as_dict(cfg)
+    if config.pop("report_only"):
+        check(config)
+        write_report(config, Path(config["results_dir"]))
+        print((Path(config["results_dir"]) / "table1.md").read_text())
         return
-    run_pipeline(config)
+    run(config)
 
 
 if __name__ == "__main__":

@@ -1,17 +1,20 @@
 # Policy checkpoints against the heuristic on the same fixed initial states: Table 1's layout.
-#   python -m recipes.evaluate                                              # the train_test recipe's policy
-#   python -m recipes.evaluate 'policies=[results/reproduce/checkpoints/test_seed0.pt,outputs/train_test/policy.pt]'
+#   python -m recipes.evaluate                                      # recipes.train's policy
+#   python -m recipes.evaluate 'policies=[results/reproduce/checkpoints/test_seed0.pt,outputs/train/policy.pt]'
 #   python -m recipes.evaluate furniture=[stool] episodes=20 vision_noise_cm=0.5
-policies: [outputs/train_test/policy.pt]   # torchrl_test.evaluation.load_policy files: one row each
-furniture: [square_table, stool]           # the stool is zero-shot for a policy trained on square-table data
-episodes: 50                               # fixed initial states per furniture
-state_seed: 1234                           # the reproduction's (recipes/config/reproduce.yaml eval.state_seed)
-env_seed: 0                                # sensor noise
-vision_noise_cm: 0.0                       # pose-estimate noise of the robustness table (0.1, 0.2, 0.5, 1.0)
-heuristic:                                 # the heuristic row's pace (data.heuristics.pace_config): the demonstrator's
-  max_turn: 1.3089969                      #   as the reproduction's dataset was collected
-out_dir: outputs/evaluate                  # table.md, table.csv, eval/*.json
-threads: 1                                 # torch threads (the simulation steps on one core)
+#   python -m recipes.evaluate 'policies=[[a.pt,b.pt,c.pt]]'        # several seeds deployed as one ensemble
+defaults:
+  - dataset: square_table    # the heuristic row runs the pace of this dataset's demonstrator
+  - _self_
+
+policies: [outputs/train/policy.pt]   # torchrl_test.methods.load_policy files: one row each
+furniture: [square_table, stool]      # the stool is zero-shot for a policy trained on square-table data
+episodes: 50                          # fixed initial states per furniture
+state_seed: 1234                      # the reproduction's (recipes/config/reproduce.yaml eval.state_seed)
+env_seed: 0                           # sensor noise
+vision_noise_cm: 0.0                  # pose-estimate noise of the robustness table (0.1, 0.2, 0.5, 1.0)
+out_dir: outputs/evaluate             # table.md, table.csv, eval/*.json
+threads: 1                            # torch threads (the simulation steps on one core)
 progress: true
 
 hydra:

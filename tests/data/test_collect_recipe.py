@@ -1,4 +1,4 @@
-"""recipes/collect.py and the inspection command, end to end on a tiny dataset."""
+"""recipes/collect.py and the dataset summary command, end to end on a tiny dataset."""
 
 import pathlib
 import subprocess
@@ -8,7 +8,7 @@ from hydra import compose, initialize_config_dir
 
 from recipes.collect import collect
 from torchrl_test.data import read_manifest
-from torchrl_test.data.inspect import main as inspect_main
+from torchrl_test.data.summary import main as summary_main
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 CONFIG_DIR = str(REPO / "recipes" / "config")
@@ -24,7 +24,7 @@ def test_default_config_is_2000_square_table_segments():
     assert cfg.furniture == "square_table" and cfg.num_segments == 2000 and cfg.num_episodes is None
 
 
-def test_recipe_collects_then_inspect_prints_and_plots(tmp_path, capsys):
+def test_recipe_collects_then_summary_prints_and_plots(tmp_path, capsys):
     path = tmp_path / "tiny"
     rb = collect(config(f"path={path}", "num_segments=null", "num_episodes=2", "progress=false",
                         "+heuristic.max_step=0.02"))
@@ -32,7 +32,7 @@ def test_recipe_collects_then_inspect_prints_and_plots(tmp_path, capsys):
     assert manifest["counts"]["episodes"] == 2 and len(rb) == manifest["counts"]["steps"]
     assert manifest["config"]["heuristic"]["max_step"] == 0.02
     assert "episodes 2" in capsys.readouterr().out
-    summary = inspect_main([str(path), "--out", str(tmp_path / "plots")])
+    summary = summary_main([str(path), "--out", str(tmp_path / "plots")])
     out = capsys.readouterr().out
     assert "segments" in out and "bytes per step" in out and "pick" in out
     assert summary["episodes"] == 2 and summary["bytes_per_step"] > 0
@@ -40,7 +40,7 @@ def test_recipe_collects_then_inspect_prints_and_plots(tmp_path, capsys):
         assert (tmp_path / "plots" / name).stat().st_size > 1000
 
 
-def test_inspect_command_line_names_a_bad_path(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "torchrl_test.data.inspect", str(tmp_path / "none")],
+def test_summary_command_line_names_a_bad_path(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "torchrl_test.data.summary", str(tmp_path / "none")],
                             cwd=REPO, capture_output=True, text=True)
     assert result.returncode == 2 and "error: no dataset at" in result.stderr and "Traceback" not in result.stderr

@@ -1,5 +1,6 @@
 import functools
 
+import dm_env
 import gymnasium
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ import torch
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
+import torchrl_test.envs.dm_env as furniture_dm_env
 from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.envs import FurnitureDmEnv, FurnitureEnv
 
@@ -117,3 +119,9 @@ def test_dm_env_interface():
     step = env.step(action)
     assert step.mid() and np.isfinite(step.reward)
     assert env.physics.model.nbody > 5
+
+
+def test_dm_env_module_imports_the_third_party_dm_env():
+    # torchrl_test/envs/dm_env.py is named like the package it wraps: its `import dm_env` is absolute.
+    assert furniture_dm_env.dm_env is dm_env and furniture_dm_env is not dm_env and "site-packages" in dm_env.__file__
+    assert issubclass(FurnitureDmEnv, dm_env.Environment) and furniture_dm_env.specs is dm_env.specs

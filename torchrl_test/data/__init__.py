@@ -1,6 +1,6 @@
 """Demonstrations, the offline dataset and its samplers."""
 
-from torchrl_test.data.collect import EpisodeRunner, collect_dataset, label_episode, task_config  # noqa: E402, F401
+from torchrl_test.data.collect import collect_dataset  # noqa: E402, F401
 from torchrl_test.data.dataset import (  # noqa: E402, F401
     DatasetError,
     DatasetWriter,
@@ -9,4 +9,5 @@ from torchrl_test.data.dataset import (  # noqa: E402, F401
     load_dataset,
     read_manifest,
 )
-from torchrl_test.data.samplers import ContextWindowSampler, as_windows  # noqa: E402, F401
+from torchrl_test.data.episodes import EpisodeRunner, label_episode, task_config  # noqa: E402, F401
+from torchrl_test.data.samplers import ContextWindowSampler, as_windows, window_replay_buffer  # noqa: E402, F401

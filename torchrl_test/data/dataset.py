@@ -396,7 +396,7 @@ class DatasetWriter:
     Examples:
         >>> import tempfile
         >>> from torchrl_test.data.synthetic import synthetic_trajectories
-        >>> from torchrl_test.data.collect import label_episode
+        >>> from torchrl_test.data.episodes import label_episode
         >>> path = tempfile.mkdtemp() + "/demo"
         >>> writer = DatasetWriter(path, furniture="square_table", config={"seed": 0}, capacity=100)
         >>> td = synthetic_trajectories(1, seed=0)

@@ -3,14 +3,14 @@
 ``collect_dataset(..., backend="ray")`` (``python -m recipes.collect backend=ray``) runs
 :class:`EpisodeCollector` actors on a Ray cluster (one started locally by the recipe, or the one
 at ``ray_address``). Each actor is a TorchRL collector that owns an
-:class:`~torchrl_test.data.collect.EpisodeRunner` (the env and its scripted heuristic policy) and
+:class:`~torchrl_test.data.episodes.EpisodeRunner` (the env and its scripted heuristic policy) and
 rolls out its shard of the episode indices: in round ``j`` actor ``i`` of ``n`` runs episodes
 ``start + (j * n + i) * k ... + k - 1`` (``k = episodes_per_batch``). The RayCollector runs the
 actors synchronously, so a round returns ``n * k`` consecutive episodes, stacked in episode order
 (zero-padded to the episode cap, with TorchRL's ``("collector", "mask")``): the driver merges the
 shards into the one dataset by the same writer, commits and manifest as local collection, so a
 killed Ray collection resumes exactly as a local one does, and the dataset equals the local
-backend's (every episode is seeded by its index alone; see :mod:`torchrl_test.data.collect`).
+backend's (every episode is seeded by its index alone; see :mod:`torchrl_test.data.episodes`).
 Rows travel through Ray's object store, so the workers need no shared filesystem.
 
 ``ray`` is an optional extra (``pip install 'torchrl_test[ray]'``); without it
@@ -34,6 +34,9 @@ from collections.abc import Callable, Iterator
 import torch
 from tensordict import TensorDict, TensorDictBase, pad
 from torchrl.collectors import BaseCollector
+
+from torchrl_test.data.episodes import EpisodeRunner
+from torchrl_test.envs.task import TaskConfig
 
 __all__ = ["RAY_INSTALL", "EpisodeCollector", "RayEpisodeStream", "ray_available", "require_ray"]
 
@@ -107,7 +110,7 @@ class EpisodeCollector(BaseCollector):
     (``frames_per_batch``, devices, ...): those are checked or ignored.
 
     Args:
-        create_env_fn: a callable returning an :class:`~torchrl_test.data.collect.EpisodeRunner`
+        create_env_fn: a callable returning an :class:`~torchrl_test.data.episodes.EpisodeRunner`
             (the env and its heuristic policy), or a list of one such callable.
 
     Keyword Args:
@@ -119,7 +122,6 @@ class EpisodeCollector(BaseCollector):
 
     Examples:
         >>> import functools
-        >>> from torchrl_test.data.collect import EpisodeRunner
         >>> collector = EpisodeCollector(functools.partial(EpisodeRunner, "square_table", seed=0),
         ...                              num_workers=2, worker_idx=1, num_threads=0)
         >>> batch = collector.next()  # episode 1: the second worker's first
@@ -163,7 +165,6 @@ class EpisodeCollector(BaseCollector):
         """The episode indices of batch ``batch`` of this worker.
 
         Examples:
-            >>> from torchrl_test.data.collect import EpisodeRunner
             >>> c = EpisodeCollector(lambda: EpisodeRunner(), num_workers=2, worker_idx=1,
             ...                      episodes_per_batch=3, num_threads=0)
             >>> list(c.episodes(0)), list(c.episodes(1))
@@ -205,7 +206,7 @@ class RayEpisodeStream:
     (same interface: iterate, then :meth:`close`). Needs ``ray``.
 
     Args:
-        runner_kwargs: :class:`~torchrl_test.data.collect.EpisodeRunner` keyword arguments.
+        runner_kwargs: :class:`~torchrl_test.data.episodes.EpisodeRunner` keyword arguments.
         start: first episode index.
         num_workers: Ray actors (each reserves ``num_cpus_per_worker`` CPUs).
         max_episodes: an upper bound of the episodes this run may need (sizes ``total_frames``).
@@ -231,9 +232,6 @@ class RayEpisodeStream:
                  num_cpus_per_worker: float = 1):
         require_ray("collection with backend='ray'")
         from torchrl.collectors.distributed import RayCollector
-
-        from torchrl_test.data.collect import EpisodeRunner
-        from torchrl_test.envs.task import TaskConfig
 
         max_steps = runner_kwargs.get("max_steps") or TaskConfig().max_steps
         self.next_episode = start

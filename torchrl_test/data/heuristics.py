@@ -75,7 +75,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_test.envs.cell import CellConfig
@@ -89,8 +89,9 @@ from torchrl_test.envs.geometry import (
     quat_rotate,
     rotvec_of,
 )
+from torchrl_test.envs.observations import PROPRIO
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
-from torchrl_test.envs.task import PROPRIO_GRIPPER_WIDTH, TaskConfig
+from torchrl_test.envs.task import TaskConfig
 from torchrl_test.skills import Skill
 
 __all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "LEGACY_DEFAULTS", "PACE_FIELDS", "PERTURB_LABELS",
@@ -453,19 +454,19 @@ def pace_config(config: HeuristicConfig | Mapping | None = None) -> HeuristicCon
 class HeuristicPolicy(TensorDictModuleBase):
     """The FSM of heuristic skill policies as a TorchRL policy (unbatched envs).
 
-    Reads ``("observation", "proprio")``, ``("state", "leg_pose" | "top_pose" | "thread_depth")``,
+    Reads ``(observation_key, "proprio")`` (the cell's own, untransformed), ``("state", "leg_pose" | "top_pose" | "thread_depth")``,
     ``"skill_done"`` and ``"safety"``; writes ``"action"`` (the action to execute) and
     ``"skill"``, and with ``perturb_label="planned"`` also ``"planned_action"`` (the recorded
-    label: :func:`~torchrl_test.data.collect.label_episode` swaps it in). A ``"done"`` or a
+    label: :func:`~torchrl_test.data.episodes.label_episode` swaps it in). A ``"done"`` or a
     ``"timestep"`` of 0 in the input resets the state machine.
     """
 
-    in_keys = [("observation", "proprio"), ("state", "leg_pose"), ("state", "top_pose"),
-               ("state", "thread_depth"), "skill_done", "safety", "timestep"]
-
     def __init__(self, furniture: str | FurnitureSpec, *, seed: int = 0, config: HeuristicConfig | None = None,
-                 task_config: TaskConfig | None = None):
+                 task_config: TaskConfig | None = None, observation_key: NestedKey = "observation"):
         super().__init__()
+        self.observation_key = observation_key
+        self.in_keys = [(observation_key, "proprio"), ("state", "leg_pose"), ("state", "top_pose"),
+                        ("state", "thread_depth"), "skill_done", "safety", "timestep"]
         self.fsm = SkillFSM(furniture, config, task_config, np.random.default_rng(seed))
         self._closing = False
 
@@ -483,13 +484,13 @@ class HeuristicPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if tensordict.batch_dims:
             raise ValueError(f"HeuristicPolicy drives one env; got batch size {tuple(tensordict.batch_size)}")
-        proprio = tensordict.get(("observation", "proprio")).double().numpy()
+        proprio = tensordict.get((self.observation_key, "proprio")).double().numpy()
         if int(tensordict.get("timestep", torch.tensor(1))) == 0:
             self.fsm.reset(self.fsm.rng)
             self._closing = False
         obs = {
             "tcp_pos": proprio[0:3], "tcp_quat": proprio[3:7] / np.linalg.norm(proprio[3:7]),
-            "gripper_width": float(proprio[PROPRIO_GRIPPER_WIDTH]),
+            "gripper_width": float(PROPRIO.get(proprio, "gripper_width")[0]),
             "leg_pose": tensordict.get(("state", "leg_pose")).double().numpy(),
             "top_pose": tensordict.get(("state", "top_pose")).double().numpy(),
             "thread_depth": float(tensordict.get(("state", "thread_depth"))),

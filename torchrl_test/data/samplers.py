@@ -16,10 +16,10 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
-from torchrl.data import SliceSampler
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.storages import Storage
 
-__all__ = ["ContextWindowSampler", "as_windows"]
+__all__ = ["ContextWindowSampler", "as_windows", "window_replay_buffer"]
 
 
 class ContextWindowSampler(SliceSampler):
@@ -253,3 +253,35 @@ def as_windows(
         mask = torch.ones(sample.shape, dtype=torch.bool, device=sample.device)
     sample.set(mask_key, mask.reshape(sample.shape).bool())
     return sample
+
+
+def window_replay_buffer(
+    steps: TensorDictBase,
+    context_length: int,
+    batch_size: int,
+    *,
+    traj_key: NestedKey = "episode",
+    num_shards: int = 1,
+    shard: int = 0,
+) -> TensorDictReplayBuffer:
+    """An in-memory :class:`~torchrl.data.TensorDictReplayBuffer` of flat ``[N]`` ``steps``
+    sampled as ``[batch_size, context_length]`` windows by :class:`ContextWindowSampler` (within
+    ``traj_key`` runs, left-padded, ``"mask"`` False at padding; the window ends of shard
+    ``shard`` of ``num_shards``).
+
+    Examples:
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> rb = window_replay_buffer(synthetic_trajectories(2, seed=0), context_length=4, batch_size=3)
+        >>> rb.sample().batch_size
+        torch.Size([3, 4])
+    """
+    if steps.batch_dims != 1:
+        raise ValueError(f"window_replay_buffer needs flat [N] steps, got batch size {tuple(steps.batch_size)}")
+    for name, value in (("context_length", context_length), ("batch_size", batch_size)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    sampler = ContextWindowSampler(window=context_length, traj_key=traj_key, num_shards=num_shards, shard=shard)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler,
+                                    batch_size=batch_size * context_length)
+    buffer.extend(steps)
+    return buffer

@@ -1,4 +1,4 @@
-"""Summary and plots of a dataset: ``python -m torchrl_test.data.inspect PATH [--out DIR]``.
+"""Summary and plots of a dataset: ``python -m torchrl_test.data.summary PATH [--out DIR]``.
 
 Prints episodes, steps, success, segments and steps per skill, and bytes per step; writes
 ``segment_lengths.png`` (segment lengths per skill), ``tactile.png`` (the tactile frame of the
@@ -8,7 +8,7 @@ coloured by skill) to ``DIR`` (default: ``PATH/plots``).
 Examples:
     >>> import tempfile
     >>> from torchrl_test.data import collect_dataset
-    >>> from torchrl_test.data.inspect import summarize
+    >>> from torchrl_test.data.summary import summarize
     >>> path = tempfile.mkdtemp() + "/demo"
     >>> _ = collect_dataset(path, num_episodes=1, seed=0, progress=False)
     >>> summary = summarize(path)
@@ -169,7 +169,7 @@ def plot_dataset(path: str | Path, out: str | Path, *, episode: int | None = Non
 
 def main(argv: list[str] | None = None) -> dict:
     """Command line: print the summary of ``PATH`` and write its plots."""
-    parser = argparse.ArgumentParser(prog="python -m torchrl_test.data.inspect", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m torchrl_test.data.summary", description=__doc__.splitlines()[0])
     parser.add_argument("path", help="dataset directory")
     parser.add_argument("--out", default=None, help="folder for the plots (default: PATH/plots)")
     parser.add_argument("--episode", type=int, default=None, help="episode of the leg-trajectory plot")

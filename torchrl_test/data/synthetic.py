@@ -20,14 +20,13 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
+from torchrl_test.envs.observations import ACTION_DIM, PROPRIO_DIM, VISION_DIM
 from torchrl_test.skills import GOAL_DIM, GOAL_FIELDS, NUM_SKILLS, Skill, goal_reward
 
-__all__ = ["synthetic_trajectories", "PROPRIO_DIM", "VISION_DIM", "TACTILE_SHAPE", "ACTION_DIM"]
+__all__ = ["TACTILE_SHAPE", "synthetic_trajectories"]
 
-PROPRIO_DIM = 17
-VISION_DIM = 28
+#: The cell's taxel image per step: (pads, channels, rows, columns).
 TACTILE_SHAPE = (2, 4, 9, 7)
-ACTION_DIM = 7
 
 # A one-leg assembly: pick, reach, insert, then screw/adjust cycles.
 _SKILL_PLAN = (Skill.PICK, Skill.REACH, Skill.INSERT, Skill.SCREW, Skill.ADJUST, Skill.SCREW)

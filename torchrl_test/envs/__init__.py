@@ -29,7 +29,7 @@ __all__ = [
     "AssemblyCell", "CellConfig", "FurnitureEnv", "FurnitureSpec", "Hole", "OneLegAssembly", "SafetyRule",
     "TaskConfig", "furniture_names", "get_furniture", "register_furniture",
 ]
-from torchrl_test.envs.dm_env_adapter import FurnitureDmEnv  # noqa: E402
+from torchrl_test.envs.dm_env import FurnitureDmEnv  # noqa: E402
 from torchrl_test.envs.gym_env import FurnitureGymEnv, register_gymnasium_envs  # noqa: E402
 
 register_gymnasium_envs()

@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from torchrl_test.envs.embodiment import clip_tool_twist
+from torchrl_test.envs.embodiment import FloatingDriver, clip_tool_twist
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.geometry import (
     angle_between,
@@ -34,6 +34,7 @@ from torchrl_test.envs.geometry import (
     quat_rotate,
     rotvec_of,
 )
+from torchrl_test.envs.jaco import JacoDriver
 from torchrl_test.envs.safety import SafetyMonitor, SafetyRule
 from torchrl_test.envs.scene import CAMERA_POS, build_scene, hole_pose_world
 from torchrl_test.envs.sensors import HeldPartTracker, PoseCamera, TactilePads
@@ -162,12 +163,8 @@ class AssemblyCell:
         self.leg_tracker = HeldPartTracker(self.camera, 0)
         self.safety = SafetyMonitor(**self.config.safety)
         if embodiment == "floating":
-            from torchrl_test.envs.embodiment import FloatingDriver
-
             self.driver = FloatingDriver(self)
         else:
-            from torchrl_test.envs.jaco import JacoDriver
-
             self.driver = JacoDriver(self)
         self.tactile_image, self.pad_force = self.tactile.read(self.data)
         self._tactile_period = 1.0 / self.config.tactile_hz

@@ -6,7 +6,7 @@ dm_control tooling that reads ``env.physics`` (rendering, ``dm_control.viewer``)
 The skill index travels as the last action component, rounded to the nearest integer.
 
 Examples:
-    >>> from torchrl_test.envs.dm_env_adapter import FurnitureDmEnv
+    >>> from torchrl_test.envs.dm_env import FurnitureDmEnv
     >>> env = FurnitureDmEnv("stool", seed=0)
     >>> timestep = env.reset()
     >>> timestep.observation["tactile"].shape
@@ -25,7 +25,8 @@ import numpy as np
 from dm_env import specs
 
 from torchrl_test.envs.furniture import FurnitureSpec
-from torchrl_test.envs.task import ACTION_DIM, PROPRIO_DIM, VISION_DIM, OneLegAssembly, TaskConfig
+from torchrl_test.envs.observations import ACTION_DIM, PROPRIO_DIM, VISION_DIM
+from torchrl_test.envs.task import OneLegAssembly, TaskConfig
 from torchrl_test.skills import NUM_SKILLS
 
 __all__ = ["FurnitureDmEnv"]

@@ -25,7 +25,8 @@ import numpy as np
 from gymnasium import spaces
 
 from torchrl_test.envs.furniture import FurnitureSpec
-from torchrl_test.envs.task import ACTION_DIM, PROPRIO_DIM, VISION_DIM, OneLegAssembly, TaskConfig
+from torchrl_test.envs.observations import ACTION_DIM, PROPRIO_DIM, VISION_DIM
+from torchrl_test.envs.task import OneLegAssembly, TaskConfig
 from torchrl_test.skills import NUM_SKILLS
 
 __all__ = ["FurnitureGymEnv", "register_gymnasium_envs", "GYM_IDS"]

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrl_test.envs.task import OneLegAssembly
+
 __all__ = ["render_frame", "record_episode", "launch_viewer"]
 
 
@@ -78,8 +80,6 @@ def launch_viewer(furniture: str = "square_table", embodiment: str = "floating")
     if not os.environ.get("DISPLAY") and os.name != "nt":
         raise RuntimeError("the MuJoCo viewer needs a display (DISPLAY is not set); use record_episode instead")
     import mujoco.viewer
-
-    from torchrl_test.envs.task import OneLegAssembly
 
     task = OneLegAssembly(furniture, embodiment)
     task.reset(np.random.default_rng(0))

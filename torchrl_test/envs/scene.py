@@ -29,6 +29,7 @@ from dm_control import mjcf
 
 from torchrl_test.envs.furniture import FurnitureSpec, Hole, get_furniture
 from torchrl_test.envs.geometry import axis_angle_quat, quat_mul, quat_rotate
+from torchrl_test.envs.jaco import attach_jaco
 
 __all__ = ["build_scene", "SceneNames", "hole_frame", "leg_geometry", "CAMERA_POS", "CAMERA_TARGET"]
 
@@ -299,8 +300,6 @@ def build_scene(
         root.equality.add("weld", name="ee_weld", body1=names.mocap, body2=names.palm, solref=[0.01, 1],
                           solimp=[0.95, 0.99, 0.001, 0.5, 2])
     elif embodiment == "jaco":
-        from torchrl_test.envs.jaco import attach_jaco
-
         attach_jaco(root, gripper)
     else:
         raise ValueError(f"unknown embodiment {embodiment!r}; known embodiments: ['floating', 'jaco']")

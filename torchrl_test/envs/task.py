@@ -41,48 +41,13 @@ from torchrl_test.envs.geometry import (
     rotvec_of,
     shortest_rotation,
 )
+from torchrl_test.envs.observations import ACTION_DIM, PROPRIO, VISION
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geometry
 from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
 
-__all__ = ["OneLegAssembly", "TaskConfig", "ACTION_DIM", "PROPRIO_DIM", "VISION_DIM", "VISION_TIP_OFFSET",
-           "VISION_HOLE_POS", "VISION_HOLE_QUAT", "VISION_HOLE_FROM_TOOL", "VISION_LEG_FROM_TOOL", "VISION_LEG_QUAT",
-           "VISION_TIP_IN_HOLE", "VISION_AXIS_TURN", "PROPRIO_TCP_POS", "PROPRIO_TCP_QUAT", "PROPRIO_TCP_LIN_VEL",
-           "PROPRIO_TCP_ANG_VEL", "PROPRIO_PAD_FORCE", "PROPRIO_GRIPPER_WIDTH"]
+__all__ = ["OneLegAssembly", "TaskConfig"]
 
 log = logging.getLogger(__name__)
-
-ACTION_DIM = 7
-PROPRIO_DIM = 17
-VISION_DIM = 28
-#: The entries of ``vision`` that hold the tracked tip's offset to the hole (world frame, metres):
-#: the offset a reach must bring under 3 mm, from decimetres away.
-VISION_TIP_OFFSET = slice(25, 28)
-#: The hole's estimated position in ``vision`` (world frame) and the pads' normal forces in ``proprio``.
-VISION_HOLE_POS = slice(7, 10)
-PROPRIO_PAD_FORCE = slice(14, 16)
-#: The hole's estimated position relative to the tool centre point in ``vision`` (world axes):
-#: it says where the held leg's tip is only through the grasp, which differs per furniture.
-VISION_HOLE_FROM_TOOL = slice(16, 19)
-#: The leg's estimated position relative to the tool centre point in ``vision`` (world axes).
-VISION_LEG_FROM_TOOL = slice(0, 3)
-#: The rotation vector (world frame, radians) that turns the tracked leg's axis onto the hole's.
-VISION_AXIS_TURN = slice(22, 25)
-#: The leg's and the hole's estimated orientations (world-frame quaternions, w first): a tilted
-#: hole or a slanted bar shows in them as values the square table's upright parts never take.
-VISION_LEG_QUAT = slice(3, 7)
-VISION_HOLE_QUAT = slice(10, 14)
-#: The tracked tip's position in the hole's frame (what beta_reach judges).
-VISION_TIP_IN_HOLE = slice(19, 22)
-#: The tool centre point's position in ``proprio`` (world frame): with the hole's, the only
-#: positions in the observations that say where in the cell things are rather than how far apart.
-PROPRIO_TCP_POS = slice(0, 3)
-#: The tool's orientation in ``proprio`` (world-frame quaternion, w first).
-PROPRIO_TCP_QUAT = slice(3, 7)
-#: The tool's linear (m/s) and angular (rad/s) velocity in ``proprio`` (world frame).
-PROPRIO_TCP_LIN_VEL = slice(7, 10)
-PROPRIO_TCP_ANG_VEL = slice(10, 13)
-#: The entry of ``proprio`` that holds the gripper's opening (metres).
-PROPRIO_GRIPPER_WIDTH = 13
 
 
 @dataclass
@@ -342,8 +307,9 @@ class OneLegAssembly:
         # The wrist's twist is its joint angle, as a robot reports it: what is left of the joint's
         # range decides when a screw must stop and how far an adjust turns back, and a network
         # reads it from the tool quaternion only coarsely.
-        proprio = np.concatenate([tcp_pos, tcp_quat, vel[3:], vel[:3], [cell.gripper_width], cell.pad_force,
-                                  [cell.wrist_twist]])
+        proprio = PROPRIO.pack({"tcp_pos": tcp_pos, "tcp_quat": tcp_quat, "tcp_lin_vel": vel[3:], "tcp_ang_vel": vel[:3],
+                                "gripper_width": cell.gripper_width, "pad_force": cell.pad_force,
+                                "wrist_twist": cell.wrist_twist})
         cam = cell.camera
         # The camera tracks the parts' tags; the assembly target (the hole) follows from the top's
         # estimated pose and the furniture's CAD, as a tag-based pipeline derives it. The hole
@@ -360,15 +326,13 @@ class OneLegAssembly:
         leg_pos, leg_quat = cell.leg_tracker.pose(tcp_pos, tcp_quat)
         axis_turn = shortest_rotation(quat_rotate(leg_quat, [0.0, 0.0, 1.0]), quat_rotate(hole_quat, [0.0, 0.0, 1.0]))
         leg_estimate = cam.estimate[0]
-        vision = np.concatenate([leg_estimate[:3] - tcp_pos, leg_estimate[3:], hole_pos, hole_quat,
-                                 cam.visible.astype(np.float64),
-                                 hole_pos - tcp_pos, quat_rotate(quat_conj(hole_quat), leg_pos - hole_pos),
-                                 np.zeros(3) if axis_turn is None else axis_turn, hole_pos - leg_pos])
-        obs = {
-            "proprio": proprio.astype(np.float32),
-            "vision": vision.astype(np.float32),
-            "tactile": cell.tactile_image.copy(),
-        }
+        vision = VISION.pack({"leg_from_tool": leg_estimate[:3] - tcp_pos, "leg_quat": leg_estimate[3:],
+                              "hole_pos": hole_pos, "hole_quat": hole_quat, "visible": cam.visible,
+                              "hole_from_tool": hole_pos - tcp_pos,
+                              "tip_in_hole": quat_rotate(quat_conj(hole_quat), leg_pos - hole_pos),
+                              "axis_turn": np.zeros(3) if axis_turn is None else axis_turn,
+                              "tip_offset": hole_pos - leg_pos})
+        obs = {"proprio": proprio, "vision": vision, "tactile": cell.tactile_image.copy()}
         if self.pixels:
             h, w = self.pixels_size
             obs["pixels"] = np.ascontiguousarray(cell.render(width=w, height=h).transpose(2, 0, 1))

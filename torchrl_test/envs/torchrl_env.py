@@ -4,7 +4,9 @@ Keys (the contract every later stage reads):
 
 - inputs: ``"action"`` (7 floats in [-1, 1]: position delta, rotation vector, gripper) and
   ``"skill"`` (the index of the skill being executed, see :class:`torchrl_test.skills.Skill`);
-- observations: ``("observation", "proprio" | "vision" | "tactile" [| "pixels"])``;
+- observations: ``("observation", "proprio" | "vision" | "tactile" [| "pixels"])``, the
+  vectors' fields named by :data:`~torchrl_test.envs.observations.PROPRIO` and
+  :data:`~torchrl_test.envs.observations.VISION`;
 - privileged truth, never needed by a policy: ``("state", "leg_pose" | "top_pose" |
   "thread_depth" | "achieved")``;
 - ``"goal"`` (the current skill's goal in goal layout), ``"skill_done"``, ``"success"``,
@@ -33,8 +35,9 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
+from torchrl_test.envs.observations import ACTION_DIM, PROPRIO, VISION
 from torchrl_test.envs.safety import SafetyRule
-from torchrl_test.envs.task import ACTION_DIM, PROPRIO_DIM, VISION_DIM, OneLegAssembly, TaskConfig
+from torchrl_test.envs.task import OneLegAssembly, TaskConfig
 from torchrl_test.skills import GOAL_DIM, NUM_SKILLS, SKILL_NAMES, Skill
 
 __all__ = ["FurnitureEnv"]
@@ -84,8 +87,8 @@ class FurnitureEnv(EnvBase):
     def _make_specs(self) -> None:
         task = self.task
         obs = Composite(
-            proprio=Unbounded(shape=(PROPRIO_DIM,)),
-            vision=Unbounded(shape=(VISION_DIM,)),
+            proprio=Unbounded(shape=(PROPRIO.dim,)),
+            vision=Unbounded(shape=(VISION.dim,)),
             tactile=Unbounded(shape=task.tactile_shape),
         )
         if task.pixels:

@@ -16,24 +16,29 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+from tensordict import NestedKey
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import Compose, RenameTransform, RewardSum, Transform
 from torchrl.envs.utils import step_mdp
 
+from torchrl_test.data.heuristics import HeuristicPolicy
+from torchrl_test.envs import FurnitureEnv
+from torchrl_test.envs.furniture import get_furniture
 from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics, tracked_tip_error
-from torchrl_test.evaluation.policy import make_eval_env
 from torchrl_test.skills import Skill
 
-__all__ = ["FURNITURE", "check_furniture", "evaluate_policy", "evaluate_skill", "initial_state_list",
-           "rollout_evaluator"]
+__all__ = ["FURNITURE", "RAW_OBSERVATION_KEY", "check_furniture", "evaluate_policy", "evaluate_skill",
+           "initial_state_list", "make_eval_env", "rollout_evaluator"]
 
 #: Furniture of the tables: in distribution (the training data's) and zero-shot.
 FURNITURE = ("square_table", "stool")
+#: Where an env with a policy's transforms keeps the cell's own observations.
+RAW_OBSERVATION_KEY = "raw_observation"
 
 
 def check_furniture(name: str) -> str:
     """``name`` if the cell knows that furniture, else a ``ValueError`` listing the known ones."""
-    from torchrl_test.envs.furniture import get_furniture
-
     try:
         get_furniture(name)
     except (KeyError, ValueError) as err:
@@ -41,13 +46,31 @@ def check_furniture(name: str) -> str:
     return name
 
 
+def make_eval_env(furniture: str = "square_table", *, transform: Transform | None = None,
+                  reward_sum_key: NestedKey = "episode_reward", **kwargs) -> TransformedEnv:
+    """A :class:`~torchrl_test.envs.FurnitureEnv` with a :class:`~torchrl.envs.transforms.RewardSum`
+    and, when given, a policy's ``transform`` (a copy: its ``env_transform``).
+
+    The running episode reward lets a policy read ``r_i`` without the privileged state. With a
+    ``transform``, the cell's own observations are kept under :data:`RAW_OBSERVATION_KEY` for
+    the metrics and for controllers that read them (the heuristic). Keyword arguments go to
+    :class:`~torchrl_test.envs.FurnitureEnv` (``initial_states``, ``vision_noise``, ``seed``, ...).
+    """
+    base = FurnitureEnv(furniture, **kwargs)
+    parts: list[Transform] = [RewardSum(in_keys=["reward"], out_keys=[reward_sum_key])]
+    if transform is not None:
+        modalities = list(base.observation_spec["observation"].keys())
+        parts.append(RenameTransform([("observation", m) for m in modalities],
+                                     [(RAW_OBSERVATION_KEY, m) for m in modalities], create_copy=True))
+        parts.extend(t.clone() for t in (transform if isinstance(transform, Compose) else [transform]))
+    return TransformedEnv(base, Compose(*parts))
+
+
 def initial_state_list(furniture: str, num_episodes: int, seed: int = 0) -> list[dict]:
     """``num_episodes`` initial states of ``furniture`` drawn from ``numpy.random.default_rng(seed)``."""
     check_furniture(furniture)
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    from torchrl_test.envs import FurnitureEnv
-
     env = FurnitureEnv(furniture)
     rng = np.random.default_rng(seed)
     states = [env.task.sample_initial_state(rng) for _ in range(num_episodes)]
@@ -62,13 +85,16 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
 
     The env (sensor noise seeded ``seed``) replays the states in order; a policy with ``reseed``
     (the heuristic) is reseeded ``seed + episode`` before each episode. ``on_episode(i, rollout)``
-    sees every rollout; ``keep_keys`` entries of each rollout are stored under ``"rollout"``.
+    sees every rollout; ``keep_keys`` entries of each rollout are stored under ``"rollout"``. The
+    env applies the policy's ``env_transform`` when it has one (the cell's own observations are
+    then under :data:`RAW_OBSERVATION_KEY`).
     Besides :func:`~torchrl_test.evaluation.episode_metrics` and ``safety_events``, each record
     holds the privileged diagnosis :func:`~torchrl_test.evaluation.tracked_tip_error`.
     """
     check_furniture(furniture)
-    env = make_eval_env(furniture, initial_states=list(initial_states), vision_noise=vision_noise, seed=seed,
-                        max_steps=max_steps)
+    transform = getattr(policy, "env_transform", None)
+    env = make_eval_env(furniture, transform=transform, initial_states=list(initial_states),
+                        vision_noise=vision_noise, seed=seed, max_steps=max_steps)
     episodes = []
     iterator = range(len(initial_states))
     if progress:
@@ -86,7 +112,7 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
         record = {"episode": i, **episode_metrics(rollout, max_steps=max_steps)}
         record["safety_events"] = float((rollout.get(("next", "safety")) > 0).sum())
-        record.update(tracked_tip_error(rollout))
+        record.update(tracked_tip_error(rollout, observation_key=RAW_OBSERVATION_KEY if transform else "observation"))
         if keep_keys:
             record["rollout"] = rollout.select(*keep_keys).clone()
         if on_episode is not None:
@@ -117,20 +143,21 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
     ``steps`` (policy steps) and ``safety_events``.
 
     Examples:
-        >>> from torchrl_test.data.heuristics import HeuristicPolicy
         >>> from torchrl_test.skills import Skill
         >>> states = initial_state_list("square_table", 1, seed=0)
         >>> evaluate_skill(HeuristicPolicy("square_table"), Skill.REACH, "square_table", states)[0]["completed"]
         True
     """
-    from torchrl_test.data.heuristics import HeuristicPolicy
-
     check_furniture(furniture)
     skill = int(Skill.from_index(skill))
     if budget < 1:
         raise ValueError(f"budget must be >= 1 policy step, got {budget}")
-    expert = expert if expert is not None else HeuristicPolicy(furniture)
-    env = make_eval_env(furniture, initial_states=list(initial_states), vision_noise=vision_noise, seed=seed)
+    transform = getattr(policy, "env_transform", None)
+    raw = RAW_OBSERVATION_KEY if transform is not None else "observation"
+    expert = expert if expert is not None else HeuristicPolicy(furniture, observation_key=raw)
+    env = make_eval_env(furniture, transform=transform, initial_states=list(initial_states),
+                        vision_noise=vision_noise, seed=seed)
+    into_policy_space = [t for t in env.transform if hasattr(t, "action_from_env")]
     results = []
     for i in range(len(initial_states)):
         for module, s in ((expert, seed + i), (policy, seed + i)):
@@ -158,8 +185,10 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
                 else:
                     td.set("action", theirs.get("action"))
                     td.set("skill", theirs.get("skill"))
+                    for t in into_policy_space:  # the env's inverse transforms map it back onto the expert's
+                        td = t.action_from_env(td)
                     if hasattr(policy, "record_executed"):
-                        policy.record_executed(theirs.get("action"), theirs.get("skill"))
+                        policy.record_executed(td.get("action"), theirs.get("skill"))
                 td = env.step(td)
                 nxt = td.get("next")
                 if handed:

@@ -37,7 +37,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import torch
 from tensordict import NestedKey, TensorDictBase
 
-from torchrl_test.envs.task import PROPRIO_PAD_FORCE, VISION_HOLE_POS, VISION_TIP_OFFSET
+from torchrl_test.envs.observations import PROPRIO, VISION
 from torchrl_test.skills import SKILL_NAMES
 
 __all__ = ["MAX_STEPS", "aggregate", "episode_metrics", "mean_ci", "normalized_return", "tracked_tip_error"]
@@ -82,9 +82,9 @@ def tracked_tip_error(rollout: TensorDictBase, *, hold_force: float = 1.0,
     obs, state = rollout.get(observation_key), rollout.get(state_key)
     n = rollout.numel()
     vision, proprio = obs.get("vision").reshape(n, -1), obs.get("proprio").reshape(n, -1)
-    tracked = vision[:, VISION_HOLE_POS] - vision[:, VISION_TIP_OFFSET]
+    tracked = VISION.get(vision, "hole_pos") - VISION.get(vision, "tip_offset")
     true = state.get("leg_pose").reshape(n, -1)[:, :3]
-    held = (proprio[:, PROPRIO_PAD_FORCE] > hold_force).all(-1)
+    held = (PROPRIO.get(proprio, "pad_force") > hold_force).all(-1)
     error = (tracked - true)[held].norm(dim=-1)
     if error.numel() == 0:
         return {"tracked_tip_error": None, "tracked_tip_error_max": None, "held_steps": 0}

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_test.evaluation.methods import METHODS
 from torchrl_test.evaluation.metrics import aggregate
+from torchrl_test.methods import METHODS
 from torchrl_test.skills import SKILL_NAMES
 
 __all__ = ["barplot_steps_per_skill", "markdown_table1", "markdown_to_rst", "markdown_table2", "table1_rows", "table2_rows",
@@ -33,13 +33,14 @@ _METRICS = (("AR", "{:.2f}"), ("ASR", "{:.2f}"), ("AS", "{:.1f}"))
 
 
 def table1_rows(episodes: Mapping[tuple[str, str], Sequence[Mapping]], references: Mapping[str, float],
-                furniture: Sequence[str] = ("square_table", "stool"), labels: Mapping[str, str] = METHODS) -> list[dict]:
+                furniture: Sequence[str] = ("square_table", "stool"), labels: Mapping[str, str] | None = None) -> list[dict]:
     """One row per method (paper order) with mean and CI of AR, ASR, AS per furniture.
 
     ``episodes[(method, furniture)]`` holds per-episode metrics; ``references[furniture]`` the
-    heuristic's mean return on the same initial states; ``labels`` (default :data:`METHODS`) names
-    the rows' keys, in the rows' order.
+    heuristic's mean return on the same initial states; ``labels`` (default: the labels of
+    :data:`~torchrl_test.methods.METHODS`) names the rows' keys, in the rows' order.
     """
+    labels = {name: spec.label for name, spec in METHODS.items()} if labels is None else labels
     rows = []
     for method, label in labels.items():
         if not any((method, f) in episodes for f in furniture):

@@ -4,10 +4,17 @@
 - :mod:`~torchrl_test.modules.transformer`: the GPT-2 style causal backbone;
 - :mod:`~torchrl_test.modules.heads`: the STM (skill logits) and TEPO (Gaussian ensemble) heads;
 - :mod:`~torchrl_test.modules.skill_transformer`: the token layout (:class:`SkillTransformer`)
-  and the full model (:class:`TESTModel`) with its TorchRL actors.
+  and the full model (:class:`TESTModel`) with its TorchRL actors;
+- :mod:`~torchrl_test.modules.baselines`: the LSTM+GMM and BC+GSA policy networks;
+- :mod:`~torchrl_test.modules.hierarchical`: :class:`HierarchicalPolicy`, the inference wrapper
+  that keeps the context window and switches skills (Algorithm 1's inference);
+- :mod:`~torchrl_test.modules.ensemble`: :class:`ActorEnsemble`, several actors acting as one.
 """
 
+from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet
+from torchrl_test.modules.ensemble import ActorEnsemble
 from torchrl_test.modules.heads import EnsembleGaussianHead, SkillTransitionHead
+from torchrl_test.modules.hierarchical import SKILL_CHAIN, SKILL_SOURCES, HierarchicalPolicy
 from torchrl_test.modules.skill_transformer import (
     DEFAULT_MODALITIES,
     DISTRIBUTIONS,
@@ -23,6 +30,12 @@ from torchrl_test.modules.transformer import (
 )
 
 __all__ = [
+    "ActorEnsemble",
+    "GSAPolicyNet",
+    "HierarchicalPolicy",
+    "LSTMGMMNet",
+    "SKILL_CHAIN",
+    "SKILL_SOURCES",
     "CausalSelfAttention",
     "CausalTransformer",
     "DEFAULT_MODALITIES",

@@ -6,24 +6,31 @@
 (the TEPO ensemble's Gaussian for TEST), and when the env reports ``skill_done`` switches skill
 to the argmax of the STM logits ``p(z' | z, c_i)`` over the other skills. It reads only the
 observation modalities, ``skill_done``, the timestep and the running episode reward
-(``"episode_reward"``, written by :class:`torchrl.envs.transforms.RewardSum`, see
-:func:`make_eval_env`); never the privileged ``("state", ...)`` entries, nor any dataset skill
-label.
+(``"episode_reward"``, written by :class:`torchrl.envs.transforms.RewardSum`); never the
+privileged ``("state", ...)`` entries, nor any dataset skill label. It plays the role of
+TorchRL's ``DecisionTransformerInferenceWrapper`` for a skill-conditioned model.
 
 The same class drives the baselines: ``skill_source="chain"`` advances the announced skill along
 the canonical chain at each ``skill_done`` (policies without a skill model: the announced skill
 only tells the cell which goal it scores, it never reaches their network), and
 ``condition_on_skill=False`` feeds the network a constant skill token (TEST w/o STM).
 
+A policy trained on transformed data (its frame and standardization) acts on an env with the
+same transforms: ``env_transform`` holds them, and
+``TransformedEnv(env, policy.env_transform.clone())`` is the env it is deployed on (the
+evaluation harness builds it so).
+
 Examples:
     >>> import torch
+    >>> from torchrl.envs import TransformedEnv
+    >>> from torchrl.envs.transforms import RewardSum
     >>> from torchrl_test.data.synthetic import synthetic_trajectories
+    >>> from torchrl_test.envs import FurnitureEnv
     >>> from torchrl_test.modules import TESTModel
-    >>> from torchrl_test.evaluation import HierarchicalPolicy, make_eval_env
     >>> model = TESTModel.from_example(synthetic_trajectories(1, seed=0)[:4], embed_dim=16,
     ...                                num_layers=1, num_heads=2, context_length=4, seed=0)
     >>> policy = HierarchicalPolicy(model.make_actor(), context_length=4, target_return=10.0)
-    >>> env = make_eval_env("square_table", seed=0)
+    >>> env = TransformedEnv(FurnitureEnv("square_table", seed=0), RewardSum(out_keys=["episode_reward"]))
     >>> td = env.rollout(3, policy)
     >>> td["action"].shape, td["skill"].dtype
     (torch.Size([3, 7]), torch.int64)
@@ -36,29 +43,17 @@ from collections.abc import Sequence
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import TransformedEnv
-from torchrl.envs.transforms import RewardSum
+from torchrl.envs.transforms import Transform
 
+from torchrl_test.envs.observations import ACTION_DIM
 from torchrl_test.skills import NUM_SKILLS, Skill
 
-__all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES", "make_eval_env"]
+__all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES"]
 
 #: The canonical skill order of the one-leg assembly (screw and adjust alternate until threaded).
 SKILL_CHAIN = {Skill.PICK: Skill.REACH, Skill.REACH: Skill.INSERT, Skill.INSERT: Skill.SCREW,
                Skill.SCREW: Skill.ADJUST, Skill.ADJUST: Skill.SCREW}
 SKILL_SOURCES = ("stm", "chain")
-
-
-def make_eval_env(furniture: str = "square_table", *, reward_sum_key: NestedKey = "episode_reward", **kwargs):
-    """A :class:`~torchrl_test.envs.FurnitureEnv` with a :class:`~torchrl.envs.transforms.RewardSum`.
-
-    The running episode reward lets a policy read ``r_i`` without the privileged state. Keyword
-    arguments go to :class:`~torchrl_test.envs.FurnitureEnv` (``initial_states``, ``vision_noise``,
-    ``seed``, ...).
-    """
-    from torchrl_test.envs import FurnitureEnv
-
-    return TransformedEnv(FurnitureEnv(furniture, **kwargs), RewardSum(in_keys=["reward"], out_keys=[reward_sum_key]))
 
 
 class HierarchicalPolicy(TensorDictModuleBase):
@@ -86,6 +81,10 @@ class HierarchicalPolicy(TensorDictModuleBase):
         skill_done_key, reward_sum_key: env entries read.
         record_keys: actor outputs whose last window position is copied to the output at each
             step (e.g. ``"hidden"``, the embedding of the current skill token, for the t-SNE).
+        env_transform: the transforms of the env this policy acts on (the frame and the
+            standardization its actor was trained with), or None: the env as it is. Its output
+            keys that the policy needs (a :class:`~torchrl_test.transforms.HoleFrame`'s
+            ``frame_key``) are among :attr:`in_keys`, so an env without them is refused.
 
     Reset: a row whose ``timestep`` is 0 starts a new episode (its window is cleared). The
     policy keeps one window per row; a batch of another size restarts every row.
@@ -98,7 +97,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
                  skill_logits_key: NestedKey = "skill_logits", return_to_go_key: NestedKey = "return_to_go",
                  timestep_key: NestedKey = "timestep", mask_key: NestedKey = "mask",
                  skill_done_key: NestedKey = "skill_done", reward_sum_key: NestedKey = "episode_reward",
-                 record_keys: Sequence[NestedKey] = ()) -> None:
+                 record_keys: Sequence[NestedKey] = (), env_transform: Transform | None = None) -> None:
         super().__init__()
         if skill_source not in SKILL_SOURCES:
             raise ValueError(f"skill_source must be one of {SKILL_SOURCES}, got {skill_source!r}")
@@ -120,7 +119,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
         self.action_key, self.skill_key, self.skill_logits_key = action_key, skill_key, skill_logits_key
         self.return_to_go_key, self.timestep_key, self.mask_key = return_to_go_key, timestep_key, mask_key
         self.skill_done_key, self.reward_sum_key = skill_done_key, reward_sum_key
-        self.in_keys = [*self.observation_keys, timestep_key, skill_done_key, reward_sum_key]
+        self.env_transform = env_transform
+        self.frame_keys = [t.frame_key for t in _transforms(env_transform) if hasattr(t, "frame_key")]
+        self.in_keys = [*self.observation_keys, timestep_key, skill_done_key, reward_sum_key, *self.frame_keys]
         self.record_keys = list(record_keys)
         self.out_keys = [action_key, skill_key, return_to_go_key, *self.record_keys]
         chain = torch.arange(NUM_SKILLS)
@@ -172,7 +173,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
     def _read(self, td: TensorDictBase, key: NestedKey, default=None) -> torch.Tensor:
         value = td.get(key, default)
         if value is None:
-            hint = " (wrap the env with make_eval_env / RewardSum)" if key == self.reward_sum_key else ""
+            hint = " (wrap the env with a RewardSum)" if key == self.reward_sum_key else ""
+            if key in self.frame_keys:
+                hint = " (act on TransformedEnv(env, policy.env_transform.clone()))"
             raise KeyError(f"HierarchicalPolicy: the input has no entry {key!r}{hint}")
         return value
 
@@ -193,11 +196,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
 
     def _action_dim(self, td: TensorDictBase) -> int:
         action = td.get(self.action_key, None)
-        if action is not None:
-            return action.shape[-1]
-        from torchrl_test.envs.task import ACTION_DIM
-
-        return ACTION_DIM
+        return action.shape[-1] if action is not None else ACTION_DIM
 
     # -- acting --------------------------------------------------------------------------
     def _act(self, window: TensorDictBase) -> TensorDictBase:
@@ -213,6 +212,8 @@ class HierarchicalPolicy(TensorDictModuleBase):
         timestep = self._read(td, self.timestep_key).reshape(batch).long()
         skill_done = self._read(td, self.skill_done_key).reshape(batch).bool()
         reward_sum = self._read(td, self.reward_sum_key).reshape(batch).float()
+        for key in self.frame_keys:  # the env applies this policy's transforms
+            self._read(td, key)
         if self._window is None or self._window.shape[0] != batch:
             self._init_window(td, batch)
         fresh = timestep == 0
@@ -253,7 +254,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
                 again = self._act(window)
                 out = out.clone()
                 out.get(self.action_key)[switch] = again.get(self.action_key)[switch]
-        action = out.get(self.action_key)[:, -1].clamp(-1.0, 1.0)
+        action = out.get(self.action_key)[:, -1]
         window.get(self.action_key)[:, -1] = action
         self._window, self._skill = window, skill
         result = TensorDict({self.action_key: action, self.skill_key: skill.clone(),
@@ -264,3 +265,11 @@ class HierarchicalPolicy(TensorDictModuleBase):
             result = result.squeeze(0)
         tensordict.update(result)
         return tensordict
+
+
+def _transforms(transform: Transform | None) -> list[Transform]:
+    """The transforms of ``transform`` (a :class:`~torchrl.envs.transforms.Compose` or one), flat."""
+    if transform is None:
+        return []
+    inner = getattr(transform, "transforms", None)
+    return [t for part in inner for t in _transforms(part)] if inner is not None else [transform]

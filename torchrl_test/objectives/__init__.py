@@ -11,8 +11,8 @@ respect the ``"mask"`` padding entry of context windows and support ``reduction`
 
 from torchrl_test.objectives.common import REDUCTIONS, EntropyWeight, SequenceLossBase
 from torchrl_test.objectives.stm import STMLoss, skill_transition_terms
+from torchrl_test.objectives.stm_tepo import MODES, TESTLoss
 from torchrl_test.objectives.tepo import TEPOLoss, action_terms
-from torchrl_test.objectives.test_loss import MODES, TESTLoss
 
 __all__ = [
     "EntropyWeight",

@@ -42,7 +42,6 @@ __all__ = [
     "EvaluationHook",
     "OfflineBatches",
     "WarmupCosine",
-    "WeightAveragingHook",
     "load_checkpoint",
     "make_logger",
     "make_offline_trainer",
@@ -58,8 +57,8 @@ class OfflineBatches:
     """Iterable of ``num_batches`` batches sampled from an offline buffer, for ``Trainer(collector=...)``.
 
     Args:
-        buffer: anything with ``sample()`` returning a batch (a TorchRL replay buffer, a window
-            sampler such as :class:`~torchrl_test.trainers.ContextWindows`). If it has
+        buffer: anything with ``sample()`` returning a batch (a TorchRL replay buffer, e.g. of
+            context windows: :func:`~torchrl_test.data.window_replay_buffer`). If it has
             ``set_rng``, it samples from this object's generator, whose state is checkpointed.
         num_batches: batches in a full run.
 
@@ -72,9 +71,9 @@ class OfflineBatches:
 
     Examples:
         >>> import torch
+        >>> from torchrl_test.data import window_replay_buffer
         >>> from torchrl_test.data.synthetic import synthetic_trajectories
-        >>> from torchrl_test.trainers import ContextWindows
-        >>> source = OfflineBatches(ContextWindows(synthetic_trajectories(2), 5, 3), num_batches=2)
+        >>> source = OfflineBatches(window_replay_buffer(synthetic_trajectories(2), 5, 3), num_batches=2)
         >>> [b.batch_size for b in source]
         [torch.Size([3, 5]), torch.Size([3, 5])]
     """
@@ -400,53 +399,6 @@ class EvaluationHook:
         trainer.register_module(name, self)
 
 
-class WeightAveragingHook:
-    """An exponential moving average of ``module``'s weights, updated after every optimizer step.
-
-    ``decay`` is the weight the average keeps per step (0.999: about the last thousand steps).
-    The average (:class:`torch.optim.swa_utils.AveragedModel`, buffers included) rides along in
-    the trainer's checkpoints; :meth:`copy_to` writes it into the module once training ends.
-
-    Examples:
-        >>> import torch
-        >>> net = torch.nn.Linear(2, 1)
-        >>> hook = WeightAveragingHook(net, decay=0.5)
-        >>> hook()  # after the first optimizer step the average starts at the weights
-        >>> with torch.no_grad():
-        ...     _ = net.weight.add_(2.0)
-        >>> hook()  # after the next it moves half way
-        >>> before = net.weight.detach().clone()
-        >>> hook.copy_to(net)
-        >>> torch.allclose(net.weight, before - 1.0)
-        True
-    """
-
-    def __init__(self, module: nn.Module, decay: float = 0.999) -> None:
-        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
-        if not 0.0 <= decay < 1.0:
-            raise ValueError(f"WeightAveragingHook: decay must be in [0, 1), got {decay}")
-        self.module, self.decay = module, float(decay)
-        self.average = AveragedModel(module, multi_avg_fn=get_ema_multi_avg_fn(self.decay), use_buffers=True)
-
-    def __call__(self) -> None:
-        self.average.update_parameters(self.module)
-
-    def copy_to(self, module: nn.Module | None = None) -> None:
-        """Load the averaged weights (and buffers) into ``module`` (default: the averaged one)."""
-        (self.module if module is None else module).load_state_dict(self.average.module.state_dict())
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.average.state_dict()
-
-    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        self.average.load_state_dict(state_dict)
-
-    def register(self, trainer: Trainer, name: str = "weight_averaging") -> None:
-        trainer.register_op("post_optim", self)
-        trainer.register_module(name, self)
-
-
 class _DetachedStepper(DefaultOptimizationStepper):
     """TorchRL's default step (sum of ``loss_*``, backward, clip, step), returning detached values."""
 
@@ -500,7 +452,7 @@ def make_offline_trainer(
     Each batch gets ``optim_steps_per_batch`` optimiser steps (2 for
     ``TESTLoss(mode="alternating")``: an STM then a TEPO step, as Algorithm 1). The learning rate
     follows :class:`WarmupCosine` over all optimiser steps. ``frames_per_batch`` (what the Trainer
-    counts per batch; default ``buffer.batch_size * buffer.context_length``) sets the progress bar
+    counts per batch; default ``buffer.batch_size``, the steps of a batch) sets the progress bar
     and ``log_interval`` (in batches). Resume with :func:`load_checkpoint` before ``train()``.
 
     Data-parallel training (``ddp=True``, or ``None``: when a multi-rank process group is
@@ -516,12 +468,13 @@ def make_offline_trainer(
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_test.data import window_replay_buffer
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> from torchrl_test.envs.observations import PROPRIO_DIM
         >>> from torchrl_test.objectives import STMLoss
-        >>> from torchrl_test.trainers import ContextWindows
-        >>> from torchrl_test.data.synthetic import PROPRIO_DIM, synthetic_trajectories
         >>> net = TensorDictModule(torch.nn.Linear(PROPRIO_DIM, 5), in_keys=[("observation", "proprio")],
         ...                        out_keys=["skill_logits"])
-        >>> buffer = ContextWindows(synthetic_trajectories(2), context_length=4, batch_size=8)
+        >>> buffer = window_replay_buffer(synthetic_trajectories(2), context_length=4, batch_size=8)
         >>> trainer = make_offline_trainer(STMLoss(net), buffer, num_batches=3, progress_bar=False, warmup_steps=1)
         >>> trainer.train()
         >>> trainer.collector.batches_done
@@ -529,7 +482,7 @@ def make_offline_trainer(
     """
     if frames_per_batch is None:
         try:
-            frames_per_batch = int(buffer.batch_size) * int(getattr(buffer, "context_length", 1))
+            frames_per_batch = int(buffer.batch_size)
         except (AttributeError, TypeError) as err:
             raise ValueError("pass frames_per_batch: it cannot be read from the buffer") from err
     ctx = distributed_context()

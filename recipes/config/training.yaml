@@ -1,0 +1,36 @@
+# The training experiment of every learned method, shared by recipes.train and recipes.reproduce:
+# the one copy of its defaults (the sections torchrl_test.methods.train_method reads).
+data:
+  context_length: 10           # H steps per window (windows stay within an episode)
+  batch_size: 32               # windows per batch
+  relabel: null                # hindsight relabeling of each window: null | future | final | uniform
+  relabel_ratio: 0.8           # share of the windows relabeled
+preprocess:
+  frame: skill                 # the pick read in the world's frame, the other skills in the hole's (HoleFrame);
+                               #   hole: every step in the hole's; world: the cell's own
+  modalities: [proprio, vision, tactile]
+  standardize_actions: true
+  squash: {tip_offset: 0.005}  # field: scale (m), squashed tanh(x / scale) before standardization
+  ignore: [tcp_pos, hole_pos, hole_from_tool]  # fields no learned method reads (envs.observations)
+loss:
+  beta: 0.5                    # beta-NLL weight of the Gaussian policies (0: plain likelihood; LSTM+GMM: plain)
+optim:
+  lr: 1.0e-3
+  warmup_steps: 100
+  weight_decay: 0.1
+  betas: [0.9, 0.95]
+  min_lr_ratio: 0.1
+  clip_norm: 1.0
+train:
+  num_batches: 6000
+policy:
+  target_quantile: 0.9         # target return R_0: this quantile of the dataset's episode returns
+models:                        # each method's network (min_scale: the Gaussian heads' floor, standardized units)
+  test: {embed_dim: 64, num_layers: 2, num_heads: 4, dropout: 0.1, ensemble_size: 5, modality_dropout: 0.1,
+         skill_heads: true, min_scale: 0.1}
+  test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4, dropout: 0.1, ensemble_size: 5, modality_dropout: 0.1,
+                 skill_heads: true, min_scale: 0.1}
+  test_wo_stm: {embed_dim: 64, num_layers: 2, num_heads: 4, dropout: 0.1, ensemble_size: 5, modality_dropout: 0.1,
+                skill_heads: true, min_scale: 0.1}
+  lstm_gmm: {hidden_size: 128, num_layers: 2, num_modes: 5, min_scale: 0.1}
+  bc_gsa: {num_clusters: 5, hidden: 128}

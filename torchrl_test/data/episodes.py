@@ -1,0 +1,209 @@
+"""One heuristic demonstration by index: its seed, its rollout and its dataset rows.
+
+An episode is a rollout of :class:`~torchrl_test.data.heuristics.HeuristicPolicy` in
+:class:`~torchrl_test.envs.FurnitureEnv`, seeded by its own index only (:func:`episode_seed`), so
+an episode's content does not depend on which worker ran it, on how many workers there were, or
+on whether the collection was interrupted: the dataset is a pure function of its configuration.
+:class:`EpisodeRunner` rolls out episodes by index; both collection backends run it (the local
+worker pool of :mod:`torchrl_test.data.collect` and the Ray actors of
+:mod:`torchrl_test.data.distributed`).
+
+:func:`label_episode` turns a rollout into dataset rows: it cuts the episode into skill
+segments, sets each segment's goal ``g_t`` (its terminal achieved state, where ``beta_z = 1``)
+and recomputes the paper's reward and reward-to-go with that goal.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_test.data.dataset import furniture_id
+from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, HeuristicPolicy
+from torchrl_test.envs import FurnitureEnv
+from torchrl_test.envs.cell import CellConfig
+from torchrl_test.envs.task import TaskConfig
+from torchrl_test.skills import goal_reward
+
+__all__ = ["episode_seed", "segment_ids", "label_episode", "task_config", "EpisodeRunner"]
+
+# Flags the env also writes at the root (copies of the previous step's "next" flags): not stored.
+_ROOT_FLAGS = ("skill_done", "success", "diverged", "safety", "done", "terminated", "truncated")
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of episode ``episode`` of a collection seeded ``seed`` (env and policy derive theirs).
+
+    Examples:
+        >>> episode_seed(0, 3) == episode_seed(0, 3) != episode_seed(1, 3)
+        True
+    """
+    return int(np.random.SeedSequence([int(seed), int(episode)]).generate_state(1, np.uint32)[0])
+
+
+def segment_ids(skill: torch.Tensor, skill_done: torch.Tensor) -> torch.Tensor:
+    """Local segment index (0, 1, ...) of each step of one episode.
+
+    A segment is a maximal run of steps of one skill that does not run past a termination: a new
+    segment starts after a step whose ``skill_done`` (``beta_z`` of the next state) is set, and at
+    any change of skill (a recovery such as a re-pick after a drop switches skill without
+    terminating the previous one).
+
+    Examples:
+        >>> skill = torch.tensor([0, 0, 1, 1, 1, 0, 0])
+        >>> done = torch.tensor([0, 1, 0, 0, 0, 0, 1], dtype=torch.bool)
+        >>> segment_ids(skill, done).tolist()
+        [0, 0, 1, 1, 1, 2, 2]
+    """
+    skill, skill_done = skill.reshape(-1), skill_done.reshape(-1)
+    start = torch.zeros_like(skill_done)
+    start[1:] = skill_done[:-1] | (skill[1:] != skill[:-1])
+    return start.long().cumsum(0)
+
+
+def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int = 0, furniture: str | int = 0,
+                  r_penalty: float = 0.1, alpha: float = 5.0) -> TensorDict:
+    """Dataset rows of one episode rolled out by :meth:`torchrl.envs.EnvBase.rollout`.
+
+    Adds ``"segment"`` (global id: ``segment_offset`` + local index of :func:`segment_ids`),
+    ``"episode"``, ``"furniture"`` (int64 ids of :func:`~torchrl_test.data.dataset.furniture_id`),
+    ``"next_skill"`` (skill of the next segment; the last segment of an episode repeats its own),
+    ``"goal"`` (``g_t``: the achieved state ``("next", "state", "achieved")`` at the segment's last
+    step, where ``beta_z = 1``; a segment cut by the episode's end or by a recovery never
+    terminated, and its goal is its last state), ``("next", "reward")`` (the paper's
+    ``-r_penalty - d_z(s', g) + alpha * beta_z(s')`` with that goal) and ``"return_to_go"`` (sum of
+    the rewards from the step to the episode's end). The env's own goal and reward (the task's
+    goal for the current skill) are kept as ``"task_goal"`` and ``("next", "task_reward")``;
+    the root copies of the previous step's flags are dropped. A rollout whose policy wrote a
+    ``"planned_action"`` (:class:`~torchrl_test.data.heuristics.HeuristicConfig`'s
+    ``perturb_label="planned"``) records it as ``"action"`` and the action the env executed as
+    ``"executed_action"``.
+
+    Examples:
+        >>> from torchrl_test.envs import FurnitureEnv
+        >>> from torchrl_test.data.heuristics import HeuristicPolicy
+        >>> env = FurnitureEnv("square_table", seed=0)
+        >>> rollout = env.rollout(20, HeuristicPolicy("square_table", seed=0))
+        >>> rows = label_episode(rollout, episode=0)
+        >>> last = rows["segment"] == rows["segment"][0]
+        >>> bool((rows["goal"][last] == rows["next", "state", "achieved"][last][-1]).all())
+        True
+    """
+    if rollout.batch_dims != 1:
+        raise ValueError(f"label_episode expects one episode of shape [T], got batch size {tuple(rollout.batch_size)}")
+    for key in ("skill", ("next", "skill_done"), ("next", "state", "achieved"), ("next", "reward")):
+        if key not in rollout.keys(True):
+            raise KeyError(f"label_episode: the rollout has no {key!r} entry")
+    td = rollout.exclude(*_ROOT_FLAGS).clone()
+    if PLANNED_ACTION_KEY in td.keys():  # DART's label: record what the plan asked for
+        td.rename_key_("action", "executed_action")
+        td.rename_key_(PLANNED_ACTION_KEY, "action")
+    n = td.shape[0]
+    for old, new in (("goal", "task_goal"), (("next", "goal"), ("next", "task_goal")),
+                     (("next", "reward"), ("next", "task_reward"))):
+        if old in td.keys(True):
+            td.rename_key_(old, new)
+    skill = td["skill"].long()
+    skill_done = td["next", "skill_done"].reshape(n)
+    local = segment_ids(skill, skill_done)
+    last = torch.ones(n, dtype=torch.bool)
+    last[:-1] = local[1:] != local[:-1]
+    last_index = torch.nonzero(last).squeeze(-1)  # one per segment, in order
+    achieved_next = td["next", "state", "achieved"]
+    goal = achieved_next[last_index][local]
+    segment_skill = skill[last_index]
+    next_of_segment = torch.cat([segment_skill[1:], segment_skill[-1:]])
+    reward = goal_reward(achieved_next, goal, skill, r_penalty=r_penalty, alpha=alpha, reached=skill_done)
+    reward = reward.to(torch.float32).unsqueeze(-1)
+    fid = furniture if isinstance(furniture, int) else furniture_id(furniture)
+    td["goal"] = goal
+    td["next_skill"] = next_of_segment[local]
+    td["segment"] = local + int(segment_offset)
+    td["episode"] = torch.full((n,), int(episode), dtype=torch.int64)
+    td["furniture"] = torch.full((n,), fid, dtype=torch.int64)
+    td["next", "reward"] = reward
+    td["return_to_go"] = reward.flip(0).cumsum(0).flip(0)
+    return td
+
+
+def _from_fields(cls, overrides: dict, where: str):
+    """``cls(**overrides)`` with lists as tuples; an unknown field raises a ValueError naming it."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"task config: no {cls.__name__} field {unknown[0]!r}{where} (fields: {sorted(fields)})")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+
+
+def task_config(task: TaskConfig | dict | None = None, *, max_steps: int | None = None,
+                vision_noise: float | None = None) -> TaskConfig:
+    """A :class:`~torchrl_test.envs.task.TaskConfig` from a config or a dict of field overrides.
+
+    A dict names TaskConfig fields (``"cell"``: a dict of
+    :class:`~torchrl_test.envs.cell.CellConfig` fields); lists become tuples, as a Hydra config or
+    a JSON manifest hands them over. An unknown field raises a ``ValueError`` naming it.
+    ``max_steps`` and ``vision_noise`` override last.
+
+    Examples:
+        >>> task_config({"top_y": [-0.16, -0.06]}, max_steps=40).top_y
+        (-0.16, -0.06)
+    """
+    if task is None or isinstance(task, dict):
+        overrides = dict(task or {})
+        cell = overrides.pop("cell", None)
+        task = _from_fields(TaskConfig, overrides, "")
+        if cell is not None:
+            task.cell = _from_fields(CellConfig, dict(cell), " under 'cell'")
+    else:
+        task = copy.deepcopy(task)
+    if max_steps is not None:
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        task.max_steps = int(max_steps)
+    if vision_noise is not None:
+        task.cell.vision_noise = vision_noise
+    return task
+
+
+class EpisodeRunner:
+    """An env and its heuristic policy that roll out episodes by index, reproducibly.
+
+    Args:
+        furniture: furniture name.
+        seed: collection seed; episode ``k`` uses :func:`episode_seed` ``(seed, k)``.
+        heuristic: :class:`~torchrl_test.data.heuristics.HeuristicConfig` (or a dict of its fields).
+        max_steps: episode cap (defaults to the task's 80 steps).
+        vision_noise: camera noise override (metres).
+        task: :class:`~torchrl_test.envs.task.TaskConfig` overrides (see :func:`task_config`).
+
+    Examples:
+        >>> runner = EpisodeRunner("square_table", seed=0)
+        >>> rows = runner(0)
+        >>> rows["episode"].unique().tolist(), rows["segment"][0].item()
+        ([0], 0)
+    """
+
+    def __init__(self, furniture: str = "square_table", *, seed: int = 0,
+                 heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
+                 vision_noise: float | None = None, task: TaskConfig | dict | None = None):
+        if isinstance(heuristic, dict):
+            heuristic = HeuristicConfig(**heuristic)
+        self.furniture, self.seed = furniture, int(seed)
+        self.env = FurnitureEnv(furniture, task_config=task_config(task, max_steps=max_steps, vision_noise=vision_noise))
+        self.policy = HeuristicPolicy(furniture, seed=0, config=heuristic, task_config=self.env.task.config)
+        self.max_steps = self.env.task.config.max_steps
+        self.task_config: TaskConfig = self.env.task.config
+
+    def __call__(self, episode: int, segment_offset: int = 0) -> TensorDict:
+        s = episode_seed(self.seed, episode)
+        self.env.set_seed(s)
+        self.policy.reseed(s + 1)
+        with torch.no_grad():
+            rollout = self.env.rollout(self.max_steps, self.policy, break_when_any_done=True)
+        c = self.task_config
+        return label_episode(rollout, episode=episode, segment_offset=segment_offset, furniture=self.furniture,
+                             r_penalty=c.r_penalty, alpha=c.alpha)

@@ -2,7 +2,8 @@
 
 Both run on the same fixed initial states of the square table (one thread). The learned policy
 is a checkpoint when ``--checkpoint`` is given (e.g. ``results/reproduce/checkpoints/test_seed0.pt``),
-else a TEST model of the reproduction's size trained for a few batches on synthetic data (its
+else a TEST model of the reproduction's size and preprocessing (``recipes/config/training.yaml``)
+trained for a few batches on synthetic data (its
 speed does not depend on training, its episode lengths do: compare ``policy_steps_per_s``).
 Printed: episodes/s and policy steps/s of each, the per-step decision latency of the learned
 policy, and the cost ratio of a learned step over a heuristic step (env included); and the
@@ -20,9 +21,11 @@ import time
 import torch
 
 from benchmarks.common import peak_rss_mib, report
+from recipes.utils import load_config, training_sections
 from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.data.synthetic import synthetic_trajectories
-from torchrl_test.evaluation import evaluate_policy, initial_state_list, load_policy, train_method
+from torchrl_test.evaluation import evaluate_policy, initial_state_list, make_eval_env
+from torchrl_test.methods import load_policy, train_method
 
 
 def _timed(policy, states) -> dict:
@@ -45,16 +48,14 @@ def main(argv=None) -> None:
     states = initial_state_list("square_table", args.episodes, seed=1234)
     path = args.checkpoint
     if path is None:
-        path = train_method("test", synthetic_trajectories(8, seed=0), tempfile.mkdtemp() + "/test.pt",
-                            num_batches=2, batch_size=8)
+        training = training_sections(load_config("training", ["train.num_batches=2", "data.batch_size=8"]))
+        path = train_method("test", synthetic_trajectories(8, seed=0), tempfile.mkdtemp() + "/test.pt", training)
     members = args.ensemble or [path] * args.ensemble_size
     policy = load_policy(path)
     heuristic = _timed(HeuristicPolicy("square_table", seed=0), states)
     learned = _timed(policy, states)
-    # decision latency alone: the policy on a recorded observation, window full
-    from torchrl_test.evaluation import make_eval_env
-
-    env = make_eval_env("square_table", seed=0, initial_states=states[:1])
+    # decision latency alone: the policy on a recorded observation (in its transformed env), window full
+    env = make_eval_env("square_table", transform=policy.env_transform, seed=0, initial_states=states[:1])
     td = env.reset()
     for _ in range(policy.context_length):
         td = env.step(policy(td))["next"].clone()
@@ -70,7 +71,7 @@ def main(argv=None) -> None:
     latency = decision_latency(policy)
     ensemble_latency = decision_latency(load_policy(members))
     report("eval", furniture="square_table", episodes=args.episodes, threads=1,
-           checkpoint=args.checkpoint or "synthetic-trained TEST (embed 64, 2 layers)",
+           checkpoint=args.checkpoint or "synthetic-trained TEST (recipes/config/training.yaml's models.test)",
            learned_episodes_per_s=round(learned["episodes_per_s"], 3),
            learned_policy_steps_per_s=round(learned["policy_steps_per_s"], 2),
            learned_success=learned["success"],

@@ -9,8 +9,10 @@
   the first wave of one episode per worker); ``scaling_efficiency`` is the 2-worker steady rate over twice
   the 1-worker rate;
 - ``train``: windows/s of data-parallel training (``torchrun``, gloo, one intra-op thread per
-  rank) at the recipe's default model and a batch of 64 windows of 10 steps per rank, with 1 and
-  2 ranks, and one process with 2 threads (the same cores, without DDP); ``scaling_efficiency``
+  rank) at the recipes' default model and batch (``recipes/config/training.yaml``: TEST's network,
+  ``data.batch_size`` windows of ``data.context_length`` steps per rank, each rank sampling its own
+  shard of window ends), with 1 and 2 ranks, and one process with 2 threads (the same cores,
+  without DDP); ``scaling_efficiency``
   is the 2-rank rate over twice the 1-rank rate (weak scaling: the global batch doubles);
 - ``cpu_count`` and ``load_average`` (on a shared machine timings compare only at similar load).
 """
@@ -77,18 +79,21 @@ def _train_worker(batches: int, warmup: int, out: str) -> None:
     """One rank of the training benchmark (run under torchrun)."""
     import torch
 
+    from recipes.utils import load_config
+    from torchrl_test.data import window_replay_buffer
     from torchrl_test.data.synthetic import synthetic_trajectories
     from torchrl_test.modules import TESTModel
     from torchrl_test.objectives import TESTLoss
-    from torchrl_test.trainers import ContextWindows, make_offline_trainer
+    from torchrl_test.trainers import make_offline_trainer
     from torchrl_test.trainers.distributed import init_distributed
 
     ctx = init_distributed("gloo", device="cpu")
+    training = load_config("training")
+    context, batch = int(training["data"]["context_length"]), int(training["data"]["batch_size"])
     steps = synthetic_trajectories(16, seed=0)
-    model = TESTModel.from_example(steps[:2], context_length=10, seed=0, embed_dim=128, num_layers=3, num_heads=4,
-                                   dropout=0.1, modality_dropout=0.1, ensemble_size=5)
+    model = TESTModel.from_example(steps[:2], context_length=context, seed=0, **training["models"]["test"])
     loss = TESTLoss(model.make_actor(ensemble=True))
-    windows = ContextWindows(steps, 10, 64)
+    windows = window_replay_buffer(steps, context, batch, num_shards=ctx.world_size, shard=ctx.rank)
     trainer = make_offline_trainer(loss, windows, num_batches=warmup + batches, warmup_steps=1, progress_bar=False,
                                    seed=0)
     stamps = []
@@ -96,10 +101,10 @@ def _train_worker(batches: int, warmup: int, out: str) -> None:
     trainer.train()
     if ctx.is_main:
         seconds = stamps[-1] - stamps[warmup - 1]
-        samples = batches * 64 * ctx.world_size
+        samples = batches * batch * ctx.world_size
         Path(out).write_text(json.dumps({
             "ranks": ctx.world_size, "threads_per_rank": torch.get_num_threads(), "batches": batches,
-            "global_batch": 64 * ctx.world_size, "seconds": round(seconds, 3),
+            "global_batch": batch * ctx.world_size, "seconds": round(seconds, 3),
             "samples_per_s": round(samples / seconds, 1),
         }))
     if torch.distributed.is_initialized():

@@ -25,15 +25,17 @@ import torch.nn.functional as F
 from torchrl.modules import IndependentNormal
 
 from benchmarks.common import peak_rss_mib, report, time_call
+from recipes.utils import load_config
+from torchrl_test.data import window_replay_buffer
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import TESTLoss
-from torchrl_test.trainers import ContextWindows, WarmupCosine, make_offline_trainer, make_optimizer
+from torchrl_test.trainers import WarmupCosine, make_offline_trainer, make_optimizer
 
-# The recipe's defaults (recipes/config/train_test.yaml).
-MODEL = dict(embed_dim=128, num_layers=3, num_heads=4, dropout=0.1, modality_dropout=0.1, ensemble_size=5,
-             skill_heads=True)
-CONTEXT, BATCH = 10, 64
+# The recipes' defaults (recipes/config/training.yaml: TEST's network, the windows of a batch).
+_TRAINING = load_config("training")
+MODEL = dict(_TRAINING["models"]["test"])
+CONTEXT, BATCH = int(_TRAINING["data"]["context_length"]), int(_TRAINING["data"]["batch_size"])
 
 
 class _SameBatch:
@@ -103,7 +105,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5, help="timings per variant (interleaved)")
     args = parser.parse_args()
 
-    windows = ContextWindows(synthetic_trajectories(64, seed=0), CONTEXT, BATCH, generator=torch.Generator().manual_seed(0))
+    windows = window_replay_buffer(synthetic_trajectories(64, seed=0), CONTEXT, BATCH)
+    windows.set_rng(torch.Generator().manual_seed(0))
     batch = windows.sample()
 
     variants = {

@@ -37,12 +37,13 @@ from recipes.utils import (
     write_report,
 )
 from torchrl_test.evaluation import check_furniture, initial_state_list
-from torchrl_test.methods import get_method, train_method
+from torchrl_test.methods import check_config, get_method, train_method
 
 
 def check(cfg: Mapping) -> None:
     """Refuse a configuration that cannot make the tables, before any work."""
     specs = [get_method(m) for m in cfg["methods"]]
+    check_config(training_sections(cfg))  # before the dataset is collected and the first method trained
     for f in cfg["furniture"]:
         check_furniture(f)
     if not any(not s.learned for s in specs):

@@ -23,7 +23,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.transforms import Compose
 
 from torchrl_test._atomic import write_json_atomically
-from torchrl_test.data import collect_dataset, read_manifest
+from torchrl_test.data import collect_dataset, load_dataset, read_manifest
 from torchrl_test.data.heuristics import HeuristicPolicy, pace_config
 from torchrl_test.data.samplers import ContextWindowSampler
 from torchrl_test.data.synthetic import synthetic_trajectories
@@ -91,13 +91,22 @@ def make_dataset(dataset: Mapping, *, num_workers: int = 1, progress: bool = Tru
     """The flat ``[N]`` steps of the dataset ``dataset`` (a ``dataset/*.yaml`` config) in memory
     and its schema version (None: synthetic trajectories).
 
-    A finished dataset is reopened; with ``collect``, a missing or unfinished one is collected or
-    resumed, and one asked for a larger target is extended; without, a missing one is an error
-    that says how to collect it.
+    With ``collect``, a missing or unfinished dataset is collected or resumed, and one asked for
+    a larger target is extended; without, the finished dataset at ``dataset.path`` is read as it
+    is (whatever its size), and a missing or unfinished one is an error that says how to collect it.
     """
     if dataset.get("synthetic"):
         return synthetic_trajectories(int(dataset["num_episodes"]), seed=int(dataset["seed"])), None
     path = Path(dataset["path"])
+    if not collect:
+        if not (path / "manifest.json").exists():
+            raise FileNotFoundError(f"no dataset at {path}: collect it with `python -m recipes.collect "
+                                    f"dataset.path={path}` (or pass dataset.path= of an existing one)")
+        manifest = read_manifest(path)  # raises on another schema version
+        if manifest["status"] != "complete":
+            raise ValueError(f"the dataset at {path} is unfinished: finish it with `python -m recipes.collect "
+                             f"dataset.path={path}` (it resumes)")
+        return load_dataset(path)[:], int(manifest["schema_version"])
     target = {"num_segments": dataset.get("num_segments")} if dataset.get("num_episodes") is None else {
         "num_episodes": dataset["num_episodes"]}
     (name, value), = target.items()
@@ -108,9 +117,6 @@ def make_dataset(dataset: Mapping, *, num_workers: int = 1, progress: bool = Tru
             log(f"dataset {path} holds {name}={stored}: extending its collection to {value}")
         elif manifest["status"] != "complete":
             log(f"dataset {path} is unfinished: resuming its collection")
-    elif not collect:
-        raise FileNotFoundError(f"no dataset at {path}: collect it with `python -m recipes.collect "
-                                f"dataset.path={path}` (or pass dataset.path= of an existing one)")
     else:
         log(f"collecting the dataset into {path}")
     rb = collect_dataset(path, furniture=dataset.get("furniture", "square_table"), seed=int(dataset["seed"]),

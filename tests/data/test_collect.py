@@ -165,18 +165,19 @@ def test_task_overrides_set_the_initial_states_and_are_recorded(tmp_path):
         collect_dataset(tmp_path / "far", num_episodes=2, seed=0, progress=False, max_steps=3)
 
 
-def test_a_manifest_without_a_later_option_counts_as_its_old_behaviour(tmp_path):
-    # insert_patience changed how the heuristic inserts: a dataset written before it existed is the
-    # old behaviour (None), not today's default, and is refused for a collection at the default.
+def test_a_manifest_without_a_later_option_is_read_with_its_default(tmp_path):
+    # A dataset whose manifest lacks a field of today's configuration (written before it existed)
+    # is read as collected with that field's default: a collection at the default reuses it, a
+    # collection at another value is refused.
     path = tmp_path / "old"
-    collect_dataset(path, num_episodes=1, seed=0, progress=False, max_steps=3, heuristic={"insert_patience": None})
+    collect_dataset(path, num_episodes=1, seed=0, progress=False, max_steps=3)
     manifest = json.loads((path / "manifest.json").read_text())
     del manifest["config"]["heuristic"]["insert_patience"]
     (path / "manifest.json").write_text(json.dumps(manifest))
-    reopened = collect_dataset(path, num_episodes=1, seed=0, progress=False, max_steps=3, heuristic={"insert_patience": None})
+    reopened = collect_dataset(path, num_episodes=1, seed=0, progress=False, max_steps=3)
     assert len(reopened) == 3
     with pytest.raises(FileExistsError, match="heuristic"):
-        collect_dataset(path, num_episodes=1, seed=0, progress=False, max_steps=3)
+        collect_dataset(path, num_episodes=1, seed=0, progress=False, max_steps=3, heuristic={"insert_patience": 1})
 
 
 def test_bad_collection_arguments(tmp_path):

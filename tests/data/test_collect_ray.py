@@ -23,8 +23,9 @@ CONFIG_DIR = str(pathlib.Path(__file__).resolve().parents[2] / "recipes" / "conf
 
 def recipe_config(path, *overrides):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return compose("collect", overrides=[f"path={path}", "num_segments=null", "num_episodes=2", "seed=0",
-                                             "progress=false", "summary=false", *overrides])
+        return compose("collect", overrides=[f"dataset.path={path}", "dataset.num_segments=null",
+                                             "dataset.num_episodes=2", "dataset.seed=0", "progress=false",
+                                             "summary=false", *overrides])
 
 
 needs_ray = pytest.mark.skipif(not ray_available(), reason="ray is not installed: pip install 'torchrl_test[ray]'")
@@ -59,13 +60,14 @@ def test_episode_collector_shards_the_indices_and_pads_whole_episodes():
 
 @pytest.mark.slow
 @needs_ray
-def test_local_ray_cluster_collects_the_local_dataset_and_resumes(small_dataset, small_config, tmp_path, monkeypatch):
-    reference = read_manifest(small_dataset)
+def test_local_ray_cluster_collects_the_local_dataset_and_resumes(small_config, tmp_path, monkeypatch):
     # The recipe, two Ray actors on a local cluster started for the run: the local backend's rows.
+    local = collect(recipe_config(tmp_path / "local"))
     rb = collect(recipe_config(tmp_path / "ray", "backend=ray", "num_workers=2"))
-    manifest = read_manifest(tmp_path / "ray")
+    manifest, reference = read_manifest(tmp_path / "ray"), read_manifest(tmp_path / "local")
     assert manifest["checksums"]["sha256"] == reference["checksums"]["sha256"]
-    assert manifest["sessions"][-1]["backend"] == "ray" and len(rb) == len(load_dataset(small_dataset))
+    assert manifest["sessions"][-1]["backend"] == "ray" and reference["sessions"][-1]["backend"] == "local"
+    assert len(rb) == len(local) == len(load_dataset(tmp_path / "local"))
 
     # Interrupted after the first committed episode, then resumed on Ray: the uninterrupted dataset.
     config = {**small_config, "num_episodes": 3}

@@ -19,18 +19,25 @@ def config(*overrides):
         return compose("collect", overrides=list(overrides))
 
 
-def test_default_config_is_2000_square_table_segments():
+def test_the_default_dataset_is_the_one_training_and_the_reproduction_read():
     cfg = config()
-    assert cfg.furniture == "square_table" and cfg.num_segments == 2000 and cfg.num_episodes is None
+    d = cfg.dataset
+    assert d.furniture == "square_table" and d.num_segments == 16000 and d.num_episodes is None
+    assert d.path == "datasets/square_table"
+    # collect -> train -> evaluate with their defaults: the reproduction's dataset throughout
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        for name in ("train", "reproduce", "evaluate"):
+            assert compose(name).dataset == d, name
 
 
 def test_recipe_collects_then_summary_prints_and_plots(tmp_path, capsys):
     path = tmp_path / "tiny"
-    rb = collect(config(f"path={path}", "num_segments=null", "num_episodes=2", "progress=false",
-                        "+heuristic.max_step=0.02"))
+    rb = collect(config(f"dataset.path={path}", "dataset.num_segments=null", "dataset.num_episodes=2",
+                        "progress=false", "+dataset.heuristic.max_step=0.02"))
     manifest = read_manifest(path)
     assert manifest["counts"]["episodes"] == 2 and len(rb) == manifest["counts"]["steps"]
     assert manifest["config"]["heuristic"]["max_step"] == 0.02
+    assert manifest["config"]["heuristic"]["reach_miss_prob"] == 0.3  # the dataset config's own settings
     assert "episodes 2" in capsys.readouterr().out
     summary = summary_main([str(path), "--out", str(tmp_path / "plots")])
     out = capsys.readouterr().out

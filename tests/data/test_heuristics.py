@@ -92,14 +92,14 @@ def test_grasp_tilt_holds_the_bar_at_a_slant_in_the_pads_and_still_assembles():
 def _skill_axis_turns(heuristic, skill, episodes=3):
     """Per square-table episode (seed 11): its rows, its ``skill`` rows, and the leg's turn off the
     hole's axis (degrees) before the skill's first step and after its last."""
-    from torchrl_test.envs.task import VISION_AXIS_TURN
+    from torchrl_test.envs.observations import VISION
 
     out = []
     for k in range(episodes):
         rows = EpisodeRunner("square_table", seed=11, heuristic=heuristic)(k)
         segment = rows[rows["skill"] == skill]
-        before = segment["observation", "vision"][0, VISION_AXIS_TURN].norm()
-        after = segment["next", "observation", "vision"][-1, VISION_AXIS_TURN].norm()
+        before = VISION.get(segment["observation", "vision"][0], "axis_turn").norm()
+        after = VISION.get(segment["next", "observation", "vision"][-1], "axis_turn").norm()
         out.append((rows, segment, math.degrees(float(before)), math.degrees(float(after))))
     return out
 
@@ -150,14 +150,14 @@ def test_approach_height_spread_varies_where_the_reach_turns_downwards():
     # With one approach height, the height the leg has risen to tells a learner when to descend,
     # as well as the offset to the hole does; on a furniture whose holes lie farther away the
     # height comes first. A spread leaves only the offset.
-    from torchrl_test.envs.task import VISION_TIP_OFFSET
+    from torchrl_test.envs.observations import VISION
 
     def approach_heights(heuristic, episodes=4):
         heights = []
         for k in range(episodes):
             rows = EpisodeRunner("square_table", seed=8, heuristic=heuristic)(k)
             reach = rows[rows["skill"] == Skill.REACH]
-            tip_above_hole = -reach["next", "observation", "vision"][:, VISION_TIP_OFFSET][:, 2]  # hole minus tip, z
+            tip_above_hole = -VISION.get(reach["next", "observation", "vision"], "tip_offset")[:, 2]  # hole minus tip, z
             heights.append(float(tip_above_hole.max()))
         return heights
 
@@ -270,10 +270,10 @@ def test_max_speedup_takes_bigger_steps_within_the_action_bounds_and_still_assem
 
 def _socket_retreats(rows) -> int:
     """Insert steps that back off upwards with the tip in the socket (over 6.5 mm below the face)."""
-    from torchrl_test.envs.task import VISION_TIP_IN_HOLE
+    from torchrl_test.envs.observations import VISION
 
     insert = rows[rows["skill"] == Skill.INSERT]
-    depth = insert["observation", "vision"][:, VISION_TIP_IN_HOLE][:, 2]
+    depth = VISION.get(insert["observation", "vision"], "tip_in_hole")[:, 2]
     return int(((depth < -0.0065) & (insert["action"][:, 2] > 0)).sum())
 
 
@@ -287,9 +287,6 @@ def test_insert_presses_on_to_the_entry_depth_and_backs_off_only_after_its_patie
     # Pressing one step only: an insert that has not engaged after it backs off and tries again.
     hasty = [EpisodeRunner("stool", seed=0, heuristic={"insert_patience": 1})(k) for k in range(5)]
     assert sum(_socket_retreats(r) for r in hasty) >= 1
-    # None is the old stroke, and what a dataset manifest written before the option ran.
-    old = [EpisodeRunner("stool", seed=0, heuristic={"insert_patience": None})(k) for k in (0, 4)]
-    assert all(_socket_retreats(r) >= 1 for r in old)
     with pytest.raises(ValueError, match="insert_patience"):
         HeuristicConfig(insert_patience=0)
 
@@ -336,10 +333,10 @@ def test_adjust_ends_with_open_fingers_around_the_bar_and_screw_closes_them(furn
     # The regrasp's close is screw's first step, where every step closes the gripper, rather
     # than one closing step at the end of an adjust that opens on all the others.
     from torchrl_test.envs.furniture import get_furniture
-    from torchrl_test.envs.task import PROPRIO_GRIPPER_WIDTH
+    from torchrl_test.envs.observations import PROPRIO
 
     rows = EpisodeRunner(furniture, seed=3)(0)
-    width = rows["next", "observation", "proprio"][:, PROPRIO_GRIPPER_WIDTH]
+    width = PROPRIO.get(rows["next", "observation", "proprio"], "gripper_width")[:, 0]
     ends = torch.nonzero((rows["skill"] == Skill.ADJUST) & rows["next", "skill_done"].reshape(-1)).squeeze(-1)
     assert len(ends) >= 1 and bool(rows["next", "success"][-1])
     assert (width[ends] > get_furniture(furniture).leg_width + 0.005).all()

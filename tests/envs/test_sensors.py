@@ -84,13 +84,8 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
     from torchrl_test.envs import FurnitureEnv
     from torchrl_test.envs.furniture import get_furniture
     from torchrl_test.envs.geometry import quat_conj, quat_rotate
+    from torchrl_test.envs.observations import PROPRIO, VISION
     from torchrl_test.envs.scene import hole_pose_world
-    from torchrl_test.envs.task import (
-        PROPRIO_TCP_POS,
-        VISION_AXIS_TURN,
-        VISION_LEG_FROM_TOOL,
-        VISION_TIP_OFFSET,
-    )
 
     spec = get_furniture(furniture)
     rollout = FurnitureEnv(furniture, seed=0).rollout(80, HeuristicPolicy(furniture, seed=0), break_when_any_done=True)
@@ -101,14 +96,15 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
         hole_pos, hole_quat = hole_pose_world(spec, rollout["state", "top_pose"][t].double().numpy())
         to_hole = quat_conj(hole_quat)
         true_tip = quat_rotate(to_hole, rollout["state", "leg_pose"][t].double().numpy()[:3] - hole_pos)
-        tracked.append(np.linalg.norm(vision[19:22] - true_tip))
-        raw_leg = vision[VISION_LEG_FROM_TOOL] + rollout["observation", "proprio"][t].double().numpy()[PROPRIO_TCP_POS]
+        tracked.append(np.linalg.norm(VISION.get(vision, "tip_in_hole") - true_tip))
+        proprio = rollout["observation", "proprio"][t].double().numpy()
+        raw_leg = VISION.get(vision, "leg_from_tool") + PROPRIO.get(proprio, "tcp_pos")
         raw.append(np.linalg.norm(quat_rotate(to_hole, raw_leg - hole_pos) - true_tip))
     assert max(tracked) < 0.002
     assert max(raw) > 0.01
-    assert vision[VISION_AXIS_TURN] == pytest.approx([0.0, 0.0, 0.0], abs=0.02)  # assembled: no turn left
-    world_offset = quat_rotate(hole_quat, -vision[19:22])
-    assert vision[VISION_TIP_OFFSET] == pytest.approx(world_offset, abs=1e-6)
+    assert VISION.get(vision, "axis_turn") == pytest.approx([0.0, 0.0, 0.0], abs=0.02)  # assembled: no turn left
+    world_offset = quat_rotate(hole_quat, -VISION.get(vision, "tip_in_hole"))
+    assert VISION.get(vision, "tip_offset") == pytest.approx(world_offset, abs=1e-6)
 
 
 def test_held_part_tracker_needs_a_reference_site():
@@ -166,18 +162,14 @@ def test_vision_gives_the_turn_that_puts_the_leg_on_the_hole_axis(furniture):
     ask for their 8 degrees (and the legs' 6 of slant), the square table's upright ones for none.
     The leg's raw estimate enters relative to the tool."""
     from torchrl_test.envs.geometry import angle_between, axis_angle_quat, quat_rotate
-    from torchrl_test.envs.task import (
-        PROPRIO_TCP_POS,
-        VISION_AXIS_TURN,
-        VISION_LEG_FROM_TOOL,
-        OneLegAssembly,
-    )
+    from torchrl_test.envs.observations import PROPRIO, VISION
+    from torchrl_test.envs.task import OneLegAssembly
 
     task = OneLegAssembly(furniture)
     task.reset(np.random.default_rng(3))
     task.cell.move(task.cell.tcp_pos, task.cell.tcp_quat, -1.0)  # a few camera frames
     obs = task.observation()
-    turn = obs["vision"][VISION_AXIS_TURN].astype(np.float64)
+    turn = VISION.get(obs["vision"], "axis_turn").astype(np.float64)
     leg_axis, hole_axis = task.cell.leg_axis(), task.hole_axis()
     assert np.linalg.norm(turn) == pytest.approx(angle_between(leg_axis, hole_axis), abs=np.radians(0.5))
     assert angle_between(quat_rotate(axis_angle_quat(turn), leg_axis), hole_axis) < np.radians(0.5)
@@ -185,5 +177,5 @@ def test_vision_gives_the_turn_that_puts_the_leg_on_the_hole_axis(furniture):
         assert 5.0 < np.degrees(np.linalg.norm(turn)) < 15.0
     else:
         assert np.degrees(np.linalg.norm(turn)) < 1.0
-    leg_from_tool = obs["vision"][VISION_LEG_FROM_TOOL] + obs["proprio"][PROPRIO_TCP_POS]
+    leg_from_tool = VISION.get(obs["vision"], "leg_from_tool") + PROPRIO.get(obs["proprio"], "tcp_pos")
     assert leg_from_tool == pytest.approx(task.cell.data.xpos[task.cell.leg_body], abs=0.003)

@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_test.data.synthetic import PROPRIO_DIM, VISION_DIM
+from torchrl_test.envs.observations import PROPRIO, PROPRIO_DIM, VISION, VISION_DIM
 from torchrl_test.evaluation import (
     aggregate,
     episode_metrics,
@@ -48,23 +48,24 @@ def test_failure_counts_at_the_cap():
 def test_tracked_tip_error_by_hand():
     # Three steps; the pads hold the leg in the last two, where the tracked tip (hole estimate less
     # the tip's offset to it) is 3 mm and then 4 mm (0, 4, 0) off the true tip.
+    hole, tip, pads = VISION.slice("hole_pos"), VISION.slice("tip_offset"), PROPRIO.slice("pad_force")
     vision = torch.zeros(3, VISION_DIM)
-    vision[:, 7:10] = torch.tensor([0.1, 0.2, 0.05])  # estimated hole position
-    vision[:, 25:28] = torch.tensor([[0.0, 0.0, 0.10], [0.0, 0.0, 0.10], [0.0, 0.0, 0.10]])
-    true = vision[:, 7:10] - vision[:, 25:28]
+    vision[:, hole] = torch.tensor([0.1, 0.2, 0.05])  # estimated hole position
+    vision[:, tip] = torch.tensor([[0.0, 0.0, 0.10], [0.0, 0.0, 0.10], [0.0, 0.0, 0.10]])
+    true = vision[:, hole] - vision[:, tip]
     true[1] += torch.tensor([0.003, 0.0, 0.0])
     true[2] += torch.tensor([0.0, 0.004, 0.0])
     true[0] += torch.tensor([0.0, 0.0, 0.5])  # not held: ignored
     proprio = torch.zeros(3, PROPRIO_DIM)
-    proprio[1:, 14:16] = 5.0
-    proprio[0, 14] = 5.0  # one pad only
+    proprio[1:, pads] = 5.0
+    proprio[0, pads.start] = 5.0  # one pad only
     ep = TensorDict({("next", "observation", "vision"): vision, ("next", "observation", "proprio"): proprio,
                      ("next", "state", "leg_pose"): torch.cat([true, torch.zeros(3, 4)], -1)}, batch_size=[3])
     out = tracked_tip_error(ep)
     assert out["held_steps"] == 2
     assert out["tracked_tip_error"] == pytest.approx(0.003, abs=1e-6)  # torch's median: the lower middle
     assert out["tracked_tip_error_max"] == pytest.approx(0.004, abs=1e-6)
-    proprio[:, 14:16] = 0.0
+    proprio[:, pads] = 0.0
     assert tracked_tip_error(ep) == {"tracked_tip_error": None, "tracked_tip_error_max": None, "held_steps": 0}
 
 

@@ -3,13 +3,26 @@
 import pytest
 import torch
 from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_test.data import ContextWindowSampler
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import CausalTransformer, SkillTransformer, TESTModel
-from torchrl_test.trainers import ContextWindows
 
 H = 6
 SMALL = dict(embed_dim=16, num_layers=2, num_heads=2, dropout=0.0, context_length=H, seed=0, ensemble_size=3)
+
+
+def windows_ending_at(steps, ends, context_length):
+    """The ``[len(ends), H]`` windows the dataset's sampler draws that end at steps ``ends``
+    (within an episode, left-padded, ``"mask"`` False at padding): one epoch in storage order."""
+    sampler = ContextWindowSampler(context_length, traj_key="episode", without_replacement=True, shuffle=False)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(steps)), sampler=sampler,
+                                    batch_size=len(steps) * context_length)
+    buffer.extend(steps)
+    every = buffer.sample()
+    assert torch.equal(every["index"][:, -1].reshape(-1), torch.arange(len(steps)))  # the window ending at each step
+    return every[torch.as_tensor(ends)]
 
 
 @pytest.fixture(scope="module")
@@ -19,9 +32,8 @@ def steps():
 
 @pytest.fixture
 def batch(steps):
-    windows = ContextWindows(steps, H, 4)
     # windows ending at the first step (5 padded steps), mid-episode and late: full windows
-    return windows[torch.tensor([0, 3, 10, 20])]
+    return windows_ending_at(steps, [0, 3, 10, 20], H)
 
 
 @pytest.fixture
@@ -136,7 +148,7 @@ def test_padding_is_masked(model, batch):
 
 
 def test_context_longer_than_configured_is_rejected(model, steps):
-    windows = ContextWindows(steps, H + 1, 2)[torch.tensor([10, 12])]
+    windows = windows_ending_at(steps, [10, 12], H + 1)
     with pytest.raises(ValueError, match="context_length"):
         model(windows)
 

@@ -4,21 +4,33 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
+from torchrl_test.data import ContextWindowSampler
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import STMLoss, TEPOLoss, TESTLoss
-from torchrl_test.trainers import ContextWindows
 
 H, B = 5, 6
 SMALL = dict(embed_dim=16, num_layers=1, num_heads=2, dropout=0.0, context_length=H, ensemble_size=2)
 
 
+def windows_ending_at(steps, ends, context_length):
+    """The ``[len(ends), H]`` windows the dataset's sampler draws that end at steps ``ends``
+    (within an episode, left-padded, ``"mask"`` False at padding): one epoch in storage order."""
+    sampler = ContextWindowSampler(context_length, traj_key="episode", without_replacement=True, shuffle=False)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(steps)), sampler=sampler,
+                                    batch_size=len(steps) * context_length)
+    buffer.extend(steps)
+    every = buffer.sample()
+    assert torch.equal(every["index"][:, -1].reshape(-1), torch.arange(len(steps)))  # the window ending at each step
+    return every[torch.as_tensor(ends)]
+
+
 @pytest.fixture(scope="module")
 def batch():
-    windows = ContextWindows(synthetic_trajectories(3, seed=0), H, B)
-    return windows[torch.tensor([0, 2, 7, 15, 30, 40])]  # the first two are left-padded
+    return windows_ending_at(synthetic_trajectories(3, seed=0), [0, 2, 7, 15, 30, 40], H)  # the first two are left-padded
 
 
 def test_model(batch, seed=0):

@@ -14,10 +14,10 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_test.data import ContextWindowSampler
 from torchrl_test.data.synthetic import synthetic_trajectories
-from torchrl_test.evaluation import read_checkpoint
+from torchrl_test.methods import read_checkpoint
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import TESTLoss
-from torchrl_test.trainers import ContextWindows, load_checkpoint, make_offline_trainer
+from torchrl_test.trainers import load_checkpoint, make_offline_trainer
 from torchrl_test.trainers.distributed import (
     average_gradients,
     distributed_context,
@@ -28,14 +28,23 @@ H, B, BATCHES, WORLD = 4, 6, 4, 2
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
+def every_window(steps):
+    """The ``[N, H]`` windows of the dataset, the one ending at each step, in order."""
+    sampler = ContextWindowSampler(window=H, traj_key="episode", without_replacement=True, shuffle=False)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler,
+                                    batch_size=steps.shape[0] * H)
+    buffer.extend(steps)
+    return buffer.sample()
+
+
 def combined_batches(seed=0):
     """BATCHES batches of WORLD * B windows with no padding (the ranks' masked means then
     average to the combined batch's)."""
     steps = synthetic_trajectories(3, seed=0)
-    windows = ContextWindows(steps, H, B)
-    full = torch.nonzero(windows[torch.arange(len(windows))]["mask"].all(-1)).squeeze(-1)
+    windows = every_window(steps)
+    full = windows[windows["mask"].all(-1)]
     g = torch.Generator().manual_seed(seed)
-    return steps, [windows[full[torch.randint(full.numel(), (WORLD * B,), generator=g)]] for _ in range(BATCHES)]
+    return steps, [full[torch.randint(full.shape[0], (WORLD * B,), generator=g)] for _ in range(BATCHES)]
 
 
 class FixedBatches:
@@ -191,11 +200,12 @@ def test_single_process_is_a_world_of_one():
 
 @pytest.mark.slow
 def test_torchrun_recipe_trains_and_resumes(tmp_path):
-    common = [f"run_dir={tmp_path}", "device=cpu", "synthetic.num_episodes=3", "data.context_length=4",
-              "data.batch_size=4", "model.embed_dim=16", "model.num_layers=1", "model.num_heads=2",
-              "model.ensemble_size=2", "optim.warmup_steps=1", "train.progress_bar=false", "logger.log_interval=1"]
+    common = [f"run_dir={tmp_path}", "device=cpu", "dataset=synthetic", "dataset.num_episodes=3",
+              "data.context_length=4", "data.batch_size=4", "models.test.embed_dim=16", "models.test.num_layers=1",
+              "models.test.num_heads=2", "models.test.ensemble_size=2", "optim.warmup_steps=1", "progress=false",
+              "logger.log_interval=1"]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port", str(free_port()),
-           "-m", "recipes.train_test"]
+           "-m", "recipes.train"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for overrides in (["train.num_batches=2"], ["train.num_batches=3", "resume=true"]):
         done = subprocess.run([*cmd, *common, *overrides], cwd=ROOT, env=env, capture_output=True, text=True,
@@ -204,5 +214,5 @@ def test_torchrun_recipe_trains_and_resumes(tmp_path):
     payload = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert [r["collector"]["batches_done"] for r in payload["ranks"]] == [3, 3]
     assert read_checkpoint(tmp_path / "policy.pt")["train"]["world_size"] == 2  # rank 0 writes the policy
-    rows = (tmp_path / "logs" / "train_test" / "scalars" / "loss_nll.csv").read_text().splitlines()
+    rows = (tmp_path / "logs" / "test" / "scalars" / "loss_nll.csv").read_text().splitlines()
     assert len(rows) == 3  # rank 0 alone logs: one row per batch

@@ -1,16 +1,15 @@
-"""Offline training on torchrl's Trainer: logs, checkpoints, resume, evaluation hook, windows."""
+"""Offline training on torchrl's Trainer: logs, checkpoints, resume, evaluation hook."""
 
 import pytest
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_test.data import ContextWindowSampler
+from torchrl_test.data import ContextWindowSampler, window_replay_buffer
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.trainers import (
     CheckpointError,
-    ContextWindows,
     WarmupCosine,
     load_checkpoint,
     make_logger,
@@ -28,7 +27,7 @@ def steps():
 
 
 def replay_buffer(steps):
-    """The dataset's own window sampler over a TorchRL replay buffer."""
+    """The dataset's own window sampler over a TorchRL replay buffer, built by hand."""
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(steps.shape[0]),
         sampler=ContextWindowSampler(window=H, traj_key="episode"),
@@ -41,7 +40,7 @@ def replay_buffer(steps):
 def build(
     steps, tmp_path, *, mode="joint", logger=True, evaluate=None, checkpoint_interval=0, config=CONFIG, buffer=None
 ):
-    windows = ContextWindows(steps, H, B) if buffer is None else buffer
+    windows = window_replay_buffer(steps, H, B) if buffer is None else buffer
     model = TESTModel.from_example(
         steps[:2], embed_dim=16, num_layers=1, num_heads=2, context_length=H, ensemble_size=2, seed=0
     )
@@ -101,7 +100,7 @@ def _stop_after(trainer, batches):
     trainer.register_op("post_steps", stop)
 
 
-@pytest.mark.parametrize("source", ["context_windows", "replay_buffer"])
+@pytest.mark.parametrize("source", ["window_replay_buffer", "replay_buffer"])
 def test_resume_continues_the_uninterrupted_curve(steps, tmp_path, source):
     def buffer():
         return replay_buffer(steps) if source == "replay_buffer" else None
@@ -173,27 +172,3 @@ def test_loggers_and_schedule():
     values = [schedule(s) for s in range(12)]
     assert values[:4] == [0.25, 0.5, 0.75, 1.0] and values[-1] == pytest.approx(0.2)
     assert all(a >= b for a, b in zip(values[3:], values[4:], strict=False))
-
-
-def test_context_windows(steps):
-    windows = ContextWindows(steps, H, B)
-    episode, timestep = steps["episode"], steps["timestep"]
-    starts = torch.nonzero(timestep == 0).squeeze(-1)
-    ends = torch.cat([starts, starts + 1, starts + H + 2])
-    batch = windows[ends]
-    assert batch.batch_size == (len(ends), H)
-    for row, end in zip(batch.unbind(0), ends.tolist(), strict=True):
-        valid = row["mask"]
-        n = int(valid.sum())
-        assert n == min(H, int(timestep[end]) + 1)
-        assert not valid[: H - n].any()  # left padding
-        assert (row["episode"][valid] == episode[end]).all()
-        assert (row["timestep"][valid] == torch.arange(int(timestep[end]) - n + 1, int(timestep[end]) + 1)).all()
-        assert (row["observation", "tactile"][~valid] == 0).all()
-    gen = torch.Generator().manual_seed(3)
-    windows.set_rng(gen)
-    a = windows.sample()
-    windows.set_rng(torch.Generator().manual_seed(3))
-    assert (windows.sample() == a).all()
-    with pytest.raises(ValueError, match="flat"):
-        ContextWindows(steps.reshape(-1, 1), H, B)

@@ -9,7 +9,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import CatFrames, Compose, RenameTransform, Reward2GoTransform, TransformedEnv
 
 from torchrl_test.data.samplers import ContextWindowSampler
-from torchrl_test.data.synthetic import PROPRIO_DIM, synthetic_trajectories
+from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.envs.observations import PROPRIO_DIM
 from torchrl_test.skills import goal_reward
 from torchrl_test.transforms import STRATEGIES, HindsightRelabel, suffix_sum
 

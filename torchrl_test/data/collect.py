@@ -52,7 +52,7 @@ from torchrl_test.data.episodes import (
     segment_ids,
     task_config,
 )
-from torchrl_test.data.heuristics import LEGACY_DEFAULTS, HeuristicConfig
+from torchrl_test.data.heuristics import HeuristicConfig
 from torchrl_test.envs.task import TaskConfig
 
 __all__ = ["episode_seed", "segment_ids", "label_episode", "task_config", "EpisodeRunner", "collect_dataset"]
@@ -206,9 +206,8 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
                   heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task))
     # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
     capacity = int(target) * task.max_steps
-    # A manifest without a later option ran its old behaviour (the default, or its LEGACY_DEFAULTS value).
-    defaults = dict(heuristic={**dataclasses.asdict(HeuristicConfig()), **LEGACY_DEFAULTS},
-                    task=dataclasses.asdict(TaskConfig()))
+    # A manifest without a later option is read with its default.
+    defaults = dict(heuristic=dataclasses.asdict(HeuristicConfig()), task=dataclasses.asdict(TaskConfig()))
     writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite,
                            defaults=defaults)
     if writer.complete:

@@ -76,7 +76,7 @@ DATA_DIR = "data"
 COLLECT_DIR = "collecting"
 _CHUNK = 4096
 #: The packages whose release decides which episodes a seed gives: mujoco 4.0.1 and 4.1.0 step
-#: the same seeded collection into different contacts (docs/results.rst, "Reproduction v22").
+#: the same seeded collection into different contacts (docs/results.rst, "The pinned simulator").
 SIMULATION_PACKAGES = ("mujoco", "dm-control")
 
 #: Keys every dataset has (the downstream stages read them), in the manifest's "a.b" notation.

@@ -22,8 +22,7 @@ waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, a
 scripts do), random step sizes, and randomized sub-skill segments: detours (8% of the pick
 steps), pauses (4% of all steps), partial moves (20%: a random 50-100% of the step) and retries
 (an insertion that trips the safety monitor, or has pressed ``insert_patience`` steps without
-engaging, backs off and starts again; None, what datasets before the option ran, backs off as
-soon as the tip is 2 mm from its target, short of engaging; a leg that is no longer held during
+engaging, backs off and starts again; a leg that is no longer held during
 reach or insert is picked up again). Opt-in (``approach_noise``, ``approach_angle_noise``):
 off-axis, tilted approach waypoints above the hole, so the reach data holds the corrections a
 drifting learner needs (the default reach never turns the leg);
@@ -94,7 +93,7 @@ from torchrl_test.envs.scene import grasp_candidates, hole_pose_world
 from torchrl_test.envs.task import TaskConfig
 from torchrl_test.skills import Skill
 
-__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "LEGACY_DEFAULTS", "PACE_FIELDS", "PERTURB_LABELS",
+__all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PACE_FIELDS", "PERTURB_LABELS",
            "PLANNED_ACTION_KEY", "pace_config"]
 
 #: What a perturbed step records as its ``"action"``: the kicked action it executed, or the
@@ -107,9 +106,6 @@ MIN_MISS_RADIUS = 0.005
 #: The fields of :class:`HeuristicConfig` that set its pace (its step sizes); the others shape the
 #: collection's noise and corrective data.
 PACE_FIELDS = ("max_step", "max_turn", "max_turn_open", "step_jitter", "max_speedup")
-#: What the heuristic ran before a field of :class:`HeuristicConfig` existed, where its default
-#: changed the behaviour: a dataset manifest without the field is read with this value.
-LEGACY_DEFAULTS = {"insert_patience": None}
 
 
 @dataclass
@@ -126,7 +122,7 @@ class HeuristicConfig:
     insert_noise_prob: float = 0.5
     insert_noise: float = 0.005
     align_noise: float = 0.0007
-    insert_patience: int | None = 4
+    insert_patience: int = 4
     approach_noise: float = 0.0
     approach_angle_noise: float = 0.0
     grasp_tilt: float = 0.0
@@ -157,9 +153,8 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.perturb_in_hole_scale must be >= 0, got {self.perturb_in_hole_scale}")
         if self.max_speedup < 1.0:
             raise ValueError(f"HeuristicConfig.max_speedup must be >= 1 (1: the conservative pace), got {self.max_speedup}")
-        if self.insert_patience is not None and self.insert_patience < 1:
-            raise ValueError(f"HeuristicConfig.insert_patience must be >= 1 step or None (the old 2 mm stroke), "
-                             f"got {self.insert_patience}")
+        if self.insert_patience < 1:
+            raise ValueError(f"HeuristicConfig.insert_patience must be >= 1 step, got {self.insert_patience}")
         if self.reach_miss_radius < MIN_MISS_RADIUS:
             raise ValueError(f"HeuristicConfig.reach_miss_radius must be >= {MIN_MISS_RADIUS} m (a miss closer "
                              f"than that passes the reach's 3 mm test), got {self.reach_miss_radius}")
@@ -308,10 +303,9 @@ class SkillFSM:
             mid = hole_pos - axis * (spec.entry_depth * 0.5)
             down = hole_pos - axis * (spec.entry_depth + 0.001)
             # Down counts as reached only past the entry depth (engagement ends the skill first), or
-            # after insert_patience steps pressing: at 2 mm (None) a tip 7 mm deep had "arrived" and
-            # backed off, which taught learners to stall a millimetre short of engaging.
-            last = (_Waypoint(down, leg_quat, grip, 0.002, True) if c.insert_patience is None
-                    else _Waypoint(down, leg_quat, grip, 0.0007, True, patience=c.insert_patience))
+            # after insert_patience steps pressing: at a 2 mm tolerance a tip 7 mm deep would count
+            # as arrived and back off, which teaches learners to stall a millimetre short of engaging.
+            last = _Waypoint(down, leg_quat, grip, 0.0007, True, patience=c.insert_patience)
             plan = [_Waypoint(hover, leg_quat, grip, 0.0015, True), _Waypoint(mid, leg_quat, grip, 0.002, True), last]
             if self.attempts > 1:  # a retry: first back the tool off along the hole axis
                 plan.insert(0, _Waypoint(tcp_pos + axis * 0.008, tcp_quat, grip, 0.003))

@@ -112,7 +112,9 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
         record = {"episode": i, **episode_metrics(rollout, max_steps=max_steps)}
         record["safety_events"] = float((rollout.get(("next", "safety")) > 0).sum())
-        record.update(tracked_tip_error(rollout, observation_key=RAW_OBSERVATION_KEY if transform else "observation"))
+        # the cell's own observation each step led to, beside the true tip of the same ("next") state
+        observed = ("next", RAW_OBSERVATION_KEY if transform else "observation")
+        record.update(tracked_tip_error(rollout, observation_key=observed))
         if keep_keys:
             record["rollout"] = rollout.select(*keep_keys).clone()
         if on_episode is not None:
@@ -134,7 +136,7 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
     from that step ``policy`` acts, announcing ``skill``, until the env reports the skill's
     termination ``beta_z`` (``skill_done``), ``budget`` policy steps, or the episode's end. The
     policy is called on every step, so a context-window policy has the expert's observations in
-    its window; a :class:`~torchrl_test.evaluation.HierarchicalPolicy` also gets the expert's
+    its window; a :class:`~torchrl_test.modules.HierarchicalPolicy` also gets the expert's
     executed actions and skills (``record_executed``) and is set to ``skill`` at the handoff.
     Where a chain of learned skills fails, this tells which link breaks, from the states the
     expert reaches.
@@ -207,7 +209,7 @@ def rollout_evaluator(policy: TensorDictModuleBase, furniture: str = "square_tab
                       state_seed: int = 1234, seed: int = 0, prefix: str = "") -> Callable[[], dict]:
     """A zero-argument callable for :class:`~torchrl_test.trainers.EvaluationHook`: rollout metrics.
 
-    Each call rolls ``policy`` (e.g. a :class:`~torchrl_test.evaluation.HierarchicalPolicy` over the
+    Each call rolls ``policy`` (e.g. a :class:`~torchrl_test.modules.HierarchicalPolicy` over the
     model being trained) out from the same ``num_episodes`` seeded initial states and returns the
     mean success, steps (failures at the cap) and return, keyed ``<prefix>success`` etc. (the hook
     logs them under ``eval/``).

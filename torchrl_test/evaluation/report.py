@@ -26,7 +26,7 @@ from torchrl_test.evaluation.metrics import aggregate
 from torchrl_test.methods import METHODS
 from torchrl_test.skills import SKILL_NAMES
 
-__all__ = ["barplot_steps_per_skill", "markdown_table1", "markdown_to_rst", "markdown_table2", "table1_rows", "table2_rows",
+__all__ = ["barplot_steps_per_skill", "markdown_table1", "markdown_table2", "table1_rows", "table2_rows",
            "tsne_embedding", "write_csv"]
 
 _METRICS = (("AR", "{:.2f}"), ("ASR", "{:.2f}"), ("AS", "{:.1f}"))
@@ -193,26 +193,3 @@ def barplot_steps_per_skill(rows: Sequence[Mapping], path: str | Path, furniture
     ax.set_title(f"Average steps per skill ({furniture.replace('_', ' ')})")
     ax.legend(fontsize=7)
     return _save_figure(fig, path)
-
-
-def markdown_to_rst(markdown: str, caption: str = "") -> str:
-    """A Markdown table (as written by :func:`markdown_table1`) as an RST ``list-table``.
-
-    Examples:
-        >>> print(markdown_to_rst("| a | b |\\n|---|---|\\n| 1 | 2 |\\n"))
-        .. list-table::
-           :header-rows: 1
-        <BLANKLINE>
-           * - a
-             - b
-           * - 1
-             - 2
-        <BLANKLINE>
-    """
-    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in markdown.strip().splitlines()
-            if not set(line.replace("|", "").strip()) <= {"-", ":"}]
-    lines = [f".. list-table:: {caption}".rstrip(), "   :header-rows: 1", ""]
-    for row in rows:
-        lines.append(f"   * - {row[0]}")
-        lines += [f"     - {c}" for c in row[1:]]
-    return "\n".join(lines) + "\n"

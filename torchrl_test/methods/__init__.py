@@ -17,16 +17,22 @@ from torchrl_test.methods.checkpoint import (
     read_checkpoint,
     write_policy_checkpoint,
 )
-from torchrl_test.methods.preprocessing import PREPROCESS_FIELDS, data_transform, env_transform
+from torchrl_test.methods.preprocessing import (
+    PREPROCESS_FIELDS,
+    check_preprocess,
+    data_transform,
+    env_transform,
+)
 from torchrl_test.methods.registry import LEARNED_METHODS, METHODS, MethodSpec, get_method
 from torchrl_test.methods.training import (
     CONFIG_SECTIONS,
+    check_config,
     target_return_of,
     train_method,
     window_buffer,
 )
 
 __all__ = ["CONFIG_SECTIONS", "LEARNED_METHODS", "METHODS", "POLICY_CHECKPOINT_FORMAT", "PREPROCESS_FIELDS",
-           "LayoutError", "MethodSpec", "check_layout", "data_transform", "env_layout", "env_transform",
-           "get_method", "load_policy", "make_policy", "read_checkpoint", "target_return_of", "train_method",
-           "window_buffer", "write_policy_checkpoint"]
+           "LayoutError", "MethodSpec", "check_config", "check_layout", "check_preprocess", "data_transform",
+           "env_layout", "env_transform", "get_method", "load_policy", "make_policy", "read_checkpoint",
+           "target_return_of", "train_method", "window_buffer", "write_policy_checkpoint"]

@@ -34,15 +34,27 @@ from torchrl_test.transforms import (
     DatasetNorm,
     HoleFrame,
     action_stats,
+    check_frame,
     ignored_entries,
     observation_stats,
     squashed_entries,
 )
 
-__all__ = ["PREPROCESS_FIELDS", "data_transform", "env_transform"]
+__all__ = ["PREPROCESS_FIELDS", "check_preprocess", "data_transform", "env_transform"]
 
 #: The fields of a ``preprocess`` configuration (``recipes/config/training.yaml``), all optional.
 PREPROCESS_FIELDS = ("frame", "modalities", "squash", "ignore", "standardize_actions")
+
+
+def check_preprocess(preprocess: Mapping) -> None:
+    """Raise a ``KeyError`` or ``ValueError`` naming the field of a bad ``preprocess`` configuration
+    (an unknown field, frame, observation field or squash scale), before any data is read."""
+    unknown = set(preprocess) - set(PREPROCESS_FIELDS)
+    if unknown:
+        raise KeyError(f"unknown preprocess fields {sorted(unknown)}; known: {list(PREPROCESS_FIELDS)}")
+    check_frame(preprocess.get("frame", "skill"))
+    squashed_entries(dict(preprocess.get("squash") or {}))
+    ignored_entries(list(preprocess.get("ignore") or ()))
 
 
 def data_transform(method: str | MethodSpec, steps: TensorDictBase, preprocess: Mapping) -> tuple[Compose, dict]:
@@ -56,9 +68,7 @@ def data_transform(method: str | MethodSpec, steps: TensorDictBase, preprocess: 
     "action_stats"}``, is what :func:`env_transform` deploys.
     """
     spec = get_method(method)
-    unknown = set(preprocess) - set(PREPROCESS_FIELDS)
-    if unknown:
-        raise KeyError(f"unknown preprocess fields {sorted(unknown)}; known: {list(PREPROCESS_FIELDS)}")
+    check_preprocess(preprocess)
     if steps.batch_dims != 1:
         raise ValueError(f"data_transform fits on flat [N] steps, got batch size {tuple(steps.batch_size)}")
     frame = spec.frame(preprocess.get("frame", "skill"))

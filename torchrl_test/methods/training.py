@@ -33,14 +33,14 @@ from torchrl.record.loggers import Logger
 
 from torchrl_test.data.samplers import window_replay_buffer
 from torchrl_test.methods.checkpoint import make_policy, write_policy_checkpoint
-from torchrl_test.methods.preprocessing import data_transform
+from torchrl_test.methods.preprocessing import check_preprocess, data_transform
 from torchrl_test.methods.registry import MethodSpec, get_method
 from torchrl_test.modules import HierarchicalPolicy
 from torchrl_test.trainers import load_checkpoint, make_offline_trainer
 from torchrl_test.trainers.distributed import DistributedContext
 from torchrl_test.transforms import HindsightRelabel
 
-__all__ = ["CONFIG_SECTIONS", "target_return_of", "train_method", "window_buffer"]
+__all__ = ["CONFIG_SECTIONS", "check_config", "target_return_of", "train_method", "window_buffer"]
 
 #: The sections of a training configuration and their defaults where one is optional.
 CONFIG_SECTIONS = {
@@ -62,6 +62,15 @@ def target_return_of(steps: TensorDictBase, quantile: float = 0.9) -> float:
     if returns.numel() == 0:
         raise ValueError("the steps hold no episode start (timestep 0)")
     return float(torch.quantile(returns.float(), quantile))
+
+
+def check_config(config: Mapping) -> dict:
+    """The sections of the training configuration ``config`` with their defaults
+    (:data:`CONFIG_SECTIONS`); a ``KeyError`` or ``ValueError`` naming the field of a bad one,
+    before any data is read or any network built (a reproduction checks it before collecting)."""
+    cfg = _sections(config)
+    check_preprocess(cfg["preprocess"])
+    return cfg
 
 
 def _sections(config: Mapping) -> dict:
@@ -130,7 +139,7 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
     spec = get_method(method)
     if not spec.learned:
         raise ValueError(f"method {spec.name!r} is not trained")
-    cfg = _sections(config)
+    cfg = check_config(config)
     ctx = ctx or DistributedContext()
     if isinstance(steps, ReplayBuffer):
         steps = steps[:]

@@ -1,7 +1,7 @@
 """The paper's learned baselines as TensorDict modules: BC+GSA and LSTM+GMM.
 
 Both read ``[..., H]`` context windows in the dataset schema (as the TEST model does), so the
-same window sampler trains them and the same :class:`~torchrl_test.evaluation.HierarchicalPolicy`
+same window sampler trains them and the same :class:`~torchrl_test.modules.HierarchicalPolicy`
 drives them in the cell. Neither reads skills: they act over the whole horizon.
 
 - :class:`GSAPolicyNet` (BC+GSA, Akrour et al. 2018): an unsupervised state abstraction (k-means
@@ -224,10 +224,10 @@ class LSTMGMMNet(TensorDictModuleBase):
         num_layers: LSTM layers (2).
         num_modes: mixture components (5).
         min_scale: lower bound of each component's standard deviation, in the units of the actions
-            it is trained on (:func:`~torchrl_test.evaluation.train_method` standardizes them).
+            it is trained on (:func:`~torchrl_test.methods.train_method` standardizes them).
             With robomimic's tiny floor the mixture's likelihood is maximized by modes collapsed
             onto the dataset's exact action values, and the mean of the most likely mode acts
-            badly: in the cell a floor of 0.001 assembles no leg, 0.1 most (docs/results.rst, v23).
+            badly: in the cell a floor of 0.001 assembles no leg, 0.1 most.
         observation_key, mask_key, gmm_key: keys.
 
     Examples:

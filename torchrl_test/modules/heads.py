@@ -87,7 +87,7 @@ class EnsembleGaussianHead(nn.Module):
             the layer that maps it to the action distribution is chosen by ``z``. A skill
             embedding alone lets the skills' data pull one output layer in different directions:
             on the cell's reach, a shared layer conditioned by a one-hot skill completed 0 of
-            10 reaches where per-skill output layers completed 6 (docs/results.rst).
+            10 reaches where per-skill output layers completed 6.
 
     ``forward(hidden, skill)`` returns ``(loc, scale, member_loc, member_scale, uncertainty)``
     with member tensors carrying the ensemble dimension before the action dimension(s).

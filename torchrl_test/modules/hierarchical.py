@@ -30,7 +30,8 @@ Examples:
     >>> model = TESTModel.from_example(synthetic_trajectories(1, seed=0)[:4], embed_dim=16,
     ...                                num_layers=1, num_heads=2, context_length=4, seed=0)
     >>> policy = HierarchicalPolicy(model.make_actor(), context_length=4, target_return=10.0)
-    >>> env = TransformedEnv(FurnitureEnv("square_table", seed=0), RewardSum(out_keys=["episode_reward"]))
+    >>> env = TransformedEnv(FurnitureEnv("square_table", seed=0),
+    ...                      RewardSum(in_keys=["reward"], out_keys=["episode_reward"]))
     >>> td = env.rollout(3, policy)
     >>> td["action"].shape, td["skill"].dtype
     (torch.Size([3, 7]), torch.int64)

@@ -1,6 +1,6 @@
 """Data-parallel training under ``torchrun``: process group, gradient averaging, rank roles.
 
-``torchrun --nproc_per_node=N -m recipes.train_test ...`` starts ``N`` processes that each call
+``torchrun --nproc_per_node=N -m recipes.train ...`` starts ``N`` processes that each call
 :func:`init_distributed` (``gloo`` on CPU, ``NCCL`` on GPU, from torchrun's ``RANK`` /
 ``WORLD_SIZE`` / ``LOCAL_RANK`` / ``MASTER_ADDR`` environment). Each rank samples its own shard of
 context windows (:class:`~torchrl_test.data.ContextWindowSampler` ``num_shards``/``shard``, its

@@ -185,6 +185,8 @@ class HoleFrame(Transform):
         return frame_tilt(vision, skill, self.world_skills)
 
     def _turn_observations(self, td: TensorDictBase, prefix: tuple, rotation: torch.Tensor) -> None:
+        if self.frame == "world":  # the identity: observations of any layout pass as they are
+            return
         inverse = _conj(rotation)
         for modality in LAYOUTS:
             key = (*prefix, modality)
@@ -202,6 +204,9 @@ class HoleFrame(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Every step of ``tensordict`` (``[N]`` steps or ``[B, H]`` windows) in its own frame:
         observations, the next observations and the action."""
+        if self.frame == "world":  # the identity
+            tensordict.set(self.frame_key, self._rotation(tensordict.get(self.observation_key), None))
+            return tensordict
         skill = tensordict.get(self.skill_key, None) if self.world_skills else None
         if tensordict.get(("next", *self.observation_key), None) is not None:
             next_rotation = self._rotation(tensordict.get(("next", *self.observation_key)), skill)

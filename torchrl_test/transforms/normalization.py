@@ -14,8 +14,8 @@ Examples:
     >>> norm = DatasetNorm({"proprio": {"loc": torch.ones(2), "scale": 2 * torch.ones(2)}},
     ...                    {"loc": torch.zeros(1), "scale": 10 * torch.ones(1)})
     >>> td = norm(TensorDict({("observation", "proprio"): torch.full((1, 2), 3.0), "action": torch.ones(1, 1)}, [1]))
-    >>> td["observation", "proprio"].tolist(), td["action"].tolist()
-    ([[1.0, 1.0]], [[0.1]])
+    >>> td["observation", "proprio"].tolist(), round(td["action"].item(), 6)
+    ([[1.0, 1.0]], 0.1)
     >>> norm.inv(td)["action"].tolist()
     [[1.0]]
 """
@@ -177,8 +177,8 @@ class DatasetNorm(Transform):
     Keyword Args:
         observation_key, action_key: the entries read.
 
-    On data (:meth:`forward`: a replay buffer's samples) it standardizes the observations and the
-    action; on an env, the observations of every reset and step, and :meth:`inv` turns the
+    On data (:meth:`forward`: a replay buffer's samples) it standardizes the observations, the
+    next observations and the action; on an env, the observations of every reset and step, and :meth:`inv` turns the
     policy's standardized action back into the env's units. The statistics are buffers: they
     travel in the transform's ``state_dict``.
     """
@@ -217,8 +217,9 @@ class DatasetNorm(Transform):
         """The action statistics (:func:`action_stats`), or None."""
         return {"loc": self._action_loc, "scale": self._action_scale} if self.standardize_actions else None
 
-    def _normalize(self, td: TensorDictBase) -> TensorDictBase:
+    def _normalize(self, td: TensorDictBase, prefix: tuple = ()) -> TensorDictBase:
         for m, key in zip(self.modalities, self.in_keys, strict=True):
+            key = (*prefix, *key)
             x = td.get(key, None)
             if x is not None:
                 x = x.float()
@@ -235,8 +236,9 @@ class DatasetNorm(Transform):
         return self._normalize(tensordict_reset)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Observations and (with action statistics) the action of data standardized."""
+        """Observations, next observations and (with action statistics) the action of data standardized."""
         self._normalize(tensordict)
+        self._normalize(tensordict, ("next",))
         action = tensordict.get(self.action_key, None) if self.standardize_actions else None
         if action is not None:
             tensordict.set(self.action_key, (action.float() - self._action_loc) / self._action_scale)

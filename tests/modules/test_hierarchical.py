@@ -1,11 +1,13 @@
-"""HierarchicalPolicy: skill switching exactly at skill_done, reward-to-go, windows, batching, the cell."""
+"""HierarchicalPolicy: skill switching exactly at skill_done, reward-to-go, windows, batching, the cell,
+the env transform it acts on."""
 
 import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_test.evaluation import SKILL_CHAIN, HierarchicalPolicy, make_eval_env
+from torchrl_test.evaluation import make_eval_env
+from torchrl_test.modules import SKILL_CHAIN, HierarchicalPolicy
 from torchrl_test.skills import Skill
 
 OBS = [("observation", "proprio")]
@@ -209,26 +211,37 @@ def test_record_executed_and_set_skill_put_another_controllers_step_into_the_win
         policy.set_skill(9)
 
 
-def test_evaluate_skill_hands_over_at_the_skills_start():
-    from torchrl_test.data.heuristics import HeuristicPolicy
-    from torchrl_test.evaluation import evaluate_skill, initial_state_list
-
-    states = initial_state_list("square_table", 3, seed=7)
-    taker = evaluate_skill(HeuristicPolicy("square_table"), Skill.REACH, "square_table", states)
-    assert all(r["handed_over"] for r in taker) and sum(r["completed"] for r in taker) >= 2
-
-    class Still(TensorDictModuleBase):  # never moves: never reaches
-        in_keys, out_keys = [], ["action"]
-
+def test_the_action_is_the_actors_own_unclamped():
+    # Actions of a standardized policy are in standard deviations: the policy leaves them as they
+    # are, the env's inverse transform turns them into the cell's units (which the cell clips).
+    class Far(ScriptedActor):
         def forward(self, td):
-            td.set("action", torch.zeros(7))
+            td = super().forward(td)
+            td.set("action", td["action"] + 2.5)
             return td
 
-    still = evaluate_skill(Still(), Skill.REACH, "square_table", states, budget=4)
-    assert not any(r["completed"] for r in still) and all(r["steps"] == 4 for r in still)
-    with pytest.raises(ValueError, match="budget"):
-        evaluate_skill(Still(), Skill.REACH, "square_table", states, budget=0)
-    # A hierarchical policy handed the first skill at the first step (before any window exists).
-    hierarchical = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=5.0, observation_keys=OBS)
-    first = evaluate_skill(hierarchical, Skill.PICK, "square_table", states[:1], budget=2)
-    assert first[0]["handed_over"] and first[0]["steps"] == 2
+    actor = Far()
+    policy = HierarchicalPolicy(actor, context_length=3, target_return=1.0, observation_keys=OBS)
+    out = policy(_step(1))
+    assert float(out["action"][0]) == pytest.approx(2.51)  # the scripted 0.01 of timestep 1, plus 2.5
+    policy(_step(2))
+    assert float(actor.seen[-1]["action"][0, -2, 0]) == pytest.approx(2.51)  # the window holds what was done
+
+
+def test_env_transform_keys_are_read_so_an_env_without_them_is_refused():
+    from torchrl.envs.transforms import Compose
+
+    from torchrl_test.transforms import DatasetNorm, HoleFrame
+
+    transform = Compose(HoleFrame("skill"), DatasetNorm({"proprio": {"loc": torch.zeros(16), "scale": torch.ones(16)}}))
+    policy = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS,
+                                env_transform=transform)
+    assert policy.env_transform is transform and policy.frame_keys == ["frame_rotation"]
+    assert "frame_rotation" in policy.in_keys
+    with pytest.raises(KeyError, match=r"no entry 'frame_rotation' \(act on TransformedEnv\(env, policy.env_transform"):
+        policy(_step(0))
+    td = _step(0)
+    td.set("frame_rotation", torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64))
+    assert int(policy(td)["skill"]) == int(Skill.PICK)
+    plain = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS)
+    assert plain.env_transform is None and plain.frame_keys == [] and "frame_rotation" not in plain.in_keys

@@ -8,10 +8,11 @@ from hydra import compose, initialize_config_dir
 
 import recipes.evaluate as evaluate_recipe
 from torchrl_test.data.synthetic import synthetic_trajectories
-from torchrl_test.evaluation import train_method
+from torchrl_test.methods import train_method
 
 CONFIG_DIR = str(pathlib.Path(__file__).resolve().parents[2] / "recipes" / "config")
-TINY = {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2}
+TRAINING = {"data": {"context_length": 4, "batch_size": 4}, "train": {"num_batches": 2},
+            "models": {"test": {"embed_dim": 16, "num_layers": 1, "num_heads": 2, "ensemble_size": 2}}}
 
 
 def config(tmp_path, *overrides):
@@ -23,8 +24,7 @@ def config(tmp_path, *overrides):
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "policy.pt"
-    return train_method("test", synthetic_trajectories(4, seed=0), path, num_batches=2, batch_size=4, context_length=4,
-                        model=TINY)
+    return train_method("test", synthetic_trajectories(4, seed=0), path, TRAINING)
 
 
 def test_recipe_tables_the_checkpoints_against_the_heuristic_and_reuses_its_files(checkpoint, tmp_path, monkeypatch):
@@ -45,6 +45,11 @@ def test_recipe_tables_the_checkpoints_against_the_heuristic_and_reuses_its_file
     assert evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]")) == rows
     with pytest.raises(AssertionError, match="ran again"):  # other noise: other episodes
         evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "vision_noise_cm=0.5"))
+    # the heuristic row runs the pace of the dataset's demonstrator: another pace, another row
+    heuristic = json.loads((out / "eval" / "heuristic__square_table.json").read_text())
+    assert heuristic["source"]["max_turn"] == pytest.approx(1.3089969)  # dataset/square_table.yaml's
+    with pytest.raises(AssertionError, match="ran again"):
+        evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "dataset.heuristic.max_turn=1.0"))
 
 
 def test_an_entry_of_several_checkpoints_is_one_ensemble_row(checkpoint, tmp_path, monkeypatch):

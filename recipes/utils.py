@@ -19,13 +19,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.transforms import Compose
 
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.data import collect_dataset, load_dataset, read_manifest
 from torchrl_test.data.heuristics import HeuristicPolicy, pace_config
-from torchrl_test.data.samplers import ContextWindowSampler
+from torchrl_test.data.samplers import every_window
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.envs.rendering import record_episode
 from torchrl_test.evaluation import RAW_OBSERVATION_KEY, evaluate_policy, make_eval_env
@@ -215,12 +214,8 @@ def skill_embeddings(policy, rollout: TensorDictBase) -> np.ndarray:
         steps.set("action", _executed_actions(policy, rollout))
     steps.set("return_to_go", suffix_sum(rollout.get(("next", "reward")).reshape(1, -1, 1)).reshape(-1, 1))
     steps.set("episode", torch.zeros(steps.shape[0], dtype=torch.long))
-    sampler = ContextWindowSampler(window=policy.context_length, traj_key="episode", without_replacement=True,
-                                   shuffle=False)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler,
-                                    batch_size=steps.shape[0] * policy.context_length)
-    buffer.extend(steps)
-    windows = policy.env_transform(buffer.sample()) if policy.env_transform is not None else buffer.sample()
+    windows = every_window(steps, policy.context_length)
+    windows = policy.env_transform(windows) if policy.env_transform is not None else windows
     with torch.no_grad():
         hidden = policy.actor(windows)["hidden"][:, -1]
     return hidden.numpy()

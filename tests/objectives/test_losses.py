@@ -4,10 +4,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 
-from torchrl_test.data import ContextWindowSampler
+from torchrl_test.data import every_window
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import STMLoss, TEPOLoss, TESTLoss
@@ -17,15 +16,8 @@ SMALL = dict(embed_dim=16, num_layers=1, num_heads=2, dropout=0.0, context_lengt
 
 
 def windows_ending_at(steps, ends, context_length):
-    """The ``[len(ends), H]`` windows the dataset's sampler draws that end at steps ``ends``
-    (within an episode, left-padded, ``"mask"`` False at padding): one epoch in storage order."""
-    sampler = ContextWindowSampler(context_length, traj_key="episode", without_replacement=True, shuffle=False)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(steps)), sampler=sampler,
-                                    batch_size=len(steps) * context_length)
-    buffer.extend(steps)
-    every = buffer.sample()
-    assert torch.equal(every["index"][:, -1].reshape(-1), torch.arange(len(steps)))  # the window ending at each step
-    return every[torch.as_tensor(ends)]
+    """The ``[len(ends), H]`` windows the dataset's sampler draws that end at steps ``ends``."""
+    return every_window(steps, context_length)[torch.as_tensor(ends)]
 
 
 @pytest.fixture(scope="module")

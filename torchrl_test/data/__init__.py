@@ -10,4 +10,9 @@ from torchrl_test.data.dataset import (  # noqa: E402, F401
     read_manifest,
 )
 from torchrl_test.data.episodes import EpisodeRunner, label_episode, task_config  # noqa: E402, F401
-from torchrl_test.data.samplers import ContextWindowSampler, as_windows, window_replay_buffer  # noqa: E402, F401
+from torchrl_test.data.samplers import (  # noqa: E402, F401
+    ContextWindowSampler,
+    as_windows,
+    every_window,
+    window_replay_buffer,
+)

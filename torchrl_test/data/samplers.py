@@ -19,7 +19,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.storages import Storage
 
-__all__ = ["ContextWindowSampler", "as_windows", "window_replay_buffer"]
+__all__ = ["ContextWindowSampler", "as_windows", "every_window", "window_replay_buffer"]
 
 
 class ContextWindowSampler(SliceSampler):
@@ -285,3 +285,26 @@ def window_replay_buffer(
                                     batch_size=batch_size * context_length)
     buffer.extend(steps)
     return buffer
+
+
+def every_window(steps: TensorDictBase, context_length: int, *, traj_key: NestedKey = "episode") -> TensorDictBase:
+    """The ``[N, context_length]`` windows ending at each of the ``N`` flat ``steps``, in storage
+    order, as :class:`ContextWindowSampler` draws them (within ``traj_key`` runs, left-padded,
+    ``"mask"`` False at padding): for reading a whole episode through a sequence model.
+
+    Examples:
+        >>> from torchrl_test.data.synthetic import synthetic_trajectories
+        >>> steps = synthetic_trajectories(1, seed=0)
+        >>> windows = every_window(steps, context_length=4)
+        >>> windows.batch_size[1], bool((windows["timestep"][:, -1] == steps["timestep"]).all())
+        (4, True)
+        >>> windows["mask"][0].tolist()
+        [False, False, False, True]
+    """
+    sampler = ContextWindowSampler(context_length, traj_key=traj_key, without_replacement=True, shuffle=False)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler,
+                                    batch_size=steps.shape[0] * context_length)
+    buffer.extend(steps)
+    windows = buffer.sample()
+    windows.del_("index")
+    return windows

@@ -42,3 +42,14 @@ def test_docstring_examples(module_name):
         runner.run(test)
     result = runner.summarize(verbose=False)
     assert result.failed == 0, f"{result.failed} docstring example(s) failed in {module_name}"
+
+
+DOCS_DIR = PACKAGE_DIR.parent / "docs"
+
+
+@pytest.mark.parametrize("page", sorted(p.name for p in DOCS_DIR.glob("*.rst") if ">>> " in p.read_text()))
+def test_docs_page_examples(page):
+    # The pages' examples are the package's documented usage: they run as written.
+    result = doctest.testfile(str(DOCS_DIR / page), module_relative=False,
+                              optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted > 0 and result.failed == 0, f"{result.failed} example(s) failed in docs/{page}"

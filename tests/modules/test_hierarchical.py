@@ -245,3 +245,112 @@ def test_env_transform_keys_are_read_so_an_env_without_them_is_refused():
     assert int(policy(td)["skill"]) == int(Skill.PICK)
     plain = HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS)
     assert plain.env_transform is None and plain.frame_keys == [] and "frame_rotation" not in plain.in_keys
+
+
+# -- issue 34: off the cell (optional skill_done, an action spec, the inference wrapper) --------
+
+from torchrl.data import Bounded, Composite, Unbounded  # noqa: E402
+from torchrl.envs import EnvBase, TransformedEnv  # noqa: E402
+from torchrl.envs.transforms import Compose, RewardSum, StepCounter  # noqa: E402
+from torchrl.envs.utils import check_env_specs  # noqa: E402
+
+from torchrl_test.modules import TESTInferenceWrapper, TESTModel  # noqa: E402
+
+
+class PointMass(EnvBase):
+    """A 2-D point pushed by its action towards the origin: ``("observation", "position")``, no
+    ``skill_done``, no ``timestep``, a 2-dim action (nothing of the furniture cell)."""
+
+    def __init__(self, max_steps=6):
+        super().__init__(batch_size=[])
+        self.max_steps = max_steps
+        self.observation_spec = Composite(observation=Composite(position=Unbounded(shape=(2,))))
+        self.action_spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        self.reward_spec = Unbounded(shape=(1,))
+
+    def _reset(self, td):
+        self._t = 0
+        return TensorDict({("observation", "position"): torch.ones(2)}, batch_size=[])
+
+    def _step(self, td):
+        self._t += 1
+        position = td["observation", "position"] + 0.1 * td["action"]
+        return TensorDict({("observation", "position"): position, "reward": -position.norm().reshape(1),
+                           "done": torch.tensor([self._t >= self.max_steps]),
+                           "terminated": torch.tensor([self._t >= self.max_steps])}, batch_size=[])
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def _point_mass_example(h=4):
+    return TensorDict({("observation", "position"): torch.randn(2, h, 2), "action": torch.zeros(2, h, 2),
+                       "return_to_go": torch.zeros(2, h, 1), "skill": torch.zeros(2, h, dtype=torch.long),
+                       "timestep": torch.arange(h).expand(2, h)}, batch_size=[2, h])
+
+
+def _point_mass_env():
+    return TransformedEnv(PointMass(), Compose(StepCounter(), RewardSum(in_keys=["reward"], out_keys=["episode_reward"])))
+
+
+def test_inference_wrapper_drives_a_non_furniture_env():
+    env = _point_mass_env()
+    check_env_specs(env)
+    model = TESTModel.from_example(_point_mass_example(), embed_dim=16, num_layers=1, num_heads=2,
+                                   context_length=4, ensemble_size=2, seed=0)
+    assert model.encoder.modalities == ("position",)
+    actor = model.make_actor(spec=env.action_spec)
+    assert actor.spec["action"] == env.action_spec
+    policy = TESTInferenceWrapper(actor, target_return=0.0)
+    assert policy.context_length == 4 and policy.action_dim == 2 and policy.skill_done_key is None
+    td = env.rollout(9, policy, break_when_any_done=False)  # 6-step episodes: one reset inside
+    assert td["action"].shape == (9, 2) and (td["skill"] == 0).all()
+    windows = policy._window
+    # the window holds the context of the episode's last steps (left-padded after the reset at
+    # rollout step 6), like TorchRL's DecisionTransformerInferenceWrapper
+    assert td["step_count"][-3:, 0].tolist() == [0, 1, 2]
+    assert windows.batch_size == (1, 4) and windows["mask"][0].tolist() == [False, True, True, True]
+    assert windows["timestep"][0, 1:].tolist() == [0, 1, 2]
+    torch.testing.assert_close(windows["observation", "position"][0, -1], td["observation", "position"][-1])
+    torch.testing.assert_close(windows["action"][0, 1:], td["action"][-3:])
+    assert (windows["return_to_go"] >= 0).all()
+
+
+def test_skill_done_is_optional_and_the_stm_can_switch_alone():
+    actor = ScriptedActor(next_skill=3)
+    policy = HierarchicalPolicy(actor, context_length=3, target_return=1.0, observation_keys=OBS)
+    assert "skill_done" not in policy.in_keys
+    for t in range(3):
+        out = policy(_step(t).exclude("skill_done"))  # no entry: never switches
+        assert int(out["skill"]) == int(Skill.PICK)
+    stm = HierarchicalPolicy(ScriptedActor(next_skill=3), context_length=3, target_return=1.0,
+                             observation_keys=OBS, skill_done_key=None, stm_switching=True)
+    assert int(stm(_step(0))["skill"]) == int(Skill.PICK)  # never at a reset
+    assert int(stm(_step(1))["skill"]) == 3  # the STM's most likely skill differs: switch
+    with pytest.raises(ValueError, match="stm_switching"):
+        HierarchicalPolicy(ScriptedActor(), context_length=3, target_return=1.0, observation_keys=OBS,
+                           skill_source="chain", stm_switching=True)
+
+
+def test_action_size_comes_from_the_spec_not_the_cell():
+    model = TESTModel.from_example(_point_mass_example(), embed_dim=16, num_layers=1, num_heads=2,
+                                   context_length=4, ensemble_size=2, seed=0)
+    step = TensorDict({("observation", "position"): torch.zeros(2), "timestep": torch.zeros((), dtype=torch.long),
+                       "episode_reward": torch.zeros(1)}, batch_size=[])
+    for kwargs in ({"action_spec": Bounded(-1, 1, (2,))}, {"spec": Bounded(-1, 1, (2,))}, {"action_dim": 2}, {}):
+        policy = HierarchicalPolicy(model.make_actor(), context_length=4, target_return=1.0, **kwargs)
+        assert policy(step.clone())["action"].shape == (2,)  # {}: the model's own action_dim
+        assert policy._window["action"].shape == (1, 4, 2)
+
+    class Anonymous(TensorDictModuleBase):  # reads the action token, says nothing of its size
+        in_keys, out_keys = [("observation", "position"), "action"], ["action"]
+
+        def forward(self, td):
+            td.set("action", td["action"] * 0)
+            return td
+
+    policy = HierarchicalPolicy(Anonymous(), context_length=4, target_return=1.0)
+    with pytest.raises(ValueError, match="action size is unknown"):
+        policy(step.clone())
+    assert HierarchicalPolicy(Anonymous(), context_length=4, target_return=1.0,
+                              action_spec=Bounded(-1, 1, (3,)))(step.clone())["action"].shape == (3,)

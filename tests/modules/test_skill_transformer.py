@@ -305,3 +305,73 @@ def test_reading_out_some_rows_equals_the_full_output():
     for mask in (None, valid):
         full = net(x, mask)
         torch.testing.assert_close(net(x, mask, rows), full[:, rows], rtol=1e-5, atol=1e-6)
+
+
+# -- issue 34: foreign observation layouts, make_actor(spec=), no graph break under compile ------
+
+from tensordict import TensorDict  # noqa: E402
+from torchrl.data import Bounded  # noqa: E402
+
+
+def _foreign(observations, h=4, action_dim=3):
+    return TensorDict({**observations, "action": torch.zeros(2, h, action_dim), "return_to_go": torch.zeros(2, h, 1),
+                       "skill": torch.zeros(2, h, dtype=torch.long), "timestep": torch.arange(h).expand(2, h)},
+                      batch_size=[2, h])
+
+
+FOREIGN = dict(embed_dim=16, num_layers=1, num_heads=2, dropout=0.0, context_length=4, ensemble_size=2, seed=0)
+
+
+@pytest.mark.parametrize("layout,kwargs,modalities,keys", [
+    ({("observation", "position"): (5,)}, {}, ("position",), [("observation", "position")]),
+    ({("observation", "position"): (5,), ("observation", "velocity"): (2,)}, {}, ("position", "velocity"),
+     [("observation", "position"), ("observation", "velocity")]),
+    ({"observation": (5,)}, {}, ("observation",), ["observation"]),
+    ({"obs": (5,)}, {"observation_key": "obs"}, ("obs",), ["obs"]),
+    ({"obs": (5,), "goal_pos": (3,)}, {"modalities": ["o", "g"], "modality_keys": {"o": "obs", "g": "goal_pos"}},
+     ("o", "g"), ["obs", "goal_pos"]),
+])
+def test_from_example_reads_foreign_observations(layout, kwargs, modalities, keys):
+    td = _foreign({k: torch.randn(2, 4, *s) for k, s in layout.items()})
+    model = TESTModel.from_example(td, **kwargs, **FOREIGN)
+    assert model.encoder.modalities == modalities
+    assert list(model.encoder.modality_keys.values()) == keys
+    # the model reads the observation: changing it changes the action
+    changed = td.clone()
+    changed.set(keys[0], changed.get(keys[0]) + 1.0)
+    assert not torch.allclose(model(td.copy())["loc"], model(changed)["loc"])
+
+
+def test_from_example_refuses_what_it_cannot_read():
+    td = _foreign({"obs": torch.randn(2, 4, 5)})
+    with pytest.raises(ValueError, match=r"cannot infer the observation modalities.*'obs'.*modality_keys"):
+        TESTModel.from_example(td, **FOREIGN)
+
+
+def test_make_actor_takes_a_spec():
+    td = _foreign({("observation", "position"): torch.randn(2, 4, 5)})
+    model = TESTModel.from_example(td, **FOREIGN)
+    spec = Bounded(-2 * torch.ones(3), 2 * torch.ones(3), (3,))
+    actor = model.make_actor("tanh_normal", spec=spec)
+    assert actor.spec["action"] == spec
+    dist = actor.get_dist(td.copy())
+    assert float(dist.low.min()) == -2.0 and float(dist.high.max()) == 2.0
+    with pytest.raises(ValueError, match="action_dim"):
+        model.make_actor(spec=Bounded(-1, 1, (4,)))
+
+
+def test_input_checks_are_eager_only_and_compile_has_no_graph_break(batch):
+    model = TESTModel.from_example(batch, **SMALL).eval()
+    bad = batch.copy()
+    bad["skill"] = bad["skill"].clone()
+    bad["skill"][0, -1] = 99
+    with pytest.raises(ValueError, match="outside"):
+        model(bad.copy())
+    model.encoder.check_inputs = False  # the eager check can be switched off
+    with pytest.raises(IndexError):
+        model(bad.copy())
+    model.encoder.check_inputs = True
+    torch._dynamo.reset()
+    explanation = torch._dynamo.explain(model)(batch.copy())
+    assert explanation.graph_break_count == 0, [str(b.reason) for b in explanation.break_reasons]
+    assert explanation.graph_count == 1

@@ -66,19 +66,22 @@ def test_every_key_is_remappable(kind, batch):
         if field == "skill_logits":
             continue  # an output of the network, remapped on the network side
         new = f"renamed_{field}"
+        if field == "mask":
+            assert key == "auto"  # TorchRL's default: "mask", else ("collector", "mask"), else none
+            key = "mask"
         renamed.set(new, renamed.get(key))
         if field not in ("action", "mask"):  # the model itself also reads these: keep both copies
             del renamed[key]
         remap[field] = new
     loss.set_keys(**remap)
-    assert loss.loss_mask_key == "renamed_mask"
+    assert loss.loss_mask_key == "renamed_mask" == loss.tensor_keys.mask
     out = loss(renamed)
     for key, value in losses(reference).items():
         torch.testing.assert_close(out[key], value)
     renamed["renamed_mask"] = torch.ones_like(renamed["renamed_mask"])  # the renamed mask is the one read
     assert not torch.allclose(loss(renamed)["loss_nll" if kind != "stm" else "loss_stm"], out["loss_nll" if kind != "stm" else "loss_stm"])
     loss.set_keys(mask=None)
-    assert loss.tensor_keys.mask == "mask"
+    assert loss.tensor_keys.mask == "auto"
 
 
 def test_remapped_network_output_key(batch):
@@ -261,8 +264,14 @@ def test_bad_inputs_name_the_key(batch):
     with pytest.raises(KeyError, match="next_skill"):
         loss(batch.exclude("next_skill"))
     bad = batch.clone()
-    bad["next_skill"][0, 0] = 7
+    bad["next_skill"][0, 0] = 7  # at a padded step: junk there is ignored
+    assert batch["mask"][-1, -1] and not batch["mask"][0, 0]
+    assert torch.isfinite(loss(bad)["loss_stm"])
+    bad["next_skill"][-1, -1] = 7  # at a real step: refused
     with pytest.raises(ValueError, match="skill targets"):
+        loss(bad)
+    loss.check_inputs = False  # the eager-mode check can be switched off (it is under torch.compile)
+    with pytest.raises(IndexError):
         loss(bad)
     with pytest.raises(ValueError, match="reduction"):
         make("stm", batch, reduction="max")
@@ -311,7 +320,8 @@ LEARNED = {"learn_lambda": True, "lambda_init": 0.1}
 def test_out_keys_describe_the_output(kind, batch, extra):
     loss = make(kind, batch, **extra)
     assert set(loss(batch).keys()) == set(loss.out_keys)
-    assert set(loss.in_keys) >= {loss.tensor_keys.mask}
+    assert "mask" not in loss.in_keys and "auto" not in loss.in_keys  # optional: not a required entry
+    assert set(loss(batch.select(*loss.in_keys)).keys()) == set(loss.out_keys)
 
 
 def _diag_actor(linear, scale):
@@ -347,3 +357,69 @@ def test_beta_nll_needs_a_diagonal_gaussian(batch):
         loss(batch)
     out = make("test", batch, beta=0.5)(batch)  # the TEST ensemble is diagonal by default
     assert torch.isfinite(out["loss_nll"]) and out["loss_nll"].requires_grad
+
+
+# -- issue 34: TanhNormal beta-NLL, "auto" target entropy from the actor's spec ----------------
+
+from torchrl.data import Bounded  # noqa: E402
+from torchrl.modules import TanhNormal  # noqa: E402
+
+from torchrl_test.objectives.tepo import action_terms  # noqa: E402
+
+
+def _mlp_actor(distribution_class=IndependentNormal, spec=None, action_dim=2, **distribution_kwargs):
+    net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 2 * action_dim), NormalParamExtractor()),
+                           in_keys=["obs"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=distribution_class, spec=spec,
+                              distribution_kwargs=distribution_kwargs or None)
+
+
+@pytest.mark.parametrize("low,high", [(-1.0, 1.0), (-2.0, 3.0)])
+def test_beta_nll_supports_tanh_normal(low, high):
+    torch.manual_seed(0)
+    loc, scale = torch.randn(4, 5, 2), torch.rand(4, 5, 2) + 0.2
+    dist = TanhNormal(loc, scale, low=low, high=high)
+    action = dist.sample()
+    # beta -> 0: the per-dimension terms sum to the distribution's own log-likelihood
+    log_prob, _ = action_terms(dist, action, batch_dims=2, beta=1e-12)
+    torch.testing.assert_close(log_prob, dist.log_prob(action), rtol=1e-4, atol=1e-4)
+    # beta = 1: weighted by the detached pre-tanh variance
+    weighted, _ = action_terms(dist, action, batch_dims=2, beta=1.0)
+    pre_tanh = torch.atanh(((action - (high + low) / 2) / ((high - low) / 2)).clamp(-1 + 1e-6, 1 - 1e-6))
+    expected = (scale.pow(2) * (torch.distributions.Normal(loc, scale).log_prob(pre_tanh)
+                                - torch.log((high - low) / 2 * (1 - torch.tanh(pre_tanh) ** 2)))).sum(-1)
+    torch.testing.assert_close(weighted, expected, rtol=1e-3, atol=1e-3)
+    # inside the loss, on an MLP actor with a bounded spec
+    td = TensorDict(obs=torch.randn(4, 5, 3), action=action.clamp(low + 1e-3, high - 1e-3), batch_size=[4, 5])
+    spec = Bounded(low * torch.ones(2), high * torch.ones(2), (2,))
+    actor = _mlp_actor(TanhNormal, spec, low=low, high=high)
+    out = TEPOLoss(actor, beta=0.5)(td)
+    assert torch.isfinite(out["loss_nll"]) and out["loss_nll"].requires_grad
+
+
+@pytest.mark.parametrize("action_dim", [1, 2, 4])
+def test_target_entropy_auto_from_the_actor_spec(action_dim):
+    """TorchRL's losses: target_entropy='auto' is -prod(action shape), from the actor's spec at construction."""
+    spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
+    loss_fn = TEPOLoss(_mlp_actor(spec=spec, action_dim=action_dim), learn_lambda=True, lambda_init=0.1)
+    assert loss_fn.target_entropy.item() == -action_dim  # before any batch
+    td = TensorDict(obs=torch.randn(2, 3, 3), action=torch.zeros(2, 3, action_dim), batch_size=[2, 3])
+    loss_fn(td)
+    assert loss_fn.target_entropy.item() == -action_dim
+    assert TEPOLoss(_mlp_actor(spec=spec, action_dim=action_dim), learn_lambda=True, lambda_init=0.1,
+                    target_entropy=-0.5).target_entropy.item() == -0.5
+    no_spec = TEPOLoss(_mlp_actor(action_dim=action_dim), learn_lambda=True, lambda_init=0.1)
+    assert no_spec.target_entropy.item() == 0.0  # no spec: resolved from the first batch
+    no_spec(td)
+    assert no_spec.target_entropy.item() == -action_dim
+
+
+def test_target_entropy_auto_follows_the_actors_sampled_key():
+    net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 6), NormalParamExtractor()),
+                           in_keys=["obs"], out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(net, in_keys=["loc", "scale"], out_keys=["act"], distribution_class=TanhNormal,
+                               spec=Bounded(-torch.ones(3), torch.ones(3), (3,)))
+    loss_fn = TEPOLoss(actor, learn_lambda=True, lambda_init=0.1)
+    assert loss_fn.target_entropy.item() == -3.0
+    loss_fn.set_keys(action="act")
+    assert loss_fn.target_entropy.item() == -3.0

@@ -194,5 +194,6 @@ def make_policy(method: str, actor: nn.Module, preprocessing: Mapping, *, contex
     if not math.isfinite(target_return):
         raise ValueError(f"target return {target_return} is not finite")
     return HierarchicalPolicy(actor, context_length=context_length, target_return=float(target_return),
+                              action_dim=ACTION_DIM,
                               observation_keys=[("observation", m) for m in modalities], record_keys=record_keys,
                               env_transform=env_transform(preprocessing), **get_method(method).policy_kwargs)

@@ -14,7 +14,12 @@
 from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet
 from torchrl_test.modules.ensemble import ActorEnsemble
 from torchrl_test.modules.heads import EnsembleGaussianHead, SkillTransitionHead
-from torchrl_test.modules.hierarchical import SKILL_CHAIN, SKILL_SOURCES, HierarchicalPolicy
+from torchrl_test.modules.hierarchical import (
+    SKILL_CHAIN,
+    SKILL_SOURCES,
+    HierarchicalPolicy,
+    TESTInferenceWrapper,
+)
 from torchrl_test.modules.skill_transformer import (
     DEFAULT_MODALITIES,
     DISTRIBUTIONS,
@@ -33,6 +38,7 @@ __all__ = [
     "ActorEnsemble",
     "GSAPolicyNet",
     "HierarchicalPolicy",
+    "TESTInferenceWrapper",
     "LSTMGMMNet",
     "SKILL_CHAIN",
     "SKILL_SOURCES",

@@ -44,12 +44,12 @@ from collections.abc import Sequence
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
-from torchrl_test.envs.observations import ACTION_DIM
 from torchrl_test.skills import NUM_SKILLS, Skill
 
-__all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES"]
+__all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES", "TESTInferenceWrapper"]
 
 #: The canonical skill order of the one-leg assembly (screw and adjust alternate until threaded).
 SKILL_CHAIN = {Skill.PICK: Skill.REACH, Skill.REACH: Skill.INSERT, Skill.INSERT: Skill.SCREW,
@@ -79,13 +79,30 @@ class HierarchicalPolicy(TensorDictModuleBase):
         initial_skill: ``z_0``.
         action_key, skill_key, skill_logits_key, return_to_go_key, timestep_key, mask_key: keys
             of the window and of the env (``skill_key`` is written to the env).
-        skill_done_key, reward_sum_key: env entries read.
+        skill_done_key: the env's skill-termination flag (``beta_z``). Optional: ``None`` (or an
+            input without the entry) means no env-signalled switching.
+        stm_switching: also switch, without any env signal, whenever the STM's most likely skill
+            differs from the current one (``skill_source="stm"`` only; off for the cell, whose
+            skills end at ``skill_done``).
+        reward_sum_key: the running episode reward (a :class:`~torchrl.envs.transforms.RewardSum`).
+        step_count_key: the env entry holding the step index (default ``timestep_key``; TorchRL's
+            :class:`~torchrl.envs.transforms.StepCounter` writes ``"step_count"``), written to
+            the window's ``timestep_key``.
+        action_spec: the env's action spec (or ``spec``, as TorchRL's actors name it), giving
+            the window's action size; ``action_dim``: the size itself. Neither given: the actor's
+            own ``spec``, else an ``action_dim`` attribute of the network it wraps (the TEST model,
+            the baselines), else the input's ``action_key`` entry; none of these is refused.
         record_keys: actor outputs whose last window position is copied to the output at each
             step (e.g. ``"hidden"``, the embedding of the current skill token, for the t-SNE).
         env_transform: the transforms of the env this policy acts on (the frame and the
             standardization its actor was trained with), or None: the env as it is. Its output
             keys that the policy needs (a :class:`~torchrl_test.transforms.HoleFrame`'s
             ``frame_key``) are among :attr:`in_keys`, so an env without them is refused.
+
+    The window holds the actions as the actor emitted them, in the actor's space (with an
+    ``env_transform``: the hole's frame, standardized); the env clips what it executes to its
+    bounds, the window keeps the unclipped action, as the training data hold the demonstrator's
+    planned ones.
 
     Reset: a row whose ``timestep`` is 0 starts a new episode (its window is cleared). The
     policy keeps one window per row; a batch of another size restarts every row.
@@ -97,8 +114,10 @@ class HierarchicalPolicy(TensorDictModuleBase):
                  action_key: NestedKey = "action", skill_key: NestedKey = "skill",
                  skill_logits_key: NestedKey = "skill_logits", return_to_go_key: NestedKey = "return_to_go",
                  timestep_key: NestedKey = "timestep", mask_key: NestedKey = "mask",
-                 skill_done_key: NestedKey = "skill_done", reward_sum_key: NestedKey = "episode_reward",
-                 record_keys: Sequence[NestedKey] = (), env_transform: Transform | None = None) -> None:
+                 skill_done_key: NestedKey | None = "skill_done", reward_sum_key: NestedKey = "episode_reward",
+                 record_keys: Sequence[NestedKey] = (), env_transform: Transform | None = None,
+                 action_spec=None, spec=None, action_dim: int | None = None, stm_switching: bool = False,
+                 step_count_key: NestedKey | None = None) -> None:
         super().__init__()
         if skill_source not in SKILL_SOURCES:
             raise ValueError(f"skill_source must be one of {SKILL_SOURCES}, got {skill_source!r}")
@@ -106,9 +125,17 @@ class HierarchicalPolicy(TensorDictModuleBase):
             raise ValueError(f"context_length must be >= 1, got {context_length}")
         if not 0 <= int(initial_skill) < NUM_SKILLS:
             raise ValueError(f"initial_skill must lie in [0, {NUM_SKILLS}), got {initial_skill}")
+        if action_spec is not None and spec is not None:
+            raise ValueError("pass action_spec or spec, not both")
+        if stm_switching and skill_source != "stm":
+            raise ValueError("stm_switching needs skill_source='stm'")
         self.actor = actor
         if observation_keys is None:
-            observation_keys = [k for k in actor.in_keys if isinstance(k, tuple) and k[0] == "observation"]
+            encoder = _encoder_of(actor)
+            if encoder is not None:
+                observation_keys = list(encoder.modality_keys.values())
+            else:
+                observation_keys = [k for k in actor.in_keys if isinstance(k, tuple) and k[0] == "observation"]
             if not observation_keys:
                 raise ValueError("pass observation_keys: the actor reads no ('observation', ...) entry")
         self.observation_keys = [k if isinstance(k, tuple) else (k,) for k in observation_keys]
@@ -120,9 +147,14 @@ class HierarchicalPolicy(TensorDictModuleBase):
         self.action_key, self.skill_key, self.skill_logits_key = action_key, skill_key, skill_logits_key
         self.return_to_go_key, self.timestep_key, self.mask_key = return_to_go_key, timestep_key, mask_key
         self.skill_done_key, self.reward_sum_key = skill_done_key, reward_sum_key
+        self.stm_switching = bool(stm_switching)
+        self.action_spec = action_spec if action_spec is not None else spec
+        self.action_dim = _action_dim_of(self.action_spec, action_dim, actor, action_key)
         self.env_transform = env_transform
         self.frame_keys = [t.frame_key for t in _transforms(env_transform) if hasattr(t, "frame_key")]
-        self.in_keys = [*self.observation_keys, timestep_key, skill_done_key, reward_sum_key, *self.frame_keys]
+        # skill_done is optional (an input without it: no env-signalled switching): not an in_key
+        self.step_count_key = timestep_key if step_count_key is None else step_count_key
+        self.in_keys = [*self.observation_keys, self.step_count_key, reward_sum_key, *self.frame_keys]
         self.record_keys = list(record_keys)
         self.out_keys = [action_key, skill_key, return_to_go_key, *self.record_keys]
         chain = torch.arange(NUM_SKILLS)
@@ -187,22 +219,43 @@ class HierarchicalPolicy(TensorDictModuleBase):
         window = TensorDict(fields, batch_size=[batch, h])
         window.set(self.return_to_go_key, torch.zeros(batch, h, 1))
         window.set(self.skill_key, torch.zeros(batch, h, dtype=torch.long))
-        window.set(self.action_key, torch.zeros(batch, h, self._action_dim(td)))
         window.set(self.timestep_key, torch.zeros(batch, h, dtype=torch.long))
         window.set(self.mask_key, torch.zeros(batch, h, dtype=torch.bool))
+        window.set(self.action_key, torch.zeros(batch, h, self._action_dim(td, window)))
         self._window = window
         self._skill = torch.full((batch,), self.initial_skill, dtype=torch.long)
         self._rtg = torch.full((batch,), self.target_return)
         self._reward_sum = torch.zeros(batch)
 
-    def _action_dim(self, td: TensorDictBase) -> int:
+    def _action_dim(self, td: TensorDictBase, window: TensorDictBase) -> int:
+        if self.action_dim is not None:
+            return self.action_dim
         action = td.get(self.action_key, None)
-        return action.shape[-1] if action is not None else ACTION_DIM
+        if action is not None:
+            return action.shape[-1]
+        # Last resort: an actor that does not read the action token says its size by acting once.
+        error = None
+        try:
+            action = self._act(window).get(self.action_key, None)
+        except (KeyError, RuntimeError, ValueError) as err:
+            error = err
+        if action is None:
+            raise ValueError(
+                "HierarchicalPolicy: the action size is unknown: pass action_spec=env.action_spec (or "
+                "action_dim=...), or give the actor a spec (TESTModel.make_actor(spec=...))"
+            ) from error
+        return action.shape[-1]
 
     # -- acting --------------------------------------------------------------------------
     def _act(self, window: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
             return self.actor(window.copy())
+
+    def _stm_logits(self, out: TensorDictBase) -> torch.Tensor:
+        logits = out.get(self.skill_logits_key, None)
+        if logits is None:
+            raise KeyError(f"HierarchicalPolicy(skill_source='stm'): the actor wrote no {self.skill_logits_key!r}")
+        return logits
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         unbatched = tensordict.batch_dims == 0
@@ -210,8 +263,10 @@ class HierarchicalPolicy(TensorDictModuleBase):
         if td.batch_dims != 1:
             raise ValueError(f"HierarchicalPolicy expects an unbatched or [B] input, got {tuple(tensordict.batch_size)}")
         batch = td.shape[0]
-        timestep = self._read(td, self.timestep_key).reshape(batch).long()
-        skill_done = self._read(td, self.skill_done_key).reshape(batch).bool()
+        timestep = self._read(td, self.step_count_key).reshape(batch).long()
+        skill_done = td.get(self.skill_done_key, None) if self.skill_done_key is not None else None
+        skill_done = (torch.zeros(batch, dtype=torch.bool) if skill_done is None
+                      else skill_done.reshape(batch).bool())
         reward_sum = self._read(td, self.reward_sum_key).reshape(batch).float()
         for key in self.frame_keys:  # the env applies this policy's transforms
             self._read(td, key)
@@ -238,15 +293,19 @@ class HierarchicalPolicy(TensorDictModuleBase):
         window.get(self.skill_key)[:, -1] = token
         out = self._act(window)
         switch = skill_done & ~fresh
+        if self.stm_switching:  # the STM alone decides: its most likely skill, when another one
+            predicted = self._stm_logits(out)[:, -1].argmax(-1)
+            stm_switch = (predicted != skill) & ~fresh
+            switch = switch | stm_switch
         if switch.any():
             if self.skill_source == "stm":
-                logits = out.get(self.skill_logits_key, None)
-                if logits is None:
-                    raise KeyError(f"HierarchicalPolicy(skill_source='stm'): the actor wrote no {self.skill_logits_key!r}")
+                logits = self._stm_logits(out)
                 # The skill that just terminated is not re-entered: its termination holds where it
                 # stopped. The data's only self-"transitions" are the final segments' labels
                 # (no next skill), which an STM reproduces near the end of the thread.
                 proposed = logits[:, -1].scatter(-1, skill[:, None], float("-inf")).argmax(-1)
+                if self.stm_switching:
+                    proposed = torch.where(stm_switch, predicted, proposed)
             else:
                 proposed = self._chain[skill]
             skill = torch.where(switch, proposed, skill)
@@ -266,6 +325,93 @@ class HierarchicalPolicy(TensorDictModuleBase):
             result = result.squeeze(0)
         tensordict.update(result)
         return tensordict
+
+
+class TESTInferenceWrapper(HierarchicalPolicy):
+    """The context-keeping inference wrapper of a TEST actor on any TorchRL env.
+
+    TorchRL's :class:`~torchrl.modules.DecisionTransformerInferenceWrapper` for the skill
+    transformer: a plain actor from :meth:`TESTModel.make_actor
+    <torchrl_test.modules.TESTModel.make_actor>` reads ``[B, H]`` windows, an env step is
+    unbatched (or ``[B]``); this wrapper keeps each env's window of the last ``H`` steps
+    (left-padded, masked), conditions it on the reward-to-go ``R_i = max(R_{i-1} - r_i, 0)`` and
+    writes the last position's action, so ``env.rollout(n, wrapper)`` works on any env. It is
+    :class:`HierarchicalPolicy` with defaults that need nothing of the furniture cell:
+
+    - the observation entries are the model's ``modality_keys``;
+    - the step counter is TorchRL's :class:`~torchrl.envs.transforms.StepCounter`
+      (``"step_count"``), the running reward its :class:`~torchrl.envs.transforms.RewardSum`
+      (``"episode_reward"``): wrap the env with both;
+    - the action size comes from ``spec`` (``env.action_spec``) or the actor's spec;
+    - no ``skill_done``: the skill stays ``initial_skill`` unless ``stm_switching=True`` lets
+      the STM switch it.
+
+    Args:
+        actor: a window actor (``TESTModel.make_actor()``, or any module reading ``[B, H]``
+            windows and writing ``action_key``).
+
+    Keyword Args:
+        target_return: ``R_0``.
+        context_length: ``H`` (default: the wrapped model's ``context_length``).
+        spec: the env's action spec (optional when the actor has one).
+        initial_skill: the skill token the window carries (default 0).
+        step_count_key: the env's step index (default ``"step_count"``, TorchRL's StepCounter).
+        **kwargs: as :class:`HierarchicalPolicy` (``observation_keys``, ``reward_sum_key``,
+            ``skill_done_key``, ``stm_switching``, ...).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_test.modules import TESTModel
+        >>> example = TensorDict({"obs": torch.zeros(1, 4, 3), "action": torch.zeros(1, 4, 2),
+        ...     "return_to_go": torch.zeros(1, 4, 1), "skill": torch.zeros(1, 4, dtype=torch.long),
+        ...     "timestep": torch.zeros(1, 4, dtype=torch.long)}, batch_size=[1, 4])
+        >>> model = TESTModel.from_example(example, observation_key="obs", embed_dim=16, num_layers=1,
+        ...                                num_heads=2, context_length=4, seed=0)
+        >>> policy = TESTInferenceWrapper(model.make_actor(), target_return=1.0)
+        >>> step = TensorDict({"obs": torch.zeros(3), "step_count": torch.zeros(1, dtype=torch.long),
+        ...                    "episode_reward": torch.zeros(1)}, batch_size=[])
+        >>> policy(step)["action"].shape
+        torch.Size([2])
+    """
+
+    def __init__(self, actor: TensorDictModuleBase, *, target_return: float, context_length: int | None = None,
+                 spec=None, initial_skill: int = 0, step_count_key: NestedKey = "step_count",
+                 skill_done_key: NestedKey | None = None, **kwargs) -> None:
+        if context_length is None:
+            encoder = _encoder_of(actor)
+            if encoder is None:
+                raise ValueError("pass context_length: the actor wraps no SkillTransformer")
+            context_length = encoder.context_length
+        super().__init__(actor, context_length=context_length, target_return=target_return, spec=spec,
+                         initial_skill=initial_skill, step_count_key=step_count_key, skill_done_key=skill_done_key,
+                         **kwargs)
+
+
+def _encoder_of(actor: TensorDictModuleBase):
+    """The :class:`~torchrl_test.modules.SkillTransformer` inside ``actor``, or None."""
+    from torchrl_test.modules.skill_transformer import SkillTransformer
+
+    return next((m for m in actor.modules() if isinstance(m, SkillTransformer)), None)
+
+
+def _action_dim_of(spec, action_dim: int | None, actor: TensorDictModuleBase, action_key: NestedKey) -> int | None:
+    """The window's action size: ``action_dim``, else ``spec``'s, else the actor's spec, else an
+    ``action_dim`` attribute of a module in the actor; None if none says."""
+    if action_dim is not None:
+        return int(action_dim)
+    for candidate in (spec, getattr(actor, "spec", None)):
+        if candidate is None:
+            continue
+        if isinstance(candidate, Composite):
+            candidate = candidate.get(action_key, None) if action_key in candidate.keys(True, True) else None
+        if candidate is not None and candidate.shape is not None and len(candidate.shape):
+            return int(candidate.shape[-1])
+    for module in actor.modules():
+        value = getattr(module, "action_dim", None)
+        if isinstance(value, int) and not isinstance(value, bool) and value > 0:
+            return value
+    return None
 
 
 def _transforms(transform: Transform | None) -> list[Transform]:

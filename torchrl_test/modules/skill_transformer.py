@@ -27,7 +27,7 @@ import contextlib
 from collections.abc import Iterable, Mapping, Sequence
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDictBase, is_tensor_collection
 from tensordict.nn import (
     InteractionType,
     TensorDictModuleBase,
@@ -35,6 +35,7 @@ from tensordict.nn import (
 )
 from torch import nn
 from torch.distributions import MultivariateNormal
+from torchrl.data import Bounded, Composite
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal
 
 from torchrl_test.modules.heads import EnsembleGaussianHead, SkillTransitionHead
@@ -56,21 +57,52 @@ EMBEDDING_INIT_STD = 0.02
 
 def observation_shapes(example: TensorDictBase, modalities: Sequence[str] | None = None,
                        observation_key: NestedKey = "observation", *,
-                       candidates: Sequence[str] = DEFAULT_MODALITIES) -> dict[str, tuple[int, ...]]:
+                       candidates: Sequence[str] = DEFAULT_MODALITIES,
+                       modality_keys: Mapping[str, NestedKey] | None = None) -> dict[str, tuple[int, ...]]:
     """Per-step feature shape of each modality in ``example`` (batch dims stripped).
 
-    Without ``modalities``, those of ``candidates`` present under ``observation_key``.
+    Without ``modalities``: the keys of ``modality_keys`` if given, else those of ``candidates``
+    (the cell's names) present under ``observation_key``, else every tensor entry under
+    ``observation_key`` (e.g. ``("observation", "position")`` gives a ``"position"`` modality),
+    else -- ``observation_key`` is itself a tensor (a flat observation) -- that entry alone. An
+    example with none of these is refused with an error listing its entries. Modality ``name``
+    is read from ``modality_keys[name]`` (default ``(observation_key, name)``).
     """
-    observations = example.get(observation_key)
+    keys = dict(modality_keys or {})
+    observations = example.get(observation_key, None)
     if modalities is None:
-        modalities = [m for m in candidates if m in observations.keys()]
+        if keys:
+            modalities = list(keys)
+        elif is_tensor_collection(observations):
+            modalities = [m for m in candidates if m in observations.keys()]
+            if not modalities:
+                modalities = [k for k in observations.keys() if not is_tensor_collection(observations.get(k))]
+        elif isinstance(observations, torch.Tensor):
+            name = observation_key if isinstance(observation_key, str) else "_".join(observation_key)
+            modalities, keys = [name], {name: observation_key}
+        if not modalities:
+            found = sorted(str(k) for k in example.keys(True, True))
+            raise ValueError(
+                f"cannot infer the observation modalities: the example has no tensor under {observation_key!r} "
+                f"(its entries: {found}). Pass observation_key=<the observation entry>, or modalities=[names] "
+                "with modality_keys={name: key}, e.g. modalities=['obs'], modality_keys={'obs': 'obs'}"
+            )
     shapes = {}
     for name in modalities:
-        value = observations.get(name, None)
+        key = keys.get(name, (observation_key, name))
+        value = example.get(key, None)
         if value is None:
-            raise KeyError(f"example has no entry {(observation_key, name)!r} for modality {name!r}")
+            raise KeyError(f"example has no entry {key!r} for modality {name!r} (pass modality_keys={{{name!r}: key}})")
         shapes[name] = tuple(value.shape[example.batch_dims:])
     return shapes
+
+
+def _checking_inputs(module: nn.Module, *tensors: torch.Tensor) -> bool:
+    """Whether ``module`` runs its data-dependent input checks now: ``module.check_inputs`` and
+    neither traced by ``torch.compile`` (they would break the graph) nor under ``torch.vmap``."""
+    if not getattr(module, "check_inputs", True) or torch.compiler.is_compiling():
+        return False
+    return not any(torch._C._functorch.is_batchedtensor(t) for t in tensors)
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -123,7 +155,8 @@ class SkillTransformer(TensorDictModuleBase):
             modality need not be present in the input.
         modality_keys: modality -> input key (default ``("observation", name)``).
         return_to_go_key, skill_key, action_key, timestep_key, mask_key: input keys.
-            ``mask_key`` (bool, True = real step) is optional in the input; absent means no padding.
+            ``mask_key`` (bool, True = real step) is optional in the input; absent means no padding
+            (with the default ``"mask"``, TorchRL's ``("collector", "mask")`` is read when present).
         out_key: output key.
 
     Examples:
@@ -216,6 +249,9 @@ class SkillTransformer(TensorDictModuleBase):
             embed_dim, num_layers, num_heads, dropout, max_tokens=self.context_length * self.tokens_per_step
         )
         self.dropped_modalities = frozenset(drop_modalities)
+        #: run the data-dependent input checks (skill range) in eager mode; they are skipped under
+        #: ``torch.compile`` (no graph break) and ``torch.vmap`` whatever this says.
+        self.check_inputs = True
 
     @property
     def dropped_modalities(self) -> frozenset[str]:
@@ -286,7 +322,7 @@ class SkillTransformer(TensorDictModuleBase):
 
         skill = self._get(tensordict, self.skill_key)
         self._check(skill, self.skill_key, lead, ())
-        if bool(((skill < 0) | (skill >= self.num_skills)).any()):
+        if _checking_inputs(self, skill) and bool(((skill < 0) | (skill >= self.num_skills)).any()):
             raise ValueError(f"{type(self).__name__}: entry {self.skill_key!r} holds skills outside [0, {self.num_skills})")
         tokens.append(self.skill_tokenizer(skill.reshape(flat).long()))
         action = self._get(tensordict, self.action_key)
@@ -308,6 +344,8 @@ class SkillTransformer(TensorDictModuleBase):
         sequence = per_step.reshape(flat[0], horizon * self.tokens_per_step, dim)
 
         mask = tensordict.get(self.mask_key, None)
+        if mask is None and self.mask_key == "mask":  # TorchRL's SliceSampler(pad_output=True) writes this one
+            mask = tensordict.get(("collector", "mask"), None)
         valid = None
         if mask is not None:
             if mask.shape == (*lead, 1):
@@ -448,15 +486,23 @@ class TESTModel(TensorDictSequential):
         ``example[observation_key, name]`` after its batch dimensions, the action size that of
         ``example[action_key]``. ``modalities`` defaults to every known modality
         (``proprio``, ``vision``, ``tactile``, ``pixels``) present in ``example``. Remaining
-        keyword arguments go to :class:`SkillTransformer`; the same ``seed`` gives the same
+        keyword arguments go to :class:`SkillTransformer`. On data without the cell's modality
+        names the modalities are every tensor under ``observation_key`` (or that entry itself
+        when it is a tensor); pass ``modalities=`` with ``modality_keys=`` for other layouts
+        (see :func:`observation_shapes`: an example it cannot read is refused, never silently
+        modeled without observations). The same ``seed`` gives the same
         weights. ``skill_heads`` gives every skill its own TEPO output layer
         (:class:`~torchrl_test.modules.heads.EnsembleGaussianHead`). ``device="auto"`` picks CUDA when available.
         """
-        feature_shapes = observation_shapes(example, modalities, observation_key)
+        modality_keys = encoder_kwargs.pop("modality_keys", None)
+        feature_shapes = observation_shapes(example, modalities, observation_key, modality_keys=modality_keys)
         modalities = list(feature_shapes)
+        if modality_keys is None and isinstance(example.get(observation_key, None), torch.Tensor):
+            modality_keys = {modalities[0]: observation_key}  # a flat observation entry
+        keys = dict(modality_keys or {})
+        encoder_kwargs["modality_keys"] = {m: keys.get(m, (observation_key, m)) for m in modalities}
         action_key = encoder_kwargs.get("action_key", "action")
         action_dim = example.get(action_key).shape[-1]
-        encoder_kwargs.setdefault("modality_keys", {m: (observation_key, m) for m in modalities})
         fork = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
         with fork:
             if seed is not None:
@@ -482,6 +528,7 @@ class TESTModel(TensorDictSequential):
         ensemble: bool = False,
         action_key: NestedKey = "action",
         return_log_prob: bool = False,
+        spec=None,
     ) -> ProbabilisticActor:
         """A :class:`~torchrl.modules.ProbabilisticActor` over this model.
 
@@ -495,6 +542,9 @@ class TESTModel(TensorDictSequential):
                 of the ensemble's moment-matched Gaussian (the acting policy).
             action_key: where the actor writes its sample.
             return_log_prob: also write the sample's log-probability.
+            spec: the action spec (TorchRL's ``ProbabilisticActor(spec=...)``): losses read their
+                ``"auto"`` target entropy from it and rollouts can project onto it. A bounded spec
+                with ``"tanh_normal"`` also sets the distribution's ``low``/``high``.
 
         The default interaction type is deterministic (the distribution's mode); use
         :func:`torchrl.envs.utils.set_exploration_type` to sample.
@@ -508,11 +558,20 @@ class TESTModel(TensorDictSequential):
             distribution_class = DISTRIBUTIONS[distribution]
         else:
             raise ValueError(f"distribution must be one of {sorted(DISTRIBUTIONS)}, got {distribution!r}")
+        distribution_kwargs = {}
+        leaf = spec[action_key] if isinstance(spec, Composite) and action_key in spec.keys(True, True) else spec
+        if distribution_class is TanhNormal and isinstance(leaf, Bounded):
+            distribution_kwargs = {"low": leaf.space.low, "high": leaf.space.high}
+        if leaf is not None and leaf.shape and leaf.shape[-1] != self.encoder.action_dim:
+            raise ValueError(f"make_actor: the spec's action shape {tuple(leaf.shape)} does not match the "
+                             f"model's action_dim={self.encoder.action_dim}")
         return ProbabilisticActor(
             module=self,
             in_keys={"loc": loc_key, scale_name: scale_key},
             out_keys=[action_key],
+            spec=spec,
             distribution_class=distribution_class,
+            distribution_kwargs=distribution_kwargs or None,
             return_log_prob=return_log_prob,
             default_interaction_type=InteractionType.DETERMINISTIC,
         )

@@ -178,7 +178,10 @@ class CausalTransformer(nn.Module):
             raise ValueError(f"sequence of {length} tokens exceeds max_tokens={self.max_tokens}")
         x = self.drop(x + self.position.weight[:length])
         attn_mask = None
-        if valid is not None and not bool(valid.all()):
+        # Eager: no mask at all for a window without padding (the fast path). Traced by
+        # torch.compile or under vmap the test would break the graph: always build the mask.
+        if valid is not None and (torch.compiler.is_compiling() or torch._C._functorch.is_batchedtensor(valid)
+                                  or not bool(valid.all())):
             attn_mask = causal_padding_mask(valid)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):

@@ -61,11 +61,13 @@ class BCLoss(SequenceLossBase):
 
         Attributes:
             action: the demonstrated action. Defaults to ``"action"``.
-            mask: True at real steps, False at left padding (optional). Defaults to ``"mask"``.
+            mask: True at real steps, False at left padding (optional in the input). Defaults to
+                ``"auto"``: ``"mask"`` when present, else ``("collector", "mask")`` (TorchRL's
+                :class:`~torchrl.data.SliceSampler` with ``pad_output=True``), else no mask.
         """
 
         action: NestedKey = "action"
-        mask: NestedKey = "mask"
+        mask: NestedKey = "auto"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -83,13 +85,14 @@ class BCLoss(SequenceLossBase):
     def in_keys(self):
         return self._sequence_in_keys(self.actor_network, self.tensor_keys.action)
 
-    @property
-    def out_keys(self):
+    def _default_out_keys(self):
         return ["loss_bc", "action_error"]
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._target(tensordict, self.tensor_keys.action)
+        mask = self._mask(tensordict, tensordict.batch_size)
+        action = self._padded_to_zero(action, mask)
         tensordict = tensordict.copy()
         with self._network("actor_network"):
             dist = self.actor_network.get_dist(tensordict)
@@ -100,7 +103,6 @@ class BCLoss(SequenceLossBase):
         if nll.shape != tensordict.batch_size:
             raise ValueError(f"BCLoss: log_prob has shape {tuple(nll.shape)}, expected the batch shape "
                              f"{tuple(tensordict.batch_size)} (use a distribution over the whole action vector)")
-        mask = self._mask(tensordict, nll.shape)
         error = (dist.deterministic_sample - action).abs().mean(-1)
         return TensorDict({"loss_bc": self._reduce_loss(nll, tensordict),
                            "action_error": self._masked_mean(error, mask)}, batch_size=[])

@@ -21,9 +21,26 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.objectives import LossModule
 
-__all__ = ["EntropyWeight", "SequenceLossBase", "REDUCTIONS"]
+__all__ = ["EntropyWeight", "SequenceLossBase", "REDUCTIONS", "AUTO_MASK_KEYS", "checking_inputs"]
 
 REDUCTIONS = ("mean", "sum", "none")
+#: The entries the ``"auto"`` mask key resolves to, the first present wins: the windows' own
+#: ``"mask"`` (:func:`~torchrl_test.data.every_window`, the package's samplers), then the
+#: ``("collector", "mask")`` that TorchRL's :class:`~torchrl.data.SliceSampler` writes with
+#: ``pad_output=True``. Neither present: every step counts.
+AUTO_MASK_KEYS: tuple[NestedKey, ...] = ("mask", ("collector", "mask"))
+
+
+def checking_inputs(module: nn.Module, *tensors: torch.Tensor) -> bool:
+    """Whether ``module`` should run its data-dependent input checks (``.any()``, ``.item()``) now.
+
+    True unless ``module.check_inputs`` is False, the call is being traced by ``torch.compile``
+    (the checks would break the graph) or runs under :func:`torch.vmap` (data-dependent control
+    flow is refused there): those checks are eager-mode diagnostics, never part of the result.
+    """
+    if not getattr(module, "check_inputs", True) or torch.compiler.is_compiling():
+        return False
+    return not any(torch._C._functorch.is_batchedtensor(t) for t in tensors)
 
 
 class EntropyWeight(nn.Module):
@@ -93,8 +110,18 @@ class SequenceLossBase(LossModule):
 
     Subclasses declare ``_AcceptedKeys`` with a ``mask`` field; positions where that entry is
     False (left padding of context windows) contribute nothing to any loss or diagnostic, and
-    an input without it is treated as unpadded. ``reduction="none"`` keeps the ``[B, H]`` shape
-    of each loss (zeros at padding); diagnostics are always masked means.
+    an input without it is treated as unpadded. The default ``"auto"`` follows TorchRL's
+    :attr:`~torchrl.objectives.LossModule.loss_mask_key`: it resolves, per input, to the first
+    of :data:`AUTO_MASK_KEYS` present (``"mask"``, else the ``("collector", "mask")`` of
+    :class:`~torchrl.data.SliceSampler`), else no mask; ``set_keys(mask=key)`` names one entry
+    and ``loss.loss_mask_key = None`` disables masking. The mask is optional, so it is not among
+    :attr:`in_keys`. ``reduction="none"`` keeps the ``[B, H]`` shape of each loss (zeros at
+    padding); diagnostics are always masked means.
+
+    :meth:`select_out_keys` works as for any TorchRL loss (it sets :attr:`out_keys`;
+    :meth:`reset_out_keys` restores them). ``check_inputs`` (default True) runs the
+    data-dependent target checks in eager mode; they are skipped under ``torch.compile`` and
+    :func:`torch.vmap` (see :func:`checking_inputs`).
 
     Examples:
         >>> from torchrl_test.objectives import STMLoss
@@ -113,7 +140,7 @@ class SequenceLossBase(LossModule):
                             f"got {type(network).__name__}")
         self._register_network(network, name, functional)
         self.reduction = self._check_reduction(reduction)
-        self.loss_mask_key = self.tensor_keys.mask
+        self.check_inputs = True
 
     def _register_network(self, network: TensorDictModuleBase, name: str, functional: bool) -> None:
         self._functional = bool(functional)
@@ -142,8 +169,73 @@ class SequenceLossBase(LossModule):
         return reduction
 
     def _sequence_in_keys(self, network: TensorDictModuleBase, target: NestedKey) -> list:
-        """The keys a loss reads: its network's inputs, its target and the padding mask, sorted."""
-        return sorted(set(network.in_keys) | {target, self.tensor_keys.mask}, key=str)
+        """The entries a loss requires: its network's inputs and its target, sorted (the padding
+        mask is optional, so it is not listed: ``td.select(*loss.in_keys)`` works without one)."""
+        return sorted(set(network.in_keys) | {target}, key=str)
+
+    # -- out keys (TorchRL's select_out_keys / reset_out_keys) ---------------------------
+    def _default_out_keys(self) -> list:
+        raise NotImplementedError
+
+    @property
+    def out_keys(self) -> list:
+        selected = self.__dict__.get("_selected_out_keys")
+        return list(selected) if selected is not None else self._default_out_keys()
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self.__dict__["_selected_out_keys"] = list(values)
+
+    def reset_out_keys(self):
+        super().reset_out_keys()
+        self.__dict__.pop("_selected_out_keys", None)
+        return self
+
+    # -- padding mask --------------------------------------------------------------------
+    @property
+    def loss_mask_key(self):
+        """The padding mask key (``tensor_keys.mask``): ``"auto"``, a key, or None (no masking)."""
+        return self.tensor_keys.mask
+
+    @loss_mask_key.setter
+    def loss_mask_key(self, value) -> None:
+        if value is not None and not (isinstance(value, str) or
+                                      (isinstance(value, tuple) and all(isinstance(k, str) for k in value))):
+            raise ValueError(f"loss_mask_key must be 'auto', None or a NestedKey, got {value!r}.")
+        self.tensor_keys.mask = value
+
+    def _loss_mask_keys(self) -> tuple:
+        # TorchRL's own lookup is replaced by ``_mask_key`` (first present wins, see AUTO_MASK_KEYS).
+        return ()
+
+    def _mask_key(self, tensordict: TensorDictBase):
+        """The mask entry of ``tensordict`` this loss reads, or None."""
+        key = self.tensor_keys.mask
+        if key is None:
+            return None
+        candidates = AUTO_MASK_KEYS if isinstance(key, str) and key == "auto" else (key,)
+        for candidate in candidates:
+            if tensordict.get(candidate, None) is not None:
+                return candidate
+        return None
+
+    def _reduce_loss(self, loss: torch.Tensor, tensordict: TensorDictBase | None = None, *,
+                     mask: torch.Tensor | None = None, reduction: str | None = None,
+                     weights: torch.Tensor | None = None) -> torch.Tensor:
+        """TorchRL's reduction with the resolved padding mask: masked steps are selected out
+        (``torch.where``, so junk there cannot leak NaN), ``"mean"`` is over real steps and
+        ``"none"`` keeps the input's shape with zeros at padding."""
+        if tensordict is not None and mask is None and weights is None:
+            padding = self._mask(tensordict, loss.shape)
+            if padding is not None:
+                reduction = self.reduction if reduction is None else reduction
+                loss = torch.where(padding, loss, torch.zeros_like(loss))
+                if reduction == "none":
+                    return loss
+                if reduction == "mean":
+                    return loss.sum() / padding.sum().clamp_min(1)
+                return loss.sum()
+        return super()._reduce_loss(loss, None, mask=mask, reduction=reduction, weights=weights)
 
     @staticmethod
     def _check_beta(beta: float) -> float:
@@ -153,8 +245,8 @@ class SequenceLossBase(LossModule):
         return float(beta)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        # No value estimator: keep the padding mask in step with the mask key.
-        self.loss_mask_key = self.tensor_keys.mask
+        # No value estimator; the padding mask is read through tensor_keys.mask directly.
+        pass
 
     def _target(self, tensordict: TensorDictBase, key) -> torch.Tensor:
         value = tensordict.get(key, None)
@@ -165,18 +257,28 @@ class SequenceLossBase(LossModule):
         return value
 
     def _mask(self, tensordict: TensorDictBase, shape: torch.Size) -> torch.Tensor | None:
-        mask = tensordict.get(self.tensor_keys.mask, None)
-        if mask is None:
+        key = self._mask_key(tensordict)
+        if key is None:
             return None
-        mask = mask.bool()
+        mask = tensordict.get(key).bool()
         if mask.shape != shape and mask.shape == (*shape, 1):
             mask = mask.squeeze(-1)
         if mask.shape != shape:
             raise ValueError(
-                f"{type(self).__name__}: mask {self.tensor_keys.mask!r} has shape {tuple(mask.shape)}, "
+                f"{type(self).__name__}: mask {key!r} has shape {tuple(mask.shape)}, "
                 f"expected {tuple(shape)}"
             )
         return mask
+
+    @staticmethod
+    def _padded_to_zero(value: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """``value`` with its padded steps set to 0, so junk there (NaN, out-of-range labels)
+        reaches neither the loss nor its gradient (``torch.where`` alone would still give NaN
+        gradients through the discarded branch)."""
+        if mask is None:
+            return value
+        mask = mask.reshape(*mask.shape, *(1,) * (value.ndim - mask.ndim))
+        return torch.where(mask, value, torch.zeros_like(value))
 
     def _masked_mean(self, value: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         value = value.detach()

@@ -19,20 +19,25 @@ import torch.nn.functional as F
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, dispatch
 
-from torchrl_test.objectives.common import SequenceLossBase
+from torchrl_test.objectives.common import SequenceLossBase, checking_inputs
 
 __all__ = ["STMLoss", "skill_transition_terms"]
 
 
-def skill_transition_terms(logits: torch.Tensor, target: torch.Tensor, label_smoothing: float = 0.0):
-    """Per-position ``(nll, correct, entropy)`` of categorical ``logits [..., S]`` against ``target [...]``."""
+def skill_transition_terms(logits: torch.Tensor, target: torch.Tensor, label_smoothing: float = 0.0, *,
+                           check: bool = True):
+    """Per-position ``(nll, correct, entropy)`` of categorical ``logits [..., S]`` against ``target [...]``.
+
+    ``check``: refuse targets outside ``[0, S)`` (a data-dependent test: the losses pass
+    ``check=False`` under ``torch.compile`` and :func:`torch.vmap`).
+    """
     if target.shape != logits.shape[:-1]:
         raise ValueError(
             f"skill target of shape {tuple(target.shape)} does not match logits of shape {tuple(logits.shape)}"
         )
     num_skills = logits.shape[-1]
     target = target.long()
-    if bool(((target < 0) | (target >= num_skills)).any()):
+    if check and bool(((target < 0) | (target >= num_skills)).any()):
         raise ValueError(f"skill targets must lie in [0, {num_skills}), got {target.unique().tolist()}")
     nll = F.cross_entropy(
         logits.reshape(-1, num_skills), target.reshape(-1), reduction="none", label_smoothing=label_smoothing
@@ -83,13 +88,14 @@ class STMLoss(SequenceLossBase):
         Attributes:
             skill_logits: logits written by the network. Defaults to ``"skill_logits"``.
             skill_target: the next skill ``z'`` (int64). Defaults to ``"next_skill"``.
-            mask: True at real steps, False at left padding (optional in the input).
-                Defaults to ``"mask"``.
+            mask: True at real steps, False at left padding (optional in the input). Defaults to
+                ``"auto"``: ``"mask"`` when present, else ``("collector", "mask")`` (TorchRL's
+                :class:`~torchrl.data.SliceSampler` with ``pad_output=True``), else no mask.
         """
 
         skill_logits: NestedKey = "skill_logits"
         skill_target: NestedKey = "next_skill"
-        mask: NestedKey = "mask"
+        mask: NestedKey = "auto"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -113,8 +119,7 @@ class STMLoss(SequenceLossBase):
     def in_keys(self):
         return self._sequence_in_keys(self.skill_network, self.tensor_keys.skill_target)
 
-    @property
-    def out_keys(self):
+    def _default_out_keys(self):
         return ["loss_stm", "skill_accuracy", "skill_entropy"]
 
     @dispatch
@@ -126,8 +131,9 @@ class STMLoss(SequenceLossBase):
         logits = out.get(self.tensor_keys.skill_logits, None)
         if logits is None:
             raise KeyError(f"STMLoss: the skill network wrote no entry {self.tensor_keys.skill_logits!r}")
-        nll, correct, entropy = skill_transition_terms(logits, target, self.label_smoothing)
-        mask = self._mask(tensordict, nll.shape)
+        mask = self._mask(tensordict, tensordict.batch_size)
+        nll, correct, entropy = skill_transition_terms(logits, self._padded_to_zero(target, mask),
+                                                       self.label_smoothing, check=checking_inputs(self, logits))
         return TensorDict(
             {
                 "loss_stm": self._reduce_loss(nll, tensordict),

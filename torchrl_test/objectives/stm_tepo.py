@@ -20,6 +20,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 
+from torchrl_test.objectives.common import checking_inputs
 from torchrl_test.objectives.stm import skill_transition_terms
 from torchrl_test.objectives.tepo import TEPOLoss
 
@@ -69,13 +70,15 @@ class TESTLoss(TEPOLoss):
             skill_logits: STM logits written by the actor's deterministic part.
                 Defaults to ``"skill_logits"``.
             skill_target: the next skill ``z'`` (STM target). Defaults to ``"next_skill"``.
-            mask: True at real steps, False at left padding (optional). Defaults to ``"mask"``.
+            mask: True at real steps, False at left padding (optional in the input). Defaults to
+                ``"auto"``: ``"mask"`` when present, else ``("collector", "mask")`` (TorchRL's
+                :class:`~torchrl.data.SliceSampler` with ``pad_output=True``), else no mask.
         """
 
         action: NestedKey = "action"
         skill_logits: NestedKey = "skill_logits"
         skill_target: NestedKey = "next_skill"
-        mask: NestedKey = "mask"
+        mask: NestedKey = "auto"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -106,9 +109,8 @@ class TESTLoss(TEPOLoss):
     def in_keys(self):
         return sorted(set(super().in_keys) | {self.tensor_keys.skill_target}, key=str)
 
-    @property
-    def out_keys(self):
-        keys = [*super().out_keys, "loss_stm", "skill_accuracy", "skill_entropy"]
+    def _default_out_keys(self):
+        keys = [*super()._default_out_keys(), "loss_stm", "skill_accuracy", "skill_entropy"]
         if self.mode == "alternating":
             keys.append("phase")
         return keys
@@ -124,8 +126,9 @@ class TESTLoss(TEPOLoss):
         if logits is None:
             raise KeyError(f"TESTLoss: the actor wrote no entry {self.tensor_keys.skill_logits!r}")
         out = self.action_loss_terms(dist, tensordict)
-        nll, correct, entropy = skill_transition_terms(logits, skill_target, self.label_smoothing)
-        mask = self._mask(tensordict, nll.shape)
+        mask = self._mask(tensordict, tensordict.batch_size)
+        nll, correct, entropy = skill_transition_terms(logits, self._padded_to_zero(skill_target, mask),
+                                                       self.label_smoothing, check=checking_inputs(self, logits))
         out["loss_stm"] = self.stm_coef * self._reduce_loss(nll, tensordict)
         out["skill_accuracy"] = self._masked_mean(correct, mask)
         out["skill_entropy"] = self._masked_mean(entropy, mask)

@@ -17,12 +17,14 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 from torch import distributions as D
+from torchrl.data import Composite
 
 from torchrl_test.objectives.common import EntropyWeight, SequenceLossBase
 
@@ -42,7 +44,14 @@ def action_terms(dist: D.Distribution, target: torch.Tensor, batch_dims: int, en
     of ``sigma_d^(2 beta) log N(a_d; mu_d, sigma_d)`` with ``sigma`` detached. Plain likelihood
     lets a dimension that is hard to fit keep a large ``sigma`` and with it a vanishing gradient
     on its mean (``(mu - a) / sigma^2``) while the easy dimensions take the capacity; ``beta = 1``
-    gives every mean the gradient of a squared error. Needs a diagonal Gaussian.
+    gives every mean the gradient of a squared error. Needs a diagonal Gaussian
+    (``Independent(Normal)``) or a squashed one (:class:`~torchrl.modules.TanhNormal`, any
+    :class:`~torch.distributions.TransformedDistribution` of a diagonal Gaussian by elementwise
+    transforms): there the per-dimension log-likelihood is that of the pre-tanh value
+    ``x = tanh^-1(a)`` minus the per-dimension log-Jacobian, and the weight is the pre-tanh base
+    Gaussian's variance ``sigma_d^(2 beta)``: the ``1 / sigma^2`` that beta-NLL compensates is
+    the one of the Gaussian term's gradient, which lives in the pre-tanh space (the Jacobian term
+    does not depend on ``sigma``).
     """
     extra = len(dist.batch_shape) - batch_dims
     if extra < 0:
@@ -59,11 +68,9 @@ def action_terms(dist: D.Distribution, target: torch.Tensor, batch_dims: int, en
     if event_dims and not torch.is_floating_point(target):
         target = target.to(torch.get_default_dtype())
     if beta > 0:
-        normal = dist.base_dist if isinstance(dist, D.Independent) else None
-        if not isinstance(normal, D.Normal) or event_dims != 1:
-            raise ValueError(f"beta > 0 needs a diagonal Gaussian (Independent(Normal)), got {type(dist).__name__}")
-        weight = normal.scale.detach().pow(2 * beta)
-        log_prob = (weight * normal.log_prob(target)).sum(-1)
+        log_prob_d, scale = _per_dimension_log_prob(dist, target, event_dims)
+        weight = scale.detach().pow(2 * beta)
+        log_prob = (weight * log_prob_d).sum(-1)
     else:
         log_prob = dist.log_prob(target)
     try:
@@ -74,6 +81,44 @@ def action_terms(dist: D.Distribution, target: torch.Tensor, batch_dims: int, en
     for _ in range(extra):
         log_prob, entropy = log_prob.mean(-1), entropy.mean(-1)
     return log_prob, entropy
+
+
+def _per_dimension_log_prob(dist: D.Distribution, target: torch.Tensor, event_dims: int):
+    """``(log_prob [..., A], scale [..., A])`` of a diagonal (possibly squashed) Gaussian, per dimension."""
+    name = type(dist).__name__
+    if event_dims == 1 and isinstance(dist, D.Independent) and isinstance(dist.base_dist, D.Normal):
+        return dist.base_dist.log_prob(target), dist.base_dist.scale
+    if event_dims == 1 and isinstance(dist, D.TransformedDistribution):
+        root = dist.base_dist
+        while isinstance(root, D.Independent):
+            root = root.base_dist
+        if isinstance(root, D.Normal) and all(t.event_dim == 0 for t in dist.transforms):
+            y, log_jacobian = target, torch.zeros_like(target)
+            for transform in reversed(dist.transforms):
+                x = transform.inv(y)
+                log_jacobian = log_jacobian + transform.log_abs_det_jacobian(x, y)
+                y = x
+            return root.log_prob(y) - log_jacobian, root.scale
+    raise ValueError(f"beta > 0 needs a diagonal Gaussian (Independent(Normal)) or a TanhNormal, got {name}")
+
+
+def action_spec_entropy(actor, action_key: NestedKey = "action") -> float | None:
+    """TorchRL's ``"auto"`` target entropy, ``-prod(action shape)``, from ``actor.spec`` (None without one)."""
+    spec = getattr(actor, "spec", None)
+    if spec is None:
+        return None
+    if isinstance(spec, Composite):
+        leaves = {k: spec[k] for k in spec.keys(True, True) if spec[k] is not None}
+        sampled = [k for k in getattr(actor, "dist_sample_keys", ()) if k in leaves]
+        if action_key in leaves:
+            spec = leaves[action_key]
+        elif len(sampled) == 1:  # the one entry the actor samples (ProbabilisticActor(out_keys=[...]))
+            spec = leaves[sampled[0]]
+        else:
+            spec = next(iter(leaves.values())) if len(leaves) == 1 else None
+    if spec is None or spec.shape is None or len(spec.shape) == 0:
+        return None
+    return -float(math.prod(spec.shape))
 
 
 class TEPOLoss(SequenceLossBase):
@@ -91,12 +136,16 @@ class TEPOLoss(SequenceLossBase):
     Keyword Args:
         lambda_init: initial (or fixed) entropy weight ``lambda``.
         learn_lambda: learn ``lambda`` SAC-style towards ``target_entropy``.
-        target_entropy: the entropy target; ``"auto"`` is ``-action_dim`` (read from the batch).
+        target_entropy: the entropy target; ``"auto"`` is TorchRL's ``-prod(action shape)``, read
+            from the actor's action ``spec`` when it has one (``ProbabilisticActor(spec=...)``,
+            ``TESTModel.make_actor(spec=...)``), else from the first batch's action (see
+            :attr:`target_entropy`).
         min_lambda, max_lambda: optional clamp of a learned lambda.
         entropy_samples: Monte-Carlo samples for distributions without a closed-form entropy.
         beta: weight the likelihood per action dimension by the detached variance to this power
             (beta-NLL, Seitzer et al. 2022; ``0`` is the plain likelihood, ``0.5`` their default;
-            diagonal Gaussians only). Actions whose dimensions differ in scale or in how hard
+            diagonal Gaussians and :class:`~torchrl.modules.TanhNormal`, weighted by the pre-tanh
+            variance). Actions whose dimensions differ in scale or in how hard
             they are to predict need it: see :func:`action_terms`.
         reduction: ``"mean"`` (over real steps), ``"sum"`` or ``"none"`` (``[B, H]``).
         functional: hold the actor's parameters functionally (TorchRL's default) or use it as-is.
@@ -125,12 +174,13 @@ class TEPOLoss(SequenceLossBase):
 
         Attributes:
             action: the demonstrated action (the target). Defaults to ``"action"``.
-            mask: True at real steps, False at left padding (optional in the input).
-                Defaults to ``"mask"``.
+            mask: True at real steps, False at left padding (optional in the input). Defaults to
+                ``"auto"``: ``"mask"`` when present, else ``("collector", "mask")`` (TorchRL's
+                :class:`~torchrl.data.SliceSampler` with ``pad_output=True``), else no mask.
         """
 
         action: NestedKey = "action"
-        mask: NestedKey = "mask"
+        mask: NestedKey = "auto"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -155,22 +205,39 @@ class TEPOLoss(SequenceLossBase):
         super().__init__()
         self.beta = self._check_beta(beta)
         self._init_loss(actor_network, "actor_network", functional=functional, reduction=reduction, needs_dist=True)
-        self._auto_target = target_entropy == "auto"
+        auto = isinstance(target_entropy, str) and target_entropy == "auto"
+        self._spec_entropy = action_spec_entropy(actor_network, self.tensor_keys.action) if auto else None
+        spec_target = self._spec_entropy
+        # "auto" without an action spec: resolved from the batch's action (at every call)
+        self._auto_target = auto and spec_target is None
         self.lambda_weight = EntropyWeight(
             lambda_init,
             learn=learn_lambda,
-            target_entropy=0.0 if self._auto_target else float(target_entropy),
+            target_entropy=(spec_target or 0.0) if auto else float(target_entropy),
             min_value=min_lambda,
             max_value=max_lambda,
         )
         self.entropy_samples = int(entropy_samples)
 
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        # set_keys(action=...): the "auto" target follows the spec of the newly named action entry
+        if kwargs.get("action") is not None and getattr(self, "_spec_entropy", None) is not None:
+            spec_target = action_spec_entropy(self.actor_network, self.tensor_keys.action)
+            if spec_target is not None:
+                self._spec_entropy = spec_target
+                self.lambda_weight.target_entropy.fill_(spec_target)
+
+    @property
+    def target_entropy(self) -> torch.Tensor:
+        """The entropy target of a learned lambda (a buffer: ``"auto"`` without a spec is 0 until
+        the first batch, then ``-action_dim``)."""
+        return self.lambda_weight.target_entropy
+
     @property
     def in_keys(self):
         return self._sequence_in_keys(self.actor_network, self.tensor_keys.action)
 
-    @property
-    def out_keys(self):
+    def _default_out_keys(self):
         keys = ["loss_nll", "loss_entropy", "entropy", "lambda", "action_error"]
         if self.lambda_weight.learn:
             keys.insert(2, "loss_lambda")
@@ -181,8 +248,9 @@ class TEPOLoss(SequenceLossBase):
         target = self._target(tensordict, self.tensor_keys.action)
         if self._auto_target and self.lambda_weight.learn:
             self.lambda_weight.target_entropy.fill_(-float(target.shape[-1]))
+        mask = self._mask(tensordict, tensordict.batch_size)
+        target = self._padded_to_zero(target, mask)
         log_prob, entropy = action_terms(dist, target, tensordict.batch_dims, self.entropy_samples, self.beta)
-        mask = self._mask(tensordict, log_prob.shape)
         lam = self.lambda_weight.value
         out = {
             "loss_nll": self._reduce_loss(-log_prob, tensordict),

@@ -158,7 +158,10 @@ class HoleFrame(Transform):
     The vector modalities are turned field by field by their layout
     (:func:`rotate_fields`); other modalities (tactile, pixels) have no world-frame parts.
     On data, ``("next", observation_key)`` is turned into the frame of the next step's own
-    estimate under the same skill, and the actions are clipped back into ``[-1, 1]``.
+    estimate under the same skill, and the actions are clipped back into ``[-1, 1]``. On a replay
+    buffer, ``extend`` applies :meth:`inv` to what it writes (TorchRL's convention: written data
+    is in the transformed space, with its ``frame_key``), so append this transform after the
+    world-frame data are written, as :func:`~torchrl_test.methods.window_buffer` does.
     """
 
     def __init__(self, frame: str = "skill", *, observation_key: NestedKey = "observation",

@@ -180,7 +180,10 @@ class DatasetNorm(Transform):
     On data (:meth:`forward`: a replay buffer's samples) it standardizes the observations, the
     next observations and the action; on an env, the observations of every reset and step, and :meth:`inv` turns the
     policy's standardized action back into the env's units. The statistics are buffers: they
-    travel in the transform's ``state_dict``.
+    travel in the transform's ``state_dict``. On a replay buffer, ``extend`` applies :meth:`inv`
+    to what it writes (TorchRL's convention: written data is in the transformed space), so append
+    this transform after the raw data are written, as
+    :func:`~torchrl_test.methods.window_buffer` does.
     """
 
     def __init__(self, stats: Mapping[str, Mapping[str, torch.Tensor]], action_stats: Mapping | None = None, *,

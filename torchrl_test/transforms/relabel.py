@@ -16,9 +16,18 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs import EnvBase, Transform
 
 from torchrl_test.skills import DistanceFn, goal_reward
-from torchrl_test.transforms.reward import check_goal_shape, get_entry
+from torchrl_test.transforms.reward import (
+    check_default_distance,
+    check_goal_shape,
+    get_entry,
+    resolve_distance,
+    skill_missing_error,
+)
 
 __all__ = ["HindsightRelabel", "STRATEGIES", "window_mask", "suffix_sum"]
+
+#: the mask TorchRL's :class:`~torchrl.data.SliceSampler` writes with ``pad_output=True``.
+COLLECTOR_MASK_KEY = ("collector", "mask")
 
 #: goal-sampling strategies: the last real step of the window/segment, a future state of a
 #: uniformly drawn step, or a uniformly drawn step.
@@ -82,8 +91,24 @@ class HindsightRelabel(Transform):
     the reward-to-go of the same definition, so one batch holds one definition. Padded steps
     (``mask`` False) get a zero reward and reward-to-go. The mask is read from ``mask_key``; when
     absent (a transform on a replay buffer runs before the sampler's info is attached) it is
-    rebuilt with :func:`window_mask` from the segment and timestep entries, and written.
-    Entries are replaced, never written in place: stored data is left untouched.
+    rebuilt with :func:`window_mask` from the segment and timestep entries, and written. TorchRL's
+    ``("collector", "mask")`` (:class:`~torchrl.data.SliceSampler` with ``pad_output=True``) is
+    read when ``mask_key`` is absent. Entries are replaced, never written in place: stored data is
+    left untouched.
+
+    **Flat batches** (batch ``[N]``, as TorchRL's :class:`~torchrl.data.SliceSampler` returns
+    them: ``num_slices`` slices laid end to end) are cut into their slices, each relabeled as a
+    window: a slice ends where the trajectory key ``segment_key`` changes, where the sampler
+    marked the slice's end (``truncated_key``, ``("next", "truncated")``), where the sampled
+    storage ``index_key`` jumps, every ``slice_len`` steps if it is known (given, or read from the
+    replay buffer's ``SliceSampler``), and around padded steps (``("collector", "mask")``). A flat
+    batch with none of the index, the end markers and ``slice_len`` is refused (reshape it to
+    ``[num_slices, slice_len]`` or pass ``slice_len=``). The output keeps the input's ``[N]``
+    layout. Appended to a replay buffer (``rb.append_transform``), the transform runs before
+    the buffer attaches the sampler's info (index, slice ends, mask): pass ``slice_len=`` (the
+    sampler's, with ``strict_length=True``) there; a flat batch with neither the index nor
+    ``slice_len`` is refused. With ``strict_length=False`` or ``pad_output=True`` call the
+    transform on ``rb.sample()``'s output, which carries the slice ends and the mask.
 
     **Augment mode** (``mode="augment"``, Algorithm 1's ``D ∪ {tau'}``): on a replay buffer
     ``extend`` (the transform's ``inv``), or by calling :meth:`augment`, each segment of a flat
@@ -103,17 +128,28 @@ class HindsightRelabel(Transform):
         num_copies (int): relabeled copies per segment in augment mode. Defaults to ``1``.
         r_penalty, alpha, tolerance, distance_fn: the reward, as in
             :class:`~torchrl_test.transforms.GoalConditionedReward`.
-        generator (torch.Generator, optional): source of randomness. ``seed`` builds one.
+        generator (torch.Generator, optional): source of randomness. ``seed`` builds one. Its state
+            travels in :meth:`state_dict` (a resumed run relabels as the uninterrupted one).
+        slice_len (int, optional): the slice length of flat ``[num_slices * slice_len]`` batches.
         achieved_key (NestedKey): defaults to ``("next", "state", "achieved")``.
         goal_key (NestedKey): defaults to ``"goal"``.
-        skill_key (NestedKey): defaults to ``"skill"``.
-        segment_key (NestedKey): defaults to ``"segment"``.
+        skill_key (NestedKey, optional): defaults to ``"skill"``; ``None`` for single-task data
+            (the distance is then Euclidean, or ``distance_fn`` called with ``skill=None``; a
+            ``distance_fn`` of ``(achieved, goal)`` never reads the skill either).
+        segment_key (NestedKey): the trajectory (segment) id, e.g. the ``traj_key`` of a
+            ``SliceSampler``. Defaults to ``"segment"``.
         reward_key (NestedKey): defaults to ``("next", "reward")``.
         return_to_go_key (NestedKey): defaults to ``"return_to_go"``.
         mask_key (NestedKey): defaults to ``"mask"``.
         timestep_key (NestedKey, optional): used to rebuild a missing mask. Defaults to ``"timestep"``.
         episode_key (NestedKey, optional): re-numbered in copies. Defaults to ``"episode"``.
         relabeled_key (NestedKey, optional): if set, a boolean entry telling relabeled steps.
+        truncated_key (NestedKey, optional): the slice-end marker of flat batches. Defaults to
+            ``("next", "truncated")``.
+        done_key (NestedKey, optional): the trajectory-end marker of flat batches. Defaults to
+            ``("next", "done")``.
+        index_key (NestedKey, optional): the storage index of flat batches (a replay buffer's
+            sample carries it). Defaults to ``"index"``.
         id_stride (int): offset between the ids of successive copies. Defaults to ``2**32``.
 
     Examples:
@@ -134,6 +170,24 @@ class HindsightRelabel(Transform):
         >>> data = synthetic_trajectories(num_episodes=1, seed=0)
         >>> aug.augment(data).shape[0] == 3 * data.shape[0]
         True
+
+    On TorchRL's own :class:`~torchrl.data.SliceSampler`, with foreign keys and no skills:
+
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import SliceSampler
+        >>> n = 40
+        >>> steps = TensorDict({"segment_id": torch.arange(n) // 10, "desired_goal": torch.zeros(n, 3),
+        ...     ("observation", "position"): torch.randn(n, 3), "act": torch.randn(n, 2),
+        ...     "next": {"achieved_goal": torch.randn(n, 3), "reward": torch.zeros(n, 1)}}, [n])
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n),
+        ...     sampler=SliceSampler(slice_len=5, traj_key="segment_id"), batch_size=20)
+        >>> _ = rb.extend(steps)
+        >>> _ = rb.append_transform(HindsightRelabel("future", 1.0, seed=0, skill_key=None, slice_len=5,
+        ...     segment_key="segment_id", goal_key="desired_goal", achieved_key=("next", "achieved_goal"),
+        ...     timestep_key=None, episode_key=None))
+        >>> batch = rb.sample()
+        >>> batch.shape, bool(batch["mask"].all()), bool((batch["next", "reward"] != 0).all())
+        (torch.Size([20]), True, True)
     """
 
     def __init__(
@@ -159,6 +213,10 @@ class HindsightRelabel(Transform):
         timestep_key: NestedKey | None = "timestep",
         episode_key: NestedKey | None = "episode",
         relabeled_key: NestedKey | None = None,
+        truncated_key: NestedKey | None = ("next", "truncated"),
+        done_key: NestedKey | None = ("next", "done"),
+        index_key: NestedKey | None = "index",
+        slice_len: int | None = None,
         id_stride: int = 2**32,
     ):
         if strategy not in STRATEGIES:
@@ -169,7 +227,10 @@ class HindsightRelabel(Transform):
             raise ValueError(f"mode must be 'sample' or 'augment', got {mode!r}")
         if num_copies < 1:
             raise ValueError(f"num_copies must be at least 1, got {num_copies}")
+        if slice_len is not None and int(slice_len) < 1:
+            raise ValueError(f"slice_len must be at least 1, got {slice_len}")
         super().__init__(in_keys=[], out_keys=[])
+        self.slice_len = None if slice_len is None else int(slice_len)
         self.strategy = strategy
         self.relabel_ratio = float(relabel_ratio)
         self.mode = mode
@@ -192,22 +253,43 @@ class HindsightRelabel(Transform):
             timestep_key=timestep_key,
             episode_key=episode_key,
             relabeled_key=relabeled_key,
+            truncated_key=truncated_key,
+            done_key=done_key,
+            index_key=index_key,
         )
 
     _KEY_NAMES = (
         "achieved_key", "goal_key", "skill_key", "segment_key", "reward_key", "return_to_go_key",
-        "mask_key", "timestep_key", "episode_key", "relabeled_key",
+        "mask_key", "timestep_key", "episode_key", "relabeled_key", "truncated_key", "done_key", "index_key",
     )  # fmt: skip
+    _REQUIRED_KEYS = ("achieved_key", "goal_key", "segment_key", "reward_key", "return_to_go_key", "mask_key")
 
     def set_keys(self, **keys: NestedKey | None) -> HindsightRelabel:
         """Changes the keys read and written (``goal_key=...``, ``segment_key=...``); returns ``self``."""
         for name, key in keys.items():
             if name not in self._KEY_NAMES:
                 raise ValueError(f"unknown key name {name!r}; expected one of {list(self._KEY_NAMES)}")
+            if key is None and name in self._REQUIRED_KEYS:
+                raise ValueError(f"{name} cannot be None")
             setattr(self, name, None if key is None else unravel_key(key))
-        self.in_keys = [self.achieved_key, self.goal_key, self.skill_key, self.segment_key, self.reward_key]
+        self._distance, self.needs_skill = resolve_distance(self.distance_fn, self.skill_key)
+        skill = [self.skill_key] if self.needs_skill else []
+        self.in_keys = [self.achieved_key, self.goal_key, *skill, self.segment_key, self.reward_key]
         self.out_keys = [self.goal_key, self.reward_key, self.return_to_go_key]
         return self
+
+    # -- the generator's state travels with the transform ----------------------------------------
+
+    def get_extra_state(self) -> dict:
+        return {"generator": None if self.generator is None else self.generator.get_state()}
+
+    def set_extra_state(self, state) -> None:
+        rng = state.get("generator") if isinstance(state, dict) else None
+        if rng is None:
+            return
+        if self.generator is None:
+            self.generator = torch.Generator()
+        self.generator.set_state(rng)
 
     # -- the relabeling itself ------------------------------------------------------------------
 
@@ -226,7 +308,13 @@ class HindsightRelabel(Transform):
         achieved = get_entry(tensordict, self.achieved_key, who)
         goal = get_entry(tensordict, self.goal_key, who)
         check_goal_shape(achieved, goal, self.achieved_key, self.goal_key, who)
-        skill = get_entry(tensordict, self.skill_key, who).reshape(B, T)
+        skill = None
+        if self.needs_skill:
+            skill = tensordict.get(self.skill_key, None)
+            if skill is None:
+                raise skill_missing_error(who, self.skill_key)
+            skill = skill.reshape(B, T)
+        check_default_distance(self._distance, achieved, who)
         reward = get_entry(tensordict, self.reward_key, who)
         event = achieved.shape[len(shape) :]
         achieved_f = achieved.reshape(B, T, *event)
@@ -237,6 +325,8 @@ class HindsightRelabel(Transform):
 
         if mask is None:
             mask = tensordict.get(self.mask_key, None)
+        if mask is None:
+            mask = tensordict.get(COLLECTOR_MASK_KEY, None)
         if mask is None:
             ts = None if self.timestep_key is None else tensordict.get(self.timestep_key, None)
             mask = window_mask(segment, None if ts is None else ts.reshape(B, T))
@@ -262,7 +352,7 @@ class HindsightRelabel(Transform):
             r_penalty=self.r_penalty,
             alpha=self.alpha,
             tolerance=self.tolerance,
-            distance_fn=self.distance_fn,
+            distance_fn=self._distance,
         ).unsqueeze(-1).to(reward_f.dtype)
         drawn = torch.rand(B, generator=self.generator).to(mask.device) < ratio
         drawn_t = drawn.view(B, 1, 1)
@@ -315,9 +405,108 @@ class HindsightRelabel(Transform):
 
     # -- Transform plumbing -----------------------------------------------------------------------
 
+    def _flat_entry(self, tensordict: TensorDictBase, key: NestedKey | None, n: int):
+        if key is None:
+            return None
+        value = tensordict.get(key, None)
+        if value is None or value.numel() != n:
+            return None
+        return value.reshape(n)
+
+    def relabel_flat(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Relabels a flat ``[N]`` batch of slices laid end to end (TorchRL's ``SliceSampler`` layout)."""
+        who = type(self).__name__
+        n = tensordict.shape[0]
+        segment = get_entry(tensordict, self.segment_key, who).reshape(n)
+        mask = tensordict.get(self.mask_key, None)
+        mask_given = mask is not None
+        if mask is None:
+            mask = tensordict.get(COLLECTOR_MASK_KEY, None)
+            mask_given = mask is not None
+        real = torch.ones(n, dtype=torch.bool, device=segment.device) if mask is None else mask.reshape(n).bool()
+        truncated = self._flat_entry(tensordict, self.truncated_key, n)
+        done = self._flat_entry(tensordict, self.done_key, n)
+        ends = None
+        if truncated is not None or done is not None:
+            ends = torch.zeros(n, dtype=torch.bool, device=segment.device)
+            for marks in (truncated, done):
+                if marks is not None:
+                    ends |= marks.bool()
+        index = self._flat_entry(tensordict, self.index_key, n)
+        slice_len = self.slice_len
+        if index is None and slice_len is None:
+            # Without the sampler's info (a replay buffer runs its transforms before attaching it),
+            # a stored ("next", "truncated") cannot tell two slices of one trajectory apart.
+            raise ValueError(
+                f"{who} got a flat batch of size {tuple(tensordict.batch_size)} without its slice structure: no "
+                f"storage index {self.index_key!r} (with the sampler's slice ends {self.truncated_key!r}) and no "
+                "slice_len. Appended to a replay buffer (which runs its transforms before it attaches the "
+                "sampler's info), pass slice_len=<the SliceSampler's slice_len> (strict_length=True); otherwise "
+                "call the transform on rb.sample()'s output, or reshape the batch to [num_slices, slice_len]."
+            )
+        if slice_len is not None and n % slice_len:
+            raise ValueError(f"{who}: a flat batch of {n} steps is not made of slices of slice_len={slice_len}")
+        # a slice starts where the trajectory changes, after a slice end, where the index jumps,
+        # every slice_len steps
+        start = torch.zeros(n, dtype=torch.bool, device=segment.device)
+        start[0] = True
+        start[1:] |= segment[1:] != segment[:-1]
+        if ends is not None:
+            start[1:] |= ends[:-1]
+        if index is not None:
+            start[1:] |= index[1:] != index[:-1] + 1
+        if slice_len is not None:
+            start[::slice_len] = True
+        pos = real.nonzero().squeeze(-1)
+        if pos.numel() == 0:
+            raise ValueError(f"{who}: the batch has no real step (mask all False)")
+        start_r = start[pos]
+        start_r[1:] |= pos[1:] != pos[:-1] + 1  # padding in between
+        start_r[0] = True
+        starts = start_r.nonzero().squeeze(-1)
+        if slice_len is None:
+            # a SliceSampler marks the end of every slice (truncated_key): marks missing at the
+            # ends found here mean the batch does not carry them (e.g. a replay buffer's transform
+            # runs before the sampler's info is attached), and two slices could run together.
+            last_real = pos[torch.cat([starts[1:] - 1, starts.new_tensor([pos.numel() - 1])])]
+            if ends is None or not ends[last_real].all():
+                raise ValueError(
+                    f"{who} got a flat batch whose slice ends are not marked ({self.truncated_key!r}, as the "
+                    "SliceSampler writes them into its sample): its slices cannot be told apart. Appended to a "
+                    "replay buffer (which runs its transforms before it attaches the sampler's info), pass "
+                    "slice_len=<the SliceSampler's slice_len> (strict_length=True); otherwise call the transform "
+                    "on rb.sample()'s output, or reshape the batch to [num_slices, slice_len]."
+                )
+        lengths = torch.diff(torch.cat([starts, starts.new_tensor([pos.numel()])]))
+        steps = torch.arange(int(lengths.max()), device=segment.device)
+        wmask = steps < lengths.unsqueeze(-1)
+        windows = tensordict[pos[starts.unsqueeze(-1) + torch.minimum(steps, (lengths - 1).unsqueeze(-1))]]
+        out = self.relabel(windows, mask=wmask)
+
+        for key in (self.goal_key, self.reward_key, self.return_to_go_key):
+            value = out.get(key)[wmask]
+            old = tensordict.get(key, None)
+            if key == self.goal_key:
+                new = old.clone()
+            else:
+                new = torch.zeros((n, *value.shape[1:]), dtype=value.dtype, device=value.device)
+                if old is not None:
+                    new = new.reshape(old.shape)
+            new[pos] = value.reshape(new[pos].shape)
+            tensordict.set(key, new)
+        if self.relabeled_key is not None:
+            relabeled = torch.zeros(n, dtype=torch.bool, device=segment.device)
+            relabeled[pos] = out.get(self.relabeled_key)[wmask]
+            tensordict.set(self.relabeled_key, relabeled)
+        if not mask_given:
+            tensordict.set(self.mask_key, real)
+        return tensordict
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.mode == "augment":
             return tensordict
+        if tensordict.batch_dims == 1:
+            return self.relabel_flat(tensordict)
         return self.relabel(tensordict)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:

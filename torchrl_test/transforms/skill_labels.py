@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from torchrl_test.skills import NUM_SKILLS, Skill
@@ -42,3 +43,9 @@ class ConstantSkill(Transform):
             if value is not None:
                 tensordict.set(key, torch.full_like(value, self.skill))
         return tensordict
+
+    def set_container(self, container) -> None:
+        if isinstance(container, EnvBase) or getattr(container, "parent", None) is not None:
+            raise ValueError(f"{type(self).__name__} rewrites the skill labels of stored data and cannot be appended "
+                             "to an env; use it on a replay buffer's samples (rb.append_transform) or call it on data.")
+        super().set_container(container)

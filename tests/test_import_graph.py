@@ -320,3 +320,32 @@ def test_recipes_import_nothing_from_tests():
                                        is_package=path.name == "__init__.py", prefix="tests"):
             bad.append(f"{path.relative_to(REPO)}:{line}: {name} imports {target}")
     assert not bad, "recipes import from tests/:\n" + "\n".join(bad)
+
+
+def function_level_imports(source: str, prefix: str = PACKAGE) -> list[int]:
+    """Lines of the imports of ``prefix`` (absolute or relative) inside a function body of ``source``."""
+    lines = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for inner in ast.walk(node):
+                if isinstance(inner, ast.Import) and any(a.name.split(".")[0] == prefix for a in inner.names):
+                    lines.append(inner.lineno)
+                elif isinstance(inner, ast.ImportFrom) and (inner.level or (inner.module or "").split(".")[0] == prefix):
+                    lines.append(inner.lineno)
+    return sorted(set(lines))
+
+
+def test_function_level_import_reader_finds_one():
+    source = "import os\nfrom torchrl_test import skills\ndef f():\n    from torchrl_test.envs import x\n    import os\n"
+    assert function_level_imports(source) == [4]
+
+
+def test_package_imports_sit_at_the_top_of_their_files():
+    # Package-internal imports belong at the top (an optional third-party dependency may be
+    # imported where it is needed, behind its guard; the package's own modules never need that).
+    found = []
+    for root in (REPO / PACKAGE, REPO / "recipes"):
+        for path in sorted(root.rglob("*.py")):
+            for prefix in (PACKAGE, "recipes"):
+                found += [f"{path.relative_to(REPO)}:{line}" for line in function_level_imports(path.read_text(), prefix)]
+    assert not found, "package imports inside functions: " + ", ".join(found)

@@ -47,6 +47,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
+from torchrl_test.modules.skill_transformer import SkillTransformer
 from torchrl_test.skills import NUM_SKILLS, Skill
 
 __all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES", "TESTInferenceWrapper"]
@@ -390,8 +391,6 @@ class TESTInferenceWrapper(HierarchicalPolicy):
 
 def _encoder_of(actor: TensorDictModuleBase):
     """The :class:`~torchrl_test.modules.SkillTransformer` inside ``actor``, or None."""
-    from torchrl_test.modules.skill_transformer import SkillTransformer
-
     return next((m for m in actor.modules() if isinstance(m, SkillTransformer)), None)
 
 

@@ -26,6 +26,7 @@ from collections.abc import Callable
 import torch
 
 __all__ = [
+    "skill_index",
     "Skill",
     "SKILL_NAMES",
     "NUM_SKILLS",
@@ -68,6 +69,45 @@ class Skill(enum.IntEnum):
 
 SKILL_NAMES: tuple[str, ...] = tuple(s.name.lower() for s in Skill)
 NUM_SKILLS = len(Skill)
+
+
+def skill_index(value, key: str = "skill", *, integral_floats: bool = False) -> int:
+    """The skill index ``value`` (a Python or NumPy integer, or a one-element integer tensor or
+    array) as an ``int`` in ``[0, NUM_SKILLS)``; a ``TypeError`` or ``ValueError`` naming ``key``
+    for anything else: floats (unless ``integral_floats`` and the value is a whole number, as the
+    dm_env action's last component), booleans, complex numbers, vectors of several skills, or an
+    index out of range. Nothing is rounded or truncated.
+
+    Examples:
+        >>> skill_index(torch.tensor(2))
+        2
+        >>> skill_index(1.5)
+        Traceback (most recent call last):
+        ...
+        TypeError: 'skill' must be an integer skill index in [0, 5), got 1.5 (float)
+    """
+    accepted = f"an integer skill index in [0, {NUM_SKILLS})"
+    raw = value
+    if isinstance(value, torch.Tensor):
+        if value.numel() != 1:
+            raise ValueError(f"{key!r} must be one {accepted[3:]}, got {value.numel()} values of shape {tuple(value.shape)}")
+        dtype, value = value.dtype, value.reshape(()).item()
+        if dtype == torch.bool or dtype.is_complex or (dtype.is_floating_point and not integral_floats):
+            raise TypeError(f"{key!r} must be {accepted}, got a {dtype} tensor")
+    elif hasattr(value, "shape") and hasattr(value, "dtype"):  # a NumPy array or scalar
+        if value.size != 1:
+            raise ValueError(f"{key!r} must be one {accepted[3:]}, got {value.size} values of shape {tuple(value.shape)}")
+        kind = value.dtype.kind
+        value = value.reshape(()).item()
+        if kind in "bcUSOV" or (kind == "f" and not integral_floats):
+            raise TypeError(f"{key!r} must be {accepted}, got {raw!r} (dtype {raw.dtype})")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+            isinstance(value, float) and not (integral_floats and value.is_integer())):
+        raise TypeError(f"{key!r} must be {accepted}, got {raw!r} ({type(raw).__name__})")
+    if not 0 <= value < NUM_SKILLS:
+        raise ValueError(f"unknown skill index {value!r} for {key!r}: it must be {accepted}; "
+                         f"skills are {dict(enumerate(SKILL_NAMES))}")
+    return int(value)
 
 #: name -> (start, stop) of each field in the goal / achieved-state vector.
 GOAL_FIELDS: dict[str, tuple[int, int]] = {

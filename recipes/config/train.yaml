@@ -2,7 +2,9 @@
 #   python -m recipes.train                                  # TEST on the reproduction's dataset and settings
 #   python -m recipes.train method=lstm_gmm seed=1
 #   python -m recipes.train dataset=synthetic train.num_batches=200   # no simulator: a quick check
-#   python -m recipes.train resume=true                      # continue from ${run_dir}/checkpoint.pt
+#   python -m recipes.train                                  # rerun: resumes from ${run_dir}/checkpoint.pt,
+#                                                            # does nothing if that run finished
+#   python -m recipes.train seed=1 overwrite=true            # replace the run of another configuration there
 #   torchrun --nproc_per_node=2 -m recipes.train             # DDP: 2 ranks, data.batch_size per rank
 # The run ends with ${run_dir}/policy.pt, a policy checkpoint for torchrl_test.methods.load_policy.
 defaults:
@@ -19,7 +21,8 @@ logger:
   backend: csv               # csv | tensorboard | wandb | none
   log_interval: 10           # batches
 checkpoint_interval: 500     # batches between trainer checkpoints (0: only at the end)
-resume: false
+resume: false                # kept for old command lines: a rerun resumes by itself (and starts if no checkpoint)
+overwrite: false             # true: delete the run of another configuration in run_dir (its policy, checkpoint, logs) and train
 eval:                        # rollouts of the policy being trained, logged under eval/ (rank 0)
   interval: 0                # batches between evaluations (0: none)
   furniture: square_table

@@ -49,7 +49,7 @@ def test_vision_noise_matches_configured_std():
 def test_out_of_range_noise_is_rejected():
     with pytest.raises(ValueError, match="noise_std"):
         AssemblyCell("square_table", config=CellConfig(vision_noise=0.5))
-    with pytest.raises(ValueError, match="noise_std"):
+    with pytest.raises(ValueError, match="CellConfig.vision_noise"):  # checked before the scene is built
         AssemblyCell("square_table", config=CellConfig(vision_noise=float("nan")))
 
 

@@ -1,5 +1,7 @@
 """recipes/train.py end to end: synthetic data (train, then resume to a longer run) and a collected dataset."""
 
+import re
+
 import pytest
 import torch
 
@@ -42,8 +44,8 @@ def test_recipe_trains_and_resumes(tmp_path):
     assert trainer_state(tmp_path)["collector"]["batches_done"] == 5
     assert read_checkpoint(tmp_path / "policy.pt")["train"]["num_batches"] == 5
     assert len((tmp_path / "logs" / "test" / "scalars" / "loss_stm.csv").read_text().splitlines()) == 5
-    with pytest.raises(RuntimeError, match="another configuration"):  # a resumed run keeps its configuration
-        train(config(tmp_path, "train.num_batches=6", "resume=true"))
+    with pytest.raises(RuntimeError, match=rf"{re.escape(str(tmp_path))}.*another configuration.*'loss.mode'"):
+        train(config(tmp_path, "train.num_batches=6", "resume=true"))  # a resumed run keeps its configuration
 
 
 def test_recipe_ablation_without_tactile(tmp_path):
@@ -121,3 +123,65 @@ def test_recipe_relabels_its_windows_in_hindsight(tmp_path):
 def test_recipe_refuses_a_missing_dataset_and_names_the_command(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"no dataset at .*nowhere: collect it with `python -m recipes.collect"):
         train(config(tmp_path, f"dataset.path={tmp_path / 'nowhere'}", synthetic=False))
+
+
+def _rows(run_dir, name="loss_stm"):
+    return (run_dir / "logs" / "test" / "scalars" / f"{name}.csv").read_text().splitlines()
+
+
+def test_recipe_is_safe_to_rerun(tmp_path, capsys):
+    from recipes.train import RunFolderError
+
+    path = train(config(tmp_path, "train.num_batches=2"))
+    before = path.read_bytes(), (tmp_path / "checkpoint.pt").read_bytes(), _rows(tmp_path)
+    assert train(config(tmp_path, "train.num_batches=2")) == path  # finished, same configuration: nothing to do
+    assert "already holds the finished run" in capsys.readouterr().out
+    assert (path.read_bytes(), (tmp_path / "checkpoint.pt").read_bytes(), _rows(tmp_path)) == before
+    with pytest.raises(RunFolderError, match=rf"{re.escape(str(tmp_path))}.*another configuration.*'optim.lr', 'seed'"):
+        train(config(tmp_path, "train.num_batches=2", "seed=1", "optim.lr=0.002"))
+    assert path.read_bytes() == before[0]  # refused before any write
+    train(config(tmp_path, "train.num_batches=2", "seed=1", "overwrite=true"))
+    assert read_checkpoint(path)["seed"] == 1 and len(_rows(tmp_path)) == 2  # replaced, logs included
+    # resume=true where no checkpoint is yet (a job killed before its first one): it starts
+    fresh = tmp_path / "fresh"
+    train(config(fresh, "train.num_batches=2", "resume=true"))
+    assert trainer_state(fresh)["collector"]["batches_done"] == 2 and len(_rows(fresh)) == 2
+    # a killed run (checkpoint, no policy) resumes without resume=true
+    (fresh / "policy.pt").unlink()
+    train(config(fresh, "train.num_batches=3"))
+    assert trainer_state(fresh)["collector"]["batches_done"] == 3 and len(_rows(fresh)) == 3
+
+
+def test_resumed_run_logs_one_row_per_step(tmp_path, monkeypatch):
+    """Killed after batch 3 of 4 (checkpoint at batch 2), resumed: the log and weights equal an
+    uninterrupted run's, one row per step."""
+    from torchrl_test.trainers.offline import CheckpointHook
+
+    overrides = ("train.num_batches=4", "checkpoint_interval=2")
+    whole = tmp_path / "whole"
+    train(config(whole, *overrides))
+
+    killed = tmp_path / "killed"
+    call = CheckpointHook.__call__
+
+    def kill_at_batch_3(self):
+        call(self)
+        if self.batches == 3:
+            raise KeyboardInterrupt("killed")
+
+    with monkeypatch.context() as m:
+        m.setattr(CheckpointHook, "__call__", kill_at_batch_3)
+        with pytest.raises(KeyboardInterrupt):
+            train(config(killed, *overrides))
+    assert trainer_state(killed)["collector"]["batches_done"] == 2 and not (killed / "policy.pt").exists()
+    with open(killed / "logs" / "test" / "scalars" / "loss_stm.csv", "a") as f:  # and a row past the kill
+        f.write("9999,0.5\n")
+    assert len(_rows(killed)) == 4  # steps 1, 2, 3 and the stray one
+    train(config(killed, *overrides))
+    for name in ("loss_stm", "lr"):
+        rows = _rows(killed, name)
+        steps = [r.split(",")[0] for r in rows]
+        assert len(steps) == 4 and len(set(steps)) == 4, rows
+        assert rows == _rows(whole, name)
+    a, b = read_checkpoint(killed / "policy.pt")["state_dict"], read_checkpoint(whole / "policy.pt")["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)

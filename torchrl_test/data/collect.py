@@ -39,6 +39,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
@@ -187,9 +188,15 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
         raise ValueError("give one of num_segments and num_episodes, not both")
     if num_segments is None and num_episodes is None:
         num_segments = 2000
+    for name, value in (("num_segments", num_segments), ("num_episodes", num_episodes), ("seed", seed),
+                        ("num_workers", num_workers), ("flush_every", flush_every)):
+        if value is None and name in ("num_segments", "num_episodes"):
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise TypeError(f"collect_dataset: {name} must be an integer, got {value!r} ({type(value).__name__})")
+        if value < (0 if name == "seed" else 1):
+            raise ValueError(f"collect_dataset: {name} must be >= {0 if name == 'seed' else 1}, got {value!r}")
     target = num_segments if num_segments is not None else num_episodes
-    if int(target) < 1:
-        raise ValueError(f"the collection target must be >= 1, got {target}")
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if backend == "ray":

@@ -91,6 +91,22 @@ class CellConfig:
     thread_friction: float = 0.3
     safety: dict = field(default_factory=dict)
 
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first out-of-range field (noise levels must be >= 0,
+        rates and limits > 0, the workspace low corner below the high one)."""
+        for name in ("vision_noise", "vision_rotation_noise", "vision_latency"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"CellConfig.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("control_dt", "tactile_hz", "vision_hz", "max_speed", "max_angular_speed", "max_grip_force"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"CellConfig.{name} must be a finite number > 0, got {value!r}")
+        if len(self.workspace_low) != 3 or len(self.workspace_high) != 3 or any(
+                not lo < hi for lo, hi in zip(self.workspace_low, self.workspace_high, strict=True)):
+            raise ValueError(f"CellConfig.workspace_low must lie below workspace_high in x, y and z, got "
+                             f"{self.workspace_low!r} and {self.workspace_high!r}")
+
 
 @dataclass
 class MoveOutcome:
@@ -117,6 +133,7 @@ class AssemblyCell:
         self.spec = get_furniture(furniture)
         self.embodiment = embodiment
         self.config = config or CellConfig()
+        self.config.validate()  # before the scene is built
         self.root, self.names = build_scene(self.spec, embodiment=embodiment, render_quality=render_quality)
         self.physics = mjcf.Physics.from_mjcf_model(self.root)
         self.model: mujoco.MjModel = self.physics.model.ptr

@@ -3,7 +3,8 @@
 ``FurnitureDmEnv`` follows dm_control's ``control.Environment`` conventions (``physics``,
 ``action_spec()``, ``observation_spec()``, ``TimeStep``s with float64 ordered observations), so
 dm_control tooling that reads ``env.physics`` (rendering, ``dm_control.viewer``) works on it.
-The skill index travels as the last action component, rounded to the nearest integer.
+The skill index travels as the last action component, a whole number in ``[0, 5)`` (``2.0``; ``2.4`` is
+refused, not rounded). Action components outside ``[-1, 1]`` are clipped to the bounds by the cell.
 
 Examples:
     >>> from torchrl_test.envs.dm_env import FurnitureDmEnv
@@ -27,7 +28,7 @@ from dm_env import specs
 from torchrl_test.envs.furniture import FurnitureSpec
 from torchrl_test.envs.observations import ACTION_DIM, PROPRIO_DIM, VISION_DIM
 from torchrl_test.envs.task import OneLegAssembly, TaskConfig
-from torchrl_test.skills import NUM_SKILLS
+from torchrl_test.skills import NUM_SKILLS, skill_index
 
 __all__ = ["FurnitureDmEnv"]
 
@@ -78,10 +79,14 @@ class FurnitureDmEnv(dm_env.Environment):
         """One policy step: 7 normalized action values, then the skill index."""
         if self._needs_reset:
             return self.reset()
+        if np.iscomplexobj(action) or np.asarray(action).dtype.kind in "bUSOV":
+            raise TypeError(f"action must hold {ACTION_DIM + 1} real numbers (7 floats and the skill), "
+                            f"got dtype {np.asarray(action).dtype}")
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM + 1,):
             raise ValueError(f"action must have shape ({ACTION_DIM + 1},) (7 floats and the skill), got {action.shape}")
-        result = self.task.step(action[:ACTION_DIM], int(round(action[ACTION_DIM])))
+        skill = skill_index(action[ACTION_DIM], f"action[{ACTION_DIM}] (the skill)", integral_floats=True)
+        result = self.task.step(action[:ACTION_DIM], skill)
         obs = self._observation(result["skill_done"])
         if result["terminated"]:
             self._needs_reset = True

@@ -149,6 +149,10 @@ class FurnitureSpec:
             self._fail("leg_slant", f"must lie in [0, 30) degrees, got {self.leg_slant}")
         half_x, half_y = self.top_size[0] / 2, self.top_size[1] / 2
         for i, hole in enumerate(self.holes):
+            for coord in ("x", "y", "tilt", "tilt_direction"):
+                value = getattr(hole, coord)
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    self._fail(f"holes[{i}].{coord}", f"must be a finite number, got {value!r}")
             if not 0 <= hole.tilt < 25:
                 self._fail(f"holes[{i}].tilt", f"must lie in [0, 25) degrees, got {hole.tilt}")
             margin = self.opening_half_width(hole)

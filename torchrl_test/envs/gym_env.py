@@ -27,7 +27,7 @@ from gymnasium import spaces
 from torchrl_test.envs.furniture import FurnitureSpec
 from torchrl_test.envs.observations import ACTION_DIM, PROPRIO_DIM, VISION_DIM
 from torchrl_test.envs.task import OneLegAssembly, TaskConfig
-from torchrl_test.skills import NUM_SKILLS
+from torchrl_test.skills import NUM_SKILLS, skill_index
 
 __all__ = ["FurnitureGymEnv", "register_gymnasium_envs", "GYM_IDS"]
 
@@ -38,7 +38,9 @@ class FurnitureGymEnv(gymnasium.Env):
     """The task as a ``gymnasium.Env`` with ``Dict`` observation and action spaces.
 
     Actions are ``{"action": float32[7] in [-1, 1], "skill": int}``; the privileged state and
-    the skill goal are in ``info``.
+    the skill goal are in ``info``. Action components outside ``[-1, 1]`` are clipped to the bounds
+    by the cell; a skill that is not an integer index in ``[0, 5)`` (a float, a vector) is refused,
+    and so is a step before the first :meth:`reset`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -51,6 +53,8 @@ class FurnitureGymEnv(gymnasium.Env):
         if vision_noise is not None:
             config.cell.vision_noise = vision_noise
         if max_steps is not None:
+            if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+                raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
             config.max_steps = max_steps
         self.task = OneLegAssembly(furniture, embodiment, config)
         self.render_mode = render_mode
@@ -65,6 +69,7 @@ class FurnitureGymEnv(gymnasium.Env):
             "skill": spaces.Discrete(NUM_SKILLS),
         })
         self._rng = np.random.default_rng()
+        self._started = False
 
     def _obs(self, skill_done: bool) -> dict:
         obs = self.task.observation()
@@ -77,11 +82,17 @@ class FurnitureGymEnv(gymnasium.Env):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self.task.reset(self._rng, (options or {}).get("initial_state"))
+        self._started = True
         return self._obs(False), {"state": self.task.state(), "goal": self.task.goal(0)}
 
     def step(self, action):
         """One policy step; ``info`` holds the safety rule, success, state and skill goal."""
-        result = self.task.step(np.asarray(action["action"]), int(action["skill"]))
+        if not self._started:
+            raise RuntimeError("FurnitureGymEnv.step called before reset(): call env.reset() first")
+        if not isinstance(action, dict) or not {"action", "skill"} <= set(action):
+            got = sorted(action) if isinstance(action, dict) else type(action).__name__
+            raise KeyError(f"FurnitureGymEnv.step needs an action dict with keys 'action' and 'skill', got {got}")
+        result = self.task.step(np.asarray(action["action"]), skill_index(action["skill"], "skill"))
         info = {k: result[k] for k in ("safety", "success", "diverged", "skill_done", "ticks")}
         info.update(state=self.task.state(), goal=result["goal"])
         return self._obs(result["skill_done"]), result["reward"], result["terminated"], result["truncated"], info

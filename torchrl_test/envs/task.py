@@ -70,6 +70,30 @@ class TaskConfig:
     depth_tolerance: float = 0.0005
     cell: CellConfig = field(default_factory=CellConfig)
 
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first out-of-range field: ``max_steps`` >= 1, the
+        action scales > 0, the initial-state ranges ``(low, high)`` with ``low <= high``, the
+        tolerances >= 0; then the cell's fields (:meth:`CellConfig.validate`)."""
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, (int, np.integer)) or self.max_steps < 1:
+            raise ValueError(f"TaskConfig.max_steps must be an integer >= 1, got {self.max_steps!r}")
+        for name in ("max_translation", "max_rotation"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"TaskConfig.{name} must be a finite number > 0, got {value!r}")
+        for name in ("r_penalty", "alpha", "success_position_tolerance", "success_angle_tolerance", "depth_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"TaskConfig.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("top_x", "top_y", "top_yaw", "rack_x", "rack_y", "leg_yaw"):
+            value = getattr(self, name)
+            try:
+                low, high = (float(v) for v in value)
+            except (TypeError, ValueError):
+                raise ValueError(f"TaskConfig.{name} must be a (low, high) pair of numbers, got {value!r}") from None
+            if not (math.isfinite(low) and math.isfinite(high) and low <= high):
+                raise ValueError(f"TaskConfig.{name} must be a finite range with low <= high, got {value!r}")
+        self.cell.validate()
+
 
 def _to_frame(frame_pos, frame_quat, pos, quat):
     inv = quat_conj(frame_quat)
@@ -90,6 +114,7 @@ class OneLegAssembly:
     def __init__(self, furniture: str | FurnitureSpec = "square_table", embodiment: str = "floating",
                  config: TaskConfig | None = None, *, pixels: bool = False, pixels_size=(84, 84)):
         self.config = config or TaskConfig()
+        self.config.validate()  # before the scene is built
         self.cell = AssemblyCell(furniture, embodiment, self.config.cell)
         self.spec = self.cell.spec
         self._leg_geometry = leg_geometry(self.spec)
@@ -114,7 +139,10 @@ class OneLegAssembly:
         self.assembled = False
 
     def decode_action(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """Tool target pose and gripper command of a normalized action in ``[-1, 1]^7``."""
+        """Tool target pose and gripper command of a normalized action in ``[-1, 1]^7`` (components
+        outside the bounds are clipped to them; complex or boolean actions are refused)."""
+        if np.iscomplexobj(action) or np.asarray(action).dtype.kind in "bUSOV":
+            raise TypeError(f"action must hold {ACTION_DIM} real numbers, got dtype {np.asarray(action).dtype}")
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")

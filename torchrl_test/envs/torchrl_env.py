@@ -38,13 +38,17 @@ from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.observations import ACTION_DIM, PROPRIO, VISION
 from torchrl_test.envs.safety import SafetyRule
 from torchrl_test.envs.task import OneLegAssembly, TaskConfig
-from torchrl_test.skills import GOAL_DIM, NUM_SKILLS, SKILL_NAMES, Skill
+from torchrl_test.skills import GOAL_DIM, NUM_SKILLS, SKILL_NAMES, skill_index
 
 __all__ = ["FurnitureEnv"]
 
 
 class FurnitureEnv(EnvBase):
     """One-leg furniture assembly with tactile sensing, as a TorchRL environment.
+
+    A step reads ``"action"`` (7 real numbers; components outside ``[-1, 1]`` are clipped to the
+    bounds by the cell) and ``"skill"`` (one integer skill index in ``[0, 5)``; floats, booleans
+    and vectors of several skills are refused, not truncated).
 
     Args:
         furniture: registered furniture name (``"square_table"``, ``"stool"``, or one of
@@ -151,12 +155,14 @@ class FurnitureEnv(EnvBase):
             raise KeyError("FurnitureEnv.step: the input tensordict has no 'action' key")
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"'action' must have shape ({ACTION_DIM},), got {tuple(action.shape)}")
+        if action.dtype.is_complex or action.dtype == torch.bool:
+            raise TypeError(f"'action' must hold {ACTION_DIM} real numbers in [-1, 1], got a {action.dtype} tensor")
         if not torch.isfinite(action).all():
             raise ValueError(f"'action' contains NaN or inf: {action.tolist()}")
         skill = tensordict.get("skill", None)
         if skill is None:
             raise KeyError(f"FurnitureEnv.step: the input tensordict has no 'skill' key (one of {SKILL_NAMES})")
-        skill = int(Skill.from_index(skill.reshape(-1)[0]))
+        skill = skill_index(skill, "skill")
         result = self.task.step(action.detach().cpu().numpy(), skill)
         out = self._observe(
             result["goal"], skill_done=result["skill_done"], success=result["success"], diverged=result["diverged"],

@@ -36,7 +36,7 @@ from torchrl_test.methods.checkpoint import make_policy, write_policy_checkpoint
 from torchrl_test.methods.preprocessing import check_preprocess, data_transform
 from torchrl_test.methods.registry import MethodSpec, get_method
 from torchrl_test.modules import HierarchicalPolicy
-from torchrl_test.trainers import load_checkpoint, make_offline_trainer
+from torchrl_test.trainers import load_checkpoint, make_offline_trainer, truncate_logs
 from torchrl_test.trainers.distributed import DistributedContext
 from torchrl_test.transforms import HindsightRelabel
 
@@ -129,7 +129,8 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
     Same ``seed``, same batches and weights.
 
     ``checkpoint_path`` (with ``checkpoint_interval`` batches, 0: only at the end) saves the
-    trainer's state; ``resume`` continues from it (a configuration that differs is refused).
+    trainer's state; ``resume`` continues from it (a configuration that differs is refused), first
+    dropping the rows a CSV ``logger`` holds past the checkpoint's step (one row per step).
     ``evaluate(policy)``, given the policy a checkpoint of the model being trained would deploy
     (over a CPU copy of the network, refreshed before each evaluation), returns the zero-argument
     evaluation logged every ``eval_interval`` batches (e.g.
@@ -173,6 +174,8 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
         eval_module=net, ddp=ctx.enabled, **optim)
     if resume:
         load_checkpoint(trainer, checkpoint_path, resumable)
+        if ctx.is_main:  # rows a killed run logged past the checkpoint: logged again below
+            truncate_logs(logger, trainer.collected_frames)
     start = time.perf_counter()
     trainer.train()
     seconds = time.perf_counter() - start

@@ -17,6 +17,7 @@ from torchrl_test.trainers.offline import (
     make_offline_trainer,
     make_optimizer,
     save_checkpoint,
+    truncate_logs,
 )
 
 __all__ = [
@@ -31,4 +32,5 @@ __all__ = [
     "make_offline_trainer",
     "make_optimizer",
     "save_checkpoint",
+    "truncate_logs",
 ]

@@ -47,6 +47,7 @@ __all__ = [
     "make_offline_trainer",
     "make_optimizer",
     "save_checkpoint",
+    "truncate_logs",
 ]
 
 CHECKPOINT_FORMAT = "torchrl_test.trainer_checkpoint"
@@ -314,6 +315,32 @@ def load_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
     if rng["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(rng["cuda"])
     return payload
+
+
+def truncate_logs(logger: Logger | None, step: int) -> list[pathlib.Path]:
+    """Drop the rows a :class:`~torchrl.record.loggers.CSVLogger` holds past ``step`` (the
+    Trainer's ``collected_frames`` at a checkpoint), so that a run resumed from that checkpoint
+    logs one row per step instead of repeating the steps a killed run logged after it. Each file is
+    rewritten atomically; returns the files changed (none for another logger)."""
+    if not isinstance(logger, CSVLogger):
+        return []
+    changed = []
+    for csv in sorted(pathlib.Path(logger.experiment.log_dir).rglob("*.csv")):
+        lines = csv.read_text().splitlines(keepends=True)
+        keep = []
+        for line in lines:
+            head = line.split(",", 1)[0]
+            try:
+                past = float(head) > step
+            except ValueError:
+                past = False  # not a step row: kept as it is
+            if not past:
+                keep.append(line)
+        if len(keep) != len(lines):
+            text = "".join(keep)
+            write_atomically(csv, lambda tmp, text=text: pathlib.Path(tmp).write_text(text))
+            changed.append(csv)
+    return changed
 
 
 class CheckpointHook:

@@ -19,7 +19,6 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
-from torchrl.envs.transforms import Compose
 
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.data import collect_dataset, load_dataset, read_manifest
@@ -223,11 +222,8 @@ def skill_embeddings(policy, rollout: TensorDictBase) -> np.ndarray:
 
 def _executed_actions(policy, rollout: TensorDictBase) -> torch.Tensor:
     """The cell's actions of a rollout in a policy's transformed env (its inverse transforms applied)."""
-    td = rollout.select("action", *[k for k in ("frame_rotation",) if k in rollout.keys()]).clone()
-    transform = policy.env_transform
-    for t in reversed(list(transform) if isinstance(transform, Compose) else [transform]):
-        td = t.inv(td)
-    return td.get("action")
+    td = rollout.select("action", *[k for k in ("frame_rotation",) if k in rollout.keys()])
+    return policy.env_transform.inv(td).get("action")  # a Compose inverts in reverse order
 
 
 def evaluate_one(cfg: Mapping, root: Path, method: str, furniture: str, seed: int | tuple[int, ...], states: list,

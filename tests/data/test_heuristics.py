@@ -4,14 +4,23 @@ import copy
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 from torchrl.envs.utils import step_mdp
 
 from torchrl_test.data.collect import EpisodeRunner
-from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, HeuristicPolicy
+from torchrl_test.data.heuristics import (
+    PACE_FIELDS,
+    PLANNED_ACTION_KEY,
+    HeuristicConfig,
+    HeuristicPolicy,
+    SkillFSM,
+)
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.cell import CellConfig
+from torchrl_test.envs.geometry import axis_angle_quat
+from torchrl_test.envs.task import TaskConfig
 from torchrl_test.skills import Skill
 
 # The FSM's chain: pick -> reach -> insert -> screw -> (adjust -> screw)*, plus recoveries.
@@ -27,13 +36,13 @@ def test_heuristic_assembles_most_episodes_of_a_fixed_seed_set(furniture):
     success = [bool(e["next", "success"][-1]) for e in episodes]
     assert sum(success) >= 5, success
     for rows in episodes:
-        assert len(rows) <= 80 and rows["skill"][0] == Skill.PICK
+        assert len(rows) <= TaskConfig().max_steps and rows["skill"][0] == Skill.PICK
         skills = rows["skill"]
         changes = torch.nonzero(skills[1:] != skills[:-1]).squeeze(-1)
         for i in changes.tolist():
             assert (int(skills[i]), int(skills[i + 1])) in ALLOWED
-        # Conservative: no action uses the full range in translation.
-        assert rows["action"][:, :3].abs().max() < 0.5
+        # Within the bounds: 1 cm per step times the segment's pace factor (at most 6).
+        assert rows["action"][:, :3].norm(dim=-1).max() <= 1 + 1e-5
 
 
 def test_the_same_seed_replays_the_same_actions_and_another_does_not():
@@ -70,7 +79,7 @@ def test_grasp_tilt_holds_the_bar_at_a_slant_in_the_pads_and_still_assembles():
         env = FurnitureEnv("square_table", seed=4)
         policy = HeuristicPolicy("square_table", seed=4, config=HeuristicConfig(**heuristic))
         td, angles = env.reset(), []
-        for _ in range(80):
+        for _ in range(TaskConfig().max_steps):
             td = env.step(policy(td))
             cell = env.task.cell
             if int(td["skill"]) in (Skill.REACH, Skill.INSERT):
@@ -221,7 +230,7 @@ def test_perturbations_kick_the_free_space_skills_and_spare_the_leg_in_the_hole(
         before = copy.deepcopy(policy)
         td = policy(td)
         skill = Skill(int(td["skill"]))
-        if skill not in seen:
+        if skill not in seen and bool(td["action"][:6].any()):  # (a pause returns before any kick)
             seen.add(skill)
             kicked = {}
             for in_hole, scale in ((False, 1.0), (True, 1.0), (True, 0.25)):
@@ -252,20 +261,74 @@ def test_perturbed_collection_still_assembles_and_zero_probability_changes_nothi
     assert kicked[0].shape != plain.shape or not torch.equal(kicked[0]["action"], plain["action"])
 
 
-def test_max_speedup_takes_bigger_steps_within_the_action_bounds_and_still_assembles():
-    # Paces up to 2.4x the conservative one: fewer steps per episode, steps beyond the default's
-    # 2.5 cm, and no step past the action's bound (6 cm, 90 degrees: norm <= 1 in each part).
-    plain = [EpisodeRunner("square_table", seed=3)(k) for k in range(4)]
-    fast = [EpisodeRunner("square_table", seed=3, heuristic={"max_speedup": 2.4})(k) for k in range(4)]
-    assert sum(bool(r["next", "success"][-1]) for r in fast) >= 3
-    assert sum(len(r) for r in fast) < 0.85 * sum(len(r) for r in plain)
-    moves = torch.cat([r["action"][:, :3].norm(dim=-1) for r in fast])
-    turns = torch.cat([r["action"][:, 3:6].norm(dim=-1) for r in fast])
-    assert moves.max() > 0.025 / 0.06 * 1.2 and moves.max() <= 1 + 1e-5 and turns.max() <= 1 + 1e-5
-    again = EpisodeRunner("square_table", seed=3, heuristic={"max_speedup": 1.0})(0)
-    assert torch.equal(again["action"], plain[0]["action"])
-    with pytest.raises(ValueError, match="max_speedup"):
-        HeuristicConfig(max_speedup=0.5)
+def _pace_factors(seed=0, n=4000, **config):
+    fsm = SkillFSM("square_table", HeuristicConfig(**config), rng=np.random.default_rng(seed))
+    return np.array([fsm._draw_step_scale() for _ in range(n)])
+
+
+def test_the_pace_factor_is_log_uniform_in_pace_range_and_seeded():
+    # One factor per skill segment, exp(U(log lo, log hi)): as many segments below the nominal
+    # pace as between it and sqrt(3) ~ 1.73 (the geometric mean of [0.5, 6]), and up to the bounds.
+    f = _pace_factors(seed=7)
+    np.testing.assert_array_equal(f, _pace_factors(seed=7))
+    assert not np.array_equal(f, _pace_factors(seed=8))
+    assert f.min() >= 0.5 and f.max() <= 6.0 and f.min() < 0.52 and f.max() > 5.7
+    lo, hi = math.log(0.5), math.log(6.0)
+    logs = np.sort(np.log(f))
+    assert abs(logs.mean() - (lo + hi) / 2) < 0.03  # its sd over 4000 draws: 0.011
+    cdf = (logs - lo) / (hi - lo)
+    k = np.arange(1, len(logs) + 1) / len(logs)
+    ks = max(np.max(k - cdf), np.max(cdf - (k - 1 / len(logs))))
+    assert ks < 1.36 / math.sqrt(len(logs))  # Kolmogorov-Smirnov at 5%
+    assert abs(np.exp(logs.mean()) - math.sqrt(3)) < 0.05
+    # a fixed range draws its one value (and one number of the generator per segment, as any range)
+    fsm = SkillFSM("square_table", HeuristicConfig(pace_range=[1.0, 1.0]), rng=np.random.default_rng(3))
+    assert fsm.config.pace_range == (1.0, 1.0) and fsm._draw_step_scale() == 1.0
+    rng = np.random.default_rng(3)
+    rng.random(), rng.random()  # reset's draw and this one
+    assert fsm.rng.random() == rng.random()
+
+
+@pytest.mark.parametrize("value", [(0.0, 1.0), (-1.0, 2.0), (2.0, 1.0), (1.0, math.inf), (math.nan, 1.0),
+                                   (1.0,), (1.0, 2.0, 3.0), "fast", 2.0])
+def test_pace_range_outside_0_lo_hi_is_a_clear_error(value):
+    with pytest.raises(ValueError, match=r"HeuristicConfig\.pace_range"):
+        HeuristicConfig(pace_range=value)
+
+
+def test_pace_range_takes_a_list_and_stores_a_tuple():
+    assert HeuristicConfig().pace_range == (0.5, 6.0) and HeuristicConfig(pace_range=[0.8, 2]).pace_range == (0.8, 2.0)
+    assert set(PACE_FIELDS) == {"max_step", "max_turn", "max_turn_open", "pace_range"}
+
+
+@pytest.mark.parametrize("factor", [0.5, 1.0, 3.0, 6.0, 9.0])
+def test_a_far_target_takes_a_step_of_the_nominal_pace_times_the_factor_within_the_bounds(factor):
+    # 1 cm and 15 degrees per step at factor 1, a sixth of the action's bounds (6 cm, 90 degrees).
+    task = TaskConfig()
+    fsm = SkillFSM("square_table", HeuristicConfig(), task)
+    fsm.step_scale = factor
+    tcp, quat = np.array([0.0, 0.0, 0.3]), np.array([1.0, 0.0, 0.0, 0.0])
+    obs = {"tcp_pos": tcp, "tcp_quat": quat}
+    move = fsm._encode(obs, tcp + [0.3, 0.2, -0.1], quat, -1.0, 1.0)
+    assert float(np.linalg.norm(move[:3])) * task.max_translation == pytest.approx(min(0.01 * factor, 0.06))
+    assert move[6] == -1.0
+    for grip in (-1.0, 0.3):  # a far turn, the gripper open and closed
+        turn = fsm._encode(obs, tcp, axis_angle_quat([0.0, 0.0, 3.0]), grip, 1.0)
+        assert float(np.linalg.norm(turn[3:6])) * task.max_rotation == pytest.approx(
+            min(math.radians(15) * factor, math.pi / 2))
+        assert float(np.linalg.norm(turn[:3])) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_episodes_mix_paces_within_the_action_bounds_and_still_assemble():
+    # The default pace_range: some segments creep at half the nominal pace, some move at up to
+    # the bounds (norm <= 1 in each part); the nominal pace alone takes longer episodes.
+    mixed = [EpisodeRunner("square_table", seed=3)(k) for k in range(3)]
+    nominal = [EpisodeRunner("square_table", seed=3, heuristic={"pace_range": (1.0, 1.0)})(k) for k in range(3)]
+    assert sum(bool(r["next", "success"][-1]) for r in mixed) >= 2
+    assert sum(len(r) for r in mixed) < sum(len(r) for r in nominal)
+    moves = torch.cat([r["action"][:, :3].norm(dim=-1) for r in mixed])
+    turns = torch.cat([r["action"][:, 3:6].norm(dim=-1) for r in mixed])
+    assert moves.max() > 3 * 0.01 / 0.06 and moves.max() <= 1 + 1e-5 and turns.max() <= 1 + 1e-5
 
 
 def _socket_retreats(rows) -> int:
@@ -284,8 +347,10 @@ def test_insert_presses_on_to_the_entry_depth_and_backs_off_only_after_its_patie
     episodes = [EpisodeRunner("stool", seed=0)(k) for k in range(5)]
     assert [_socket_retreats(r) for r in episodes] == [0] * 5
     assert all(bool(r["next", "success"][-1]) for r in episodes)
-    # Pressing one step only: an insert that has not engaged after it backs off and tries again.
-    hasty = [EpisodeRunner("stool", seed=0, heuristic={"insert_patience": 1})(k) for k in range(5)]
+    # Pressing one step only: an insert that has not engaged after it backs off and tries again
+    # (at the nominal pace: a fast segment's stroke engages within the one step more often).
+    hasty = [EpisodeRunner("stool", seed=0, heuristic={"insert_patience": 1, "pace_range": (1.0, 1.0)})(k)
+             for k in range(5)]
     assert sum(_socket_retreats(r) for r in hasty) >= 1
     with pytest.raises(ValueError, match="insert_patience"):
         HeuristicConfig(insert_patience=0)

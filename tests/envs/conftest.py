@@ -11,7 +11,7 @@ from torchrl_test.envs.geometry import quat_rotate
 def noise_free_heuristic() -> HeuristicConfig:
     """The heuristic skill policies without noise or randomized sub-skills: a plain script."""
     return HeuristicConfig(target_noise=0, angle_noise=0, insert_noise_prob=0, align_noise=0, detour_prob=0,
-                           pause_prob=0, partial_prob=0, step_jitter=0)
+                           pause_prob=0, partial_prob=0, pace_range=(1.0, 1.0))
 
 
 def grasp_leg(cell: AssemblyCell, grip: float = 0.3):

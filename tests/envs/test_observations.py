@@ -111,7 +111,7 @@ def test_the_task_observation_is_its_named_parts(furniture):
     cell = env.task.cell
     td = env.reset()
     checked, speeds = 0, []
-    for _ in range(30):
+    while checked < 5 and int(td["timestep"]) < 200:
         td = env.step(policy(td))
         if int(td["skill"]) != int(Skill.REACH):
             td = step_mdp(td)

@@ -33,7 +33,7 @@ def twist(cell, degrees, grip=0.3):
 def test_scripted_assembly_succeeds(furniture, embodiment):
     env = FurnitureEnv(furniture, embodiment, seed=0)
     policy = HeuristicPolicy(furniture, seed=0, config=noise_free_heuristic())
-    td = env.rollout(80, policy, break_when_any_done=True)
+    td = env.rollout(env.task.config.max_steps, policy, break_when_any_done=True)
     assert bool(td["next", "success"][-1]), f"{furniture}/{embodiment}: thread depth {float(td['next', 'state', 'thread_depth'][-1])}"
     assert bool(td["next", "terminated"][-1])
     depth = float(td["next", "state", "thread_depth"][-1])

@@ -88,7 +88,7 @@ def test_held_leg_tracker_follows_the_leg_the_camera_loses(furniture):
     from torchrl_test.envs.scene import hole_pose_world
 
     spec = get_furniture(furniture)
-    rollout = FurnitureEnv(furniture, seed=0).rollout(80, HeuristicPolicy(furniture, seed=0), break_when_any_done=True)
+    rollout = FurnitureEnv(furniture, seed=0).rollout(300, HeuristicPolicy(furniture, seed=0), break_when_any_done=True)
     assert bool(rollout["next", "success"][-1])
     tracked, raw = [], []
     for t in range(rollout.shape[0]):

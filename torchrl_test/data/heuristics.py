@@ -8,11 +8,12 @@ steps.
 
 What makes it conservative, as a careful real-robot script is:
 
-- steps of at most ``max_step`` (2.5 cm) and ``max_turn`` (30 degrees while holding the leg, 90
-  with the gripper open), each shrunk by a per-skill random factor in [0.7, 1], where the action
-  allows 6 cm and 90 degrees, so every skill takes several policy steps (``max_speedup`` > 1
-  draws the factor in [0.7, ``max_speedup``] instead, capped at the action's bounds: data of
-  several paces, whose faster episodes earn the higher returns);
+- a nominal pace of ``max_step`` (1 cm) and ``max_turn`` / ``max_turn_open`` (15 degrees, the
+  gripper closed / open) per step, a sixth of the action's bounds (6 cm, 90 degrees), scaled per
+  skill segment by a factor drawn log-uniformly from ``pace_range`` ([0.5, 6]) and capped at the
+  bounds: a segment creeps at half the nominal pace, or moves at up to the bounds, and every
+  skill takes several policy steps at the nominal pace; the faster episodes earn the higher
+  returns;
 - a hover above the leg and above the hole before every descent, and a descent along the hole
   axis in short strokes;
 - a full release, back-rotation and regrasp for every half turn of the thread.
@@ -52,8 +53,8 @@ compounding errors); the leg in the hole is spared unless ``perturb_in_hole`` (i
 scaled by ``perturb_in_hole_scale``: a millimetre-sized kick can jam the leg). The kicked action
 is what the data records as ``"action"`` unless ``perturb_label="planned"``: then it records the
 planned one, DART's label, and the kicked one as ``"executed_action"``.
-It fails the way such a script does: by running out of the 80-step budget after retries, or by
-a slip or a drop that the safety monitor reports.
+It fails the way such a script does: by running out of the episode's step budget
+(``TaskConfig.max_steps``) after retries, or by a slip or a drop that the safety monitor reports.
 
 Examples:
     >>> from torchrl_test.envs import FurnitureEnv
@@ -69,7 +70,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,7 +94,7 @@ from torchrl_test.envs.task import TaskConfig
 from torchrl_test.skills import Skill
 
 __all__ = ["HeuristicConfig", "SkillFSM", "HeuristicPolicy", "PACE_FIELDS", "PERTURB_LABELS",
-           "PLANNED_ACTION_KEY", "pace_config"]
+           "PLANNED_ACTION_KEY"]
 
 #: What a perturbed step records as its ``"action"``: the kicked action it executed, or the
 #: action the plan asked for (DART's label; the executed one then goes to ``"executed_action"``).
@@ -105,18 +105,17 @@ PLANNED_ACTION_KEY = "planned_action"
 MIN_MISS_RADIUS = 0.005
 #: The fields of :class:`HeuristicConfig` that set its pace (its step sizes); the others shape the
 #: collection's noise and corrective data.
-PACE_FIELDS = ("max_step", "max_turn", "max_turn_open", "step_jitter", "max_speedup")
+PACE_FIELDS = ("max_step", "max_turn", "max_turn_open", "pace_range")
 
 
 @dataclass
 class HeuristicConfig:
     """Step bounds, noise and sub-skill randomization of the heuristic policies."""
 
-    max_step: float = 0.025
-    max_turn: float = math.radians(30)
-    max_turn_open: float = math.radians(90)
-    step_jitter: float = 0.3
-    max_speedup: float = 1.0
+    max_step: float = 0.01
+    max_turn: float = math.radians(15)
+    max_turn_open: float = math.radians(15)
+    pace_range: tuple[float, float] = (0.5, 6.0)
     target_noise: float = 0.003
     angle_noise: float = math.radians(3)
     insert_noise_prob: float = 0.5
@@ -151,13 +150,23 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.perturb_label must be one of {PERTURB_LABELS}, got {self.perturb_label!r}")
         if self.perturb_in_hole_scale < 0:
             raise ValueError(f"HeuristicConfig.perturb_in_hole_scale must be >= 0, got {self.perturb_in_hole_scale}")
-        if self.max_speedup < 1.0:
-            raise ValueError(f"HeuristicConfig.max_speedup must be >= 1 (1: the conservative pace), got {self.max_speedup}")
+        self.pace_range = _pace_range(self.pace_range)
         if self.insert_patience < 1:
             raise ValueError(f"HeuristicConfig.insert_patience must be >= 1 step, got {self.insert_patience}")
         if self.reach_miss_radius < MIN_MISS_RADIUS:
             raise ValueError(f"HeuristicConfig.reach_miss_radius must be >= {MIN_MISS_RADIUS} m (a miss closer "
                              f"than that passes the reach's 3 mm test), got {self.reach_miss_radius}")
+
+
+def _pace_range(value) -> tuple[float, float]:
+    """``value`` as a ``(lo, hi)`` tuple of finite factors with ``0 < lo <= hi``, or ``ValueError``."""
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"HeuristicConfig.pace_range must be a pair (lo, hi) of numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= hi):
+        raise ValueError(f"HeuristicConfig.pace_range must be finite with 0 < lo <= hi, got {value!r}")
+    return lo, hi
 
 
 @dataclass
@@ -219,10 +228,10 @@ class SkillFSM:
         self.step_scale = self._draw_step_scale()
 
     def _draw_step_scale(self) -> float:
-        """The skill's step-size factor, uniform in [1 - step_jitter, max_speedup]."""
-        c = self.config
-        # Written so that max_speedup = 1 draws what 1 - step_jitter * u drew (older datasets replay).
-        return c.max_speedup - (c.max_speedup - 1.0 + c.step_jitter) * float(self.rng.random())
+        """The segment's pace factor, log-uniform in ``pace_range``: one draw of ``self.rng``."""
+        lo, hi = self.config.pace_range
+        u = float(self.rng.random())
+        return lo if lo == hi else math.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * u)
 
     def _leg_near_tool(self, obs) -> bool:
         grasp, _ = grasp_candidates(self.spec, obs["leg_pose"])
@@ -330,8 +339,9 @@ class SkillFSM:
         back = tcp_pos - tool_axis * 0.008
         target_twist = self.cell_config.wrist_limit * (c.adjust_twist + c.adjust_twist_spread * self.rng.random())
         turn = target_twist - _twist(tcp_quat)
-        # Turn in pieces under half a turn each (so no waypoint is reached the short way round).
-        pieces = max(2, math.ceil(abs(turn) / c.max_turn_open))
+        # Turn in pieces of the segment's open-gripper turn (under half a turn each, so no
+        # waypoint is reached the short way round).
+        pieces = max(2, math.ceil(abs(turn) / self._turn_limit(c.max_turn_open)))
         turns = [quat_mul(axis_angle_quat([0, 0, turn * k / pieces]), tcp_quat) for k in range(1, pieces + 1)]
         ready = turns[-1]
         return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
@@ -426,23 +436,6 @@ class SkillFSM:
         delta, rot = delta * fraction / limit, rot * fraction / limit
         action = np.concatenate([delta / t.max_translation, rot / t.max_rotation, [grip]])
         return np.clip(action, -1.0, 1.0)
-
-
-def pace_config(config: HeuristicConfig | Mapping | None = None) -> HeuristicConfig:
-    """The default heuristic at the pace of ``config`` (a config or its overrides): its
-    :data:`PACE_FIELDS`, none of its collection noise. The evaluation's heuristic row is the
-    demonstrator at the pace the learned methods were taught.
-
-    Examples:
-        >>> pace = pace_config({"max_turn": 1.3, "perturb_prob": 0.3})
-        >>> pace.max_turn, pace.perturb_prob
-        (1.3, 0.0)
-    """
-    given = dataclasses.asdict(config) if isinstance(config, HeuristicConfig) else dict(config or {})
-    unknown = sorted(set(given) - {f.name for f in dataclasses.fields(HeuristicConfig)})
-    if unknown:
-        raise ValueError(f"unknown HeuristicConfig fields {unknown}")
-    return HeuristicConfig(**{k: given[k] for k in PACE_FIELDS if k in given})
 
 
 class HeuristicPolicy(TensorDictModuleBase):

@@ -6,7 +6,7 @@ furniture: square_table
 num_segments: 16000            # 8x the paper's 2,000 skill-segment trajectories (the stool needs them)
 num_episodes: null             # or a number of episodes (num_segments=null)
 seed: 0
-max_steps: null                # episode cap (null: the task's 80 policy steps)
+max_steps: null                # episode cap (null: the task's, TaskConfig.max_steps)
 vision_noise: null             # camera noise override, metres (null: the cell's default)
 heuristic:                     # HeuristicConfig fields (docs/heuristics.rst)
   approach_noise: 0.006        # corrective approaches
@@ -16,5 +16,4 @@ heuristic:                     # HeuristicConfig fields (docs/heuristics.rst)
   perturb_angle_noise: 0.05
   perturb_label: planned
   reach_miss_prob: 0.3         # descents beside the hole and the way back ("Missed descents")
-  max_turn: 1.3089969          # 75-degree screw turns ("Its pace")
 task: {}                       # TaskConfig overrides of the initial-state ranges, e.g. '+dataset.task.top_y=[-0.16,-0.06]'

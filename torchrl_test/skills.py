@@ -26,6 +26,9 @@ from collections.abc import Callable
 import torch
 
 __all__ = [
+    "R_PENALTY",
+    "ALPHA",
+    "segment_return_to_go",
     "skill_index",
     "Skill",
     "SKILL_NAMES",
@@ -120,6 +123,13 @@ GOAL_FIELDS: dict[str, tuple[int, int]] = {
 }
 GOAL_DIM = 16
 
+#: The reward's time penalty and arrival bonus (:func:`goal_reward`). One step costs 1, as much as
+#: 10 cm or 1 rad of distance to the goal; the bonus pays for one step, so a segment never earns
+#: more than its steps cost and a return ranks episodes by how soon each goal is reached (an
+#: extra segment, a retry or a regrasp, lowers it).
+R_PENALTY = 1.0
+ALPHA = 1.0
+
 #: distance units: 10 cm of position, 1 rad of orientation and 1 cm of thread depth each count 1.
 POSITION_SCALE = 10.0
 ANGLE_SCALE = 1.0
@@ -198,8 +208,8 @@ def goal_reward(
     goal: torch.Tensor,
     skill,
     *,
-    r_penalty: float = 0.1,
-    alpha: float = 5.0,
+    r_penalty: float = R_PENALTY,
+    alpha: float = ALPHA,
     tolerance: float = 0.1,
     reached: torch.Tensor | None = None,
     distance_fn: DistanceFn | None = None,
@@ -213,9 +223,36 @@ def goal_reward(
         >>> import torch
         >>> s = torch.zeros(16); s[3] = s[10] = 1.0
         >>> round(float(goal_reward(s, s, 0)), 3)  # at the goal: penalty plus bonus
-        4.9
+        0.0
+        >>> s[0] = 0.05                                   # 5 cm from it
+        >>> round(float(goal_reward(s, torch.zeros(16).index_fill(0, torch.tensor([3, 10]), 1.0), 0)), 3)
+        -1.5
     """
     d = (distance_fn or goal_distance)(achieved, goal, skill)
     if reached is None:
         reached = d <= tolerance
     return -r_penalty - d + alpha * reached.to(d.dtype).reshape(d.shape)
+
+
+def segment_return_to_go(reward: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
+    """The reward-to-go of flat ``[N]`` steps within their skill segment: ``R_t`` sums the rewards
+    from step ``t`` to the last step of its segment (the paper's segments: ``segment`` holds each
+    step's segment id, the steps of a segment contiguous). ``reward`` is ``[N]`` or ``[N, 1]``;
+    the result has its shape and dtype.
+
+    Examples:
+        >>> import torch
+        >>> segment_return_to_go(torch.tensor([-1.0, -1.0, 0.0, -2.0, 1.0]), torch.tensor([0, 0, 0, 1, 1])).tolist()
+        [-2.0, -1.0, 0.0, -1.0, 1.0]
+    """
+    flat = reward.reshape(-1).double()
+    segment = segment.reshape(-1)
+    if segment.shape != flat.shape:
+        raise ValueError(f"segment_return_to_go: {tuple(segment.shape)} segment ids for {flat.numel()} rewards")
+    n = flat.numel()
+    suffix = torch.cat([flat.flip(0).cumsum(0).flip(0), flat.new_zeros(1)])
+    last = torch.ones(n, dtype=torch.bool, device=flat.device)
+    last[:-1] = segment[1:] != segment[:-1]
+    ends = torch.nonzero(last).squeeze(-1)
+    end_of_step = ends[torch.cumsum(torch.cat([last.new_zeros(1), last[:-1]]).long(), 0)]
+    return (suffix[:n] - suffix[end_of_step + 1]).to(reward.dtype).reshape(reward.shape)

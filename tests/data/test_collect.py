@@ -59,10 +59,11 @@ def test_goals_and_rewards_on_a_hand_checked_episode():
     assert rows["goal"][0, 0] == pytest.approx(0.03) and rows["goal"][1, 0] == pytest.approx(0.03)
     assert rows["goal"][2, 7] == pytest.approx(0.08) and rows["goal"][3, 7] == pytest.approx(0.08)
     assert rows["goal"][4, 7] == pytest.approx(0.09)
-    # r = -0.1 - d + 5 * beta. pick: d = 10 * |ee - g_ee|; reach: d = 10 * |leg - g_leg|.
-    expected = [-0.1 - 0.2, -0.1 + 5.0, -0.1 - 0.3, -0.1 + 5.0, -0.1]
+    # r = -1 - d + 1 * beta. pick: d = 10 * |ee - g_ee|; reach: d = 10 * |leg - g_leg|.
+    expected = [-1 - 0.2, -1 + 1.0, -1 - 0.3, -1 + 1.0, -1]
     assert rows["next", "reward"].squeeze(-1).tolist() == pytest.approx(expected, abs=1e-5)
-    rtg = [sum(expected[t:]) for t in range(5)]
+    # the reward-to-go sums to the end of the step's segment (steps 0-1, 2-3, 4)
+    rtg = [expected[0] + expected[1], expected[1], expected[2] + expected[3], expected[3], expected[4]]
     assert rows["return_to_go"].squeeze(-1).tolist() == pytest.approx(rtg, abs=1e-5)
     assert "task_goal" in rows.keys() and ("next", "task_reward") in rows.keys(True)
     assert "skill_done" not in rows.keys()  # root copies of the previous step's flags are dropped
@@ -97,12 +98,14 @@ def test_real_episodes_follow_the_paper_definitions(small_dataset):
         assert torch.equal(td["goal"][m], end.expand_as(td["goal"][m]))
         assert td["skill"][m].unique().numel() == 1
     d = goal_distance(td["next", "state", "achieved"], td["goal"], td["skill"])
-    expected = -0.1 - d + 5.0 * skill_done.float()
+    expected = -1.0 - d + 1.0 * skill_done.float()
     torch.testing.assert_close(td["next", "reward"].squeeze(-1), expected)
-    for e in ep.unique():
-        m = ep == e
+    for s in seg.unique():  # the reward-to-go: to the segment's end
+        m = seg == s
         r = td["next", "reward"][m].squeeze(-1)
         torch.testing.assert_close(td["return_to_go"][m].squeeze(-1), r.flip(0).cumsum(0).flip(0))
+    for e in ep.unique():
+        m = ep == e
         assert td["timestep"][m].tolist() == list(range(int(m.sum())))
         assert td["next", "done"][m].squeeze(-1).tolist() == [False] * (int(m.sum()) - 1) + [True]
         segs = seg[m].unique()

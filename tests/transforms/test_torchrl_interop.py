@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs import Compose
 
+from torchrl_test import skills
 from torchrl_test.data.samplers import ContextWindowSampler
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.skills import goal_reward
@@ -163,7 +164,7 @@ def test_collector_mask_on_windows():
     """A [B, T] batch with TorchRL's ("collector", "mask") (padding at the right) uses that mask."""
     data = synthetic_trajectories(num_episodes=4, seed=5)
     batch = slice_buffer(data, "segment", seed=5, strict_length=False, pad_output=True).sample().reshape(8, 8)
-    out = HindsightRelabel("future", 1.0, seed=0)(batch.clone())
+    out = HindsightRelabel("future", 1.0, seed=0, r_penalty=R_PENALTY, alpha=ALPHA)(batch.clone())
     mask = batch["collector", "mask"]
     reward = out["next", "reward"].squeeze(-1)
     assert (reward[~mask] == 0).all() and (reward[mask] != 0).all()
@@ -177,7 +178,7 @@ def test_context_windows_keep_their_mask_key():
                                 batch_size=40, generator=torch.Generator().manual_seed(0))
     rb.extend(data)
     batch = rb.sample()
-    out = HindsightRelabel("future", 1.0, seed=0)(batch.clone())
+    out = HindsightRelabel("future", 1.0, seed=0, r_penalty=R_PENALTY, alpha=ALPHA)(batch.clone())
     mask = batch["mask"]
     assert not mask.all()
     reward = out["next", "reward"].squeeze(-1)
@@ -252,7 +253,7 @@ def test_foreign_keys_observation_position_and_collector_traj_ids():
     batch = t(rb.sample())  # called on the sample: its index and slice ends give the slices
     slices = batch.reshape(8, 8)
     torch.testing.assert_close(slices["goal_pos"][:, 0], slices["observation", "position"][:, -1])
-    assert (slices["next", "reward"][:, -1] == ALPHA - 0.1).all()
+    assert (slices["next", "reward"][:, -1] == skills.ALPHA - skills.R_PENALTY).all()  # the cell's defaults
 
 
 def test_relabel_names_the_single_task_path():
@@ -266,7 +267,7 @@ def test_relabel_names_the_single_task_path():
                                     achieved_key=("next", "achieved_goal"), skill_key=None)
     out = cell_default(window.clone())  # skill-free: Euclidean default
     d = (out["next", "achieved_goal"] - out["desired_goal"]).norm(dim=-1)
-    torch.testing.assert_close(out["next", "reward"].squeeze(-1), -0.1 - d + 5.0 * (d <= 0.1))
+    torch.testing.assert_close(out["next", "reward"].squeeze(-1), -skills.R_PENALTY - d + skills.ALPHA * (d <= 0.1))
     with pytest.raises(ValueError, match=r"16.*distance_fn=.*skill_key=None"):
         HindsightRelabel(segment_key="segment_id", goal_key="desired_goal", achieved_key=("next", "achieved_goal"))(
             window.clone().set("skill", torch.zeros(1, 8, dtype=torch.long)))

@@ -293,7 +293,8 @@ CASES = {
         env=lambda: PointGoalEnv(skill=False, achieved_key="achieved_goal", goal_key="desired_goal"),
     ),
     "HindsightRelabel": Case(
-        make=lambda: HindsightRelabel("future", 1.0, seed=0), data=_windows, check=_check_windows,
+        make=lambda: HindsightRelabel("future", 1.0, seed=0, r_penalty=R_PENALTY, alpha=ALPHA), data=_windows,
+        check=_check_windows,
         env_refused="cannot be appended to an env", inverse=_relabel_inverse, rb=_relabel_rb,
     ),
     "HoleFrame-hole": Case(make=lambda: HoleFrame("hole"), data=_cell_steps, check=_check_frame, env=CellLikeEnv,

@@ -69,8 +69,10 @@ FORMAT = "torchrl_test.offline_dataset"
 #: first step (``skill`` and ``skill_done`` labels), and the leg carries side tags (``vision``).
 #: 8: ``vision`` starts with the leg's estimated position relative to the tool (was the world's),
 #: and its entries 22-25 hold the world-frame turn of the tracked leg's axis onto the hole's
-#: (were the axis in the hole frame).
-SCHEMA_VERSION = 8
+#: (were the axis in the hole frame). 9: the reward is ``-1 - d + 1[beta]`` (time penalty and
+#: arrival bonus 1, were 0.1 and 5) and ``return_to_go`` sums it to the segment's end (was the
+#: episode's).
+SCHEMA_VERSION = 9
 MANIFEST = "manifest.json"
 DATA_DIR = "data"
 COLLECT_DIR = "collecting"

@@ -27,7 +27,7 @@ from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, He
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.cell import CellConfig
 from torchrl_test.envs.task import TaskConfig
-from torchrl_test.skills import goal_reward
+from torchrl_test.skills import ALPHA, R_PENALTY, goal_reward, segment_return_to_go
 
 __all__ = ["episode_seed", "segment_ids", "label_episode", "task_config", "EpisodeRunner"]
 
@@ -66,7 +66,7 @@ def segment_ids(skill: torch.Tensor, skill_done: torch.Tensor) -> torch.Tensor:
 
 
 def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int = 0, furniture: str | int = 0,
-                  r_penalty: float = 0.1, alpha: float = 5.0) -> TensorDict:
+                  r_penalty: float = R_PENALTY, alpha: float = ALPHA) -> TensorDict:
     """Dataset rows of one episode rolled out by :meth:`torchrl.envs.EnvBase.rollout`.
 
     Adds ``"segment"`` (global id: ``segment_offset`` + local index of :func:`segment_ids`),
@@ -76,7 +76,7 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
     step, where ``beta_z = 1``; a segment cut by the episode's end or by a recovery never
     terminated, and its goal is its last state), ``("next", "reward")`` (the paper's
     ``-r_penalty - d_z(s', g) + alpha * beta_z(s')`` with that goal) and ``"return_to_go"`` (sum of
-    the rewards from the step to the episode's end). The env's own goal and reward (the task's
+    the rewards from the step to its segment's end, :func:`~torchrl_test.skills.segment_return_to_go`). The env's own goal and reward (the task's
     goal for the current skill) are kept as ``"task_goal"`` and ``("next", "task_reward")``;
     the root copies of the previous step's flags are dropped. A rollout whose policy wrote a
     ``"planned_action"`` (:class:`~torchrl_test.data.heuristics.HeuristicConfig`'s
@@ -126,7 +126,7 @@ def label_episode(rollout: TensorDictBase, *, episode: int, segment_offset: int 
     td["episode"] = torch.full((n,), int(episode), dtype=torch.int64)
     td["furniture"] = torch.full((n,), fid, dtype=torch.int64)
     td["next", "reward"] = reward
-    td["return_to_go"] = reward.flip(0).cumsum(0).flip(0)
+    td["return_to_go"] = segment_return_to_go(reward, local)
     return td
 
 
@@ -176,7 +176,7 @@ class EpisodeRunner:
         furniture: furniture name.
         seed: collection seed; episode ``k`` uses :func:`episode_seed` ``(seed, k)``.
         heuristic: :class:`~torchrl_test.data.heuristics.HeuristicConfig` (or a dict of its fields).
-        max_steps: episode cap (defaults to the task's 80 steps).
+        max_steps: episode cap (defaults to the task's, ``TaskConfig.max_steps``).
         vision_noise: camera noise override (metres).
         task: :class:`~torchrl_test.envs.task.TaskConfig` overrides (see :func:`task_config`).
 

@@ -21,7 +21,16 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_test.envs.observations import ACTION_DIM, PROPRIO_DIM, VISION_DIM
-from torchrl_test.skills import GOAL_DIM, GOAL_FIELDS, NUM_SKILLS, Skill, goal_reward
+from torchrl_test.skills import (
+    ALPHA,
+    GOAL_DIM,
+    GOAL_FIELDS,
+    NUM_SKILLS,
+    R_PENALTY,
+    Skill,
+    goal_reward,
+    segment_return_to_go,
+)
 
 __all__ = ["TACTILE_SHAPE", "synthetic_trajectories"]
 
@@ -45,8 +54,8 @@ def synthetic_trajectories(
     min_segment_length: int = 2,
     max_segment_length: int = 8,
     seed: int = 0,
-    r_penalty: float = 0.1,
-    alpha: float = 5.0,
+    r_penalty: float = R_PENALTY,
+    alpha: float = ALPHA,
 ) -> TensorDict:
     """A flat ``[N]`` TensorDict of ``num_episodes`` episodes, episodes and segments contiguous.
 
@@ -55,7 +64,8 @@ def synthetic_trajectories(
     ``("state", "achieved")``, ``"return_to_go"``, and under ``"next"``:
     ``("state", "achieved")``, ``"reward"``, ``"skill_done"``, ``"done"``, ``"terminated"``,
     ``"truncated"``, ``"success"``. The goal of a segment is the achieved state at its last step,
-    where ``skill_done`` is set; rewards follow :func:`torchrl_test.skills.goal_reward`.
+    where ``skill_done`` is set; rewards follow :func:`torchrl_test.skills.goal_reward`, and the
+    reward-to-go sums them to the segment's end.
     """
     gen = torch.Generator().manual_seed(seed)
     rows = []
@@ -132,7 +142,7 @@ def synthetic_trajectories(
                     "episode": torch.full((n,), episode),
                     "timestep": torch.tensor([r["timestep"] for r in ep_rows]),
                     "goal": goal,
-                    "return_to_go": reward.flip(0).cumsum(0).flip(0),
+                    "return_to_go": segment_return_to_go(reward, torch.tensor([r["segment"] for r in ep_rows])),
                     "next": {
                         "state": {"achieved": next_achieved},
                         "reward": reward,

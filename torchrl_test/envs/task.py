@@ -43,7 +43,7 @@ from torchrl_test.envs.geometry import (
 )
 from torchrl_test.envs.observations import ACTION_DIM, PROPRIO, VISION
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geometry
-from torchrl_test.skills import NUM_SKILLS, SKILL_NAMES, Skill, goal_reward
+from torchrl_test.skills import ALPHA, NUM_SKILLS, R_PENALTY, SKILL_NAMES, Skill, goal_reward
 
 __all__ = ["OneLegAssembly", "TaskConfig"]
 
@@ -54,11 +54,11 @@ log = logging.getLogger(__name__)
 class TaskConfig:
     """Episode, action, reward and initial-state settings (SI units, radians)."""
 
-    max_steps: int = 80
+    max_steps: int = 300
     max_translation: float = 0.06
     max_rotation: float = math.pi / 2
-    r_penalty: float = 0.1
-    alpha: float = 5.0
+    r_penalty: float = R_PENALTY
+    alpha: float = ALPHA
     top_x: tuple[float, float] = (-0.03, 0.03)
     top_y: tuple[float, float] = (-0.10, -0.06)
     top_yaw: tuple[float, float] = (-math.radians(15), math.radians(15))

@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs import EnvBase, Transform
 
-from torchrl_test.skills import DistanceFn, goal_reward
+from torchrl_test.skills import ALPHA, R_PENALTY, DistanceFn, goal_reward, segment_return_to_go
 from torchrl_test.transforms.reward import (
     check_default_distance,
     check_goal_shape,
@@ -28,6 +28,9 @@ __all__ = ["HindsightRelabel", "STRATEGIES", "window_mask", "suffix_sum"]
 
 #: the mask TorchRL's :class:`~torchrl.data.SliceSampler` writes with ``pad_output=True``.
 COLLECTOR_MASK_KEY = ("collector", "mask")
+
+#: segments relabeled at once by :meth:`HindsightRelabel.augment` (bounds its padded batch).
+_SEGMENTS_PER_CHUNK = 1024
 
 #: goal-sampling strategies: the last real step of the window/segment, a future state of a
 #: uniformly drawn step, or a uniformly drawn step.
@@ -186,7 +189,7 @@ class HindsightRelabel(Transform):
         ...     segment_key="segment_id", goal_key="desired_goal", achieved_key=("next", "achieved_goal"),
         ...     timestep_key=None, episode_key=None))
         >>> batch = rb.sample()
-        >>> batch.shape, bool(batch["mask"].all()), bool((batch["next", "reward"] != 0).all())
+        >>> batch.shape, bool(batch["mask"].all()), bool((batch["next", "reward"] != 0).any())
         (torch.Size([20]), True, True)
     """
 
@@ -197,8 +200,8 @@ class HindsightRelabel(Transform):
         *,
         mode: str = "sample",
         num_copies: int = 1,
-        r_penalty: float = 0.1,
-        alpha: float = 5.0,
+        r_penalty: float = R_PENALTY,
+        alpha: float = ALPHA,
         tolerance: float = 0.1,
         distance_fn: DistanceFn | None = None,
         generator: torch.Generator | None = None,
@@ -370,7 +373,14 @@ class HindsightRelabel(Transform):
         return tensordict
 
     def augment(self, tensordict: TensorDictBase, num_copies: int | None = None) -> TensorDictBase:
-        """``tensordict`` (flat ``[N]``, segments contiguous) followed by ``num_copies`` relabeled copies."""
+        """``tensordict`` (flat ``[N]``, segments contiguous) followed by ``num_copies`` relabeled copies.
+
+        Each copy holds every step of the original with its segment's goal relabeled (one ``g'``
+        per segment, drawn with :attr:`strategy` from the segment's achieved states), the rewards
+        recomputed and the reward-to-go summed to the segment's end; its segment and episode ids
+        are shifted by ``k * id_stride``. The relabeling reads only the goal, achieved state,
+        skill, segment and reward entries, a bounded number of segments at a time.
+        """
         who = type(self).__name__
         num_copies = self.num_copies if num_copies is None else num_copies
         if tensordict.batch_dims != 1:
@@ -378,30 +388,46 @@ class HindsightRelabel(Transform):
                 f"{who}.augment expects flat [N] data with contiguous segments (the storage layout), "
                 f"got batch size {tuple(tensordict.batch_size)}"
             )
-        segment = get_entry(tensordict, self.segment_key, who)
+        segment = get_entry(tensordict, self.segment_key, who).reshape(-1)
         n = segment.shape[0]
         starts = torch.cat([segment.new_zeros(1), (segment[1:] != segment[:-1]).nonzero().squeeze(-1) + 1])
         lengths = torch.diff(torch.cat([starts, starts.new_tensor([n])]))
-        steps = torch.arange(int(lengths.max()), device=segment.device)
-        index = starts.unsqueeze(-1) + torch.minimum(steps, (lengths - 1).unsqueeze(-1))
-        mask = steps < lengths.unsqueeze(-1)
-        segments = tensordict[index]
-
+        keys = [self.achieved_key, self.goal_key, self.segment_key, self.reward_key]
+        if self.needs_skill:
+            if tensordict.get(self.skill_key, None) is None:
+                raise skill_missing_error(who, self.skill_key)
+            keys.append(self.skill_key)
+        slim = tensordict.select(*keys)
         original = tensordict.copy()
         if self.return_to_go_key not in original.keys(True, True):
             reward = get_entry(original, self.reward_key, who)
-            reward_s = torch.where(mask.unsqueeze(-1), reward[index].reshape(*mask.shape, 1), 0.0)
-            original.set(self.return_to_go_key, suffix_sum(reward_s, 1)[mask].reshape(reward.shape))
+            original.set(self.return_to_go_key, segment_return_to_go(reward, segment))
         if self.relabeled_key is not None:
             original.set(self.relabeled_key, torch.zeros(n, dtype=torch.bool, device=segment.device))
         out = [original]
         for k in range(1, num_copies + 1):
-            copy = self.relabel(segments.copy(), mask=mask, ratio=1.0)[mask]
+            labels = torch.cat([self._relabel_segments(slim, starts[i:i + _SEGMENTS_PER_CHUNK],
+                                                       lengths[i:i + _SEGMENTS_PER_CHUNK])
+                                for i in range(0, starts.numel(), _SEGMENTS_PER_CHUNK)], 0)
+            copy = tensordict.exclude(self.goal_key, self.reward_key, self.return_to_go_key)
+            copy.set(self.goal_key, labels.get(self.goal_key))
+            copy.set(self.reward_key, labels.get(self.reward_key))
+            copy.set(self.return_to_go_key, segment_return_to_go(labels.get(self.reward_key), segment))
+            if self.relabeled_key is not None:
+                copy.set(self.relabeled_key, torch.ones(n, dtype=torch.bool, device=segment.device))
             for key in (self.segment_key, self.episode_key):
                 if key is not None and key in copy.keys(True, True):
                     copy.set(key, copy.get(key) + k * self.id_stride)
             out.append(copy)
         return torch.cat(out, 0)
+
+    def _relabel_segments(self, slim: TensorDictBase, starts: torch.Tensor, lengths: torch.Tensor) -> TensorDictBase:
+        """The relabeled goal and reward of the steps of the segments at ``starts`` (flat, in order)."""
+        steps = torch.arange(int(lengths.max()), device=starts.device)
+        index = starts.unsqueeze(-1) + torch.minimum(steps, (lengths - 1).unsqueeze(-1))
+        mask = steps < lengths.unsqueeze(-1)
+        windows = slim[index]
+        return self.relabel(windows, mask=mask, ratio=1.0)[mask].select(self.goal_key, self.reward_key)
 
     # -- Transform plumbing -----------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Unbounded
 from torchrl.envs import Transform
 
-from torchrl_test.skills import GOAL_DIM, DistanceFn, goal_distance, goal_reward
+from torchrl_test.skills import ALPHA, GOAL_DIM, R_PENALTY, DistanceFn, goal_distance, goal_reward
 
 __all__ = ["GoalConditionedReward", "euclidean_distance", "get_entry", "resolve_distance", "strip_next"]
 
@@ -142,8 +142,8 @@ class GoalConditionedReward(Transform):
       skill are read from the step output, or from the input when the env does not emit them).
 
     Args:
-        r_penalty (float): the time penalty. Defaults to ``0.1``.
-        alpha (float): the arrival bonus. Defaults to ``5.0``.
+        r_penalty (float): the time penalty. Defaults to :data:`~torchrl_test.skills.R_PENALTY` (1).
+        alpha (float): the arrival bonus. Defaults to :data:`~torchrl_test.skills.ALPHA` (1).
         tolerance (float): the distance under which the goal counts as reached. Defaults to ``0.1``.
         distance_fn (callable, optional): ``d_z``: ``(achieved, goal, skill) -> [...]`` or
             ``(achieved, goal) -> [...]``. Defaults to :func:`torchrl_test.skills.goal_distance`,
@@ -175,8 +175,8 @@ class GoalConditionedReward(Transform):
 
     def __init__(
         self,
-        r_penalty: float = 0.1,
-        alpha: float = 5.0,
+        r_penalty: float = R_PENALTY,
+        alpha: float = ALPHA,
         tolerance: float = 0.1,
         distance_fn: DistanceFn | Callable | None = None,
         *,

@@ -3,8 +3,9 @@
 data:
   context_length: 10           # H steps per window (windows stay within an episode)
   batch_size: 32               # windows per batch
-  relabel: null                # hindsight relabeling of each window: null | future | final | uniform
-  relabel_ratio: 0.8           # share of the windows relabeled
+  relabel: future              # Algorithm 1's hindsight relabeling: the dataset joined by relabel_copies copies of every
+                               #   segment with a goal it achieved (null | future | final | uniform: how the goal is drawn)
+  relabel_copies: 1            # D ∪ {tau'}: one relabeled copy per segment
 preprocess:
   frame: skill                 # the pick read in the world's frame, the other skills in the hole's (HoleFrame);
                                #   hole: every step in the hole's; world: the cell's own
@@ -24,13 +25,14 @@ optim:
 train:
   num_batches: 6000
 policy:
-  target_quantile: 0.9         # target return R_0: this quantile of the dataset's episode returns
+  target_quantile: 0.9         # R_0 of each skill: this quantile of the returns of the dataset's segments of
+                               #   that skill (the reward-to-go restarts at R_0 at every skill switch)
 models:                        # each method's network (min_scale: the Gaussian heads' floor, standardized units)
-  test: {embed_dim: 64, num_layers: 2, num_heads: 4, dropout: 0.1, ensemble_size: 5, modality_dropout: 0.1,
-         skill_heads: true, min_scale: 0.1}
-  test_wo_tepo: {embed_dim: 64, num_layers: 2, num_heads: 4, dropout: 0.1, ensemble_size: 5, modality_dropout: 0.1,
-                 skill_heads: true, min_scale: 0.1}
-  test_wo_stm: {embed_dim: 64, num_layers: 2, num_heads: 4, dropout: 0.1, ensemble_size: 5, modality_dropout: 0.1,
-                skill_heads: true, min_scale: 0.1}
+  test: &transformer {embed_dim: 64, num_layers: 2, num_heads: 4, dropout: 0.1, ensemble_size: 5,
+                      modality_dropout: 0.1, skill_heads: true, min_scale: 0.1}
+  test_wo_relabel: *transformer
+  test_wo_tepo: *transformer
+  test_wo_stm: *transformer
+  filtered_bc: *transformer
   lstm_gmm: {hidden_size: 128, num_layers: 2, num_modes: 5, min_scale: 0.1}
   bc_gsa: {num_clusters: 5, hidden: 128}

@@ -1,6 +1,5 @@
 """Policy checkpoints: what load_policy refuses, and a list of checkpoints deployed as one ensemble."""
 
-import math
 
 import pytest
 import torch
@@ -17,6 +16,7 @@ from torchrl_test.methods import (
     load_policy,
     make_policy,
     read_checkpoint,
+    target_return_of,
     train_method,
 )
 from torchrl_test.methods.checkpoint import POLICY_CHECKPOINT_VERSION
@@ -40,10 +40,10 @@ def test_files_that_are_not_this_releases_policy_checkpoints(lstm_checkpoint, tm
     with pytest.raises(ValueError, match="cut.pt cannot be read as a policy checkpoint"):
         load_policy(tmp_path / "cut.pt")
     ckpt = read_checkpoint(lstm_checkpoint)
-    assert ckpt["format"] == POLICY_CHECKPOINT_FORMAT and ckpt["version"] == POLICY_CHECKPOINT_VERSION == 2
+    assert ckpt["format"] == POLICY_CHECKPOINT_FORMAT and ckpt["version"] == POLICY_CHECKPOINT_VERSION == 3
     # version 1 deployed its preprocessing inside the actor: refused, with what to do
     torch.save({**ckpt, "version": 1}, tmp_path / "v1.pt")
-    with pytest.raises(LayoutError, match=r"version 1; this release deploys version 2: retrain it"):
+    with pytest.raises(LayoutError, match=r"version 1; this release deploys version 3: retrain it"):
         load_policy(tmp_path / "v1.pt")
     torch.save({**ckpt, "method": "dreamer"}, tmp_path / "dreamer.pt")
     with pytest.raises(ValueError, match="unknown method 'dreamer'"):
@@ -74,14 +74,26 @@ def test_checkpoint_of_another_dataset_schema(steps, tiny_config, tmp_path):
     assert load_policy(ok).context_length == 5
 
 
-def test_target_return_and_record_keys(lstm_checkpoint):
+def test_target_return_and_record_keys(lstm_checkpoint, steps, tiny_config, tmp_path):
     ckpt = read_checkpoint(lstm_checkpoint)
-    assert math.isfinite(ckpt["target_return"])
-    assert load_policy(lstm_checkpoint).target_return == pytest.approx(ckpt["target_return"])
-    assert load_policy(lstm_checkpoint, target_return=3.5).target_return == 3.5
+    # a behaviour-cloning method reads no return: its R_0 is 0, held
+    assert ckpt["target_return"] == [0.0] * 5 and ckpt["return_quantiles"] == {}
+    assert load_policy(lstm_checkpoint).hold_return
+    assert load_policy(lstm_checkpoint, target_return=3.5).target_return.tolist() == [3.5] * 5
+    # a return-conditioned one records R_0 per skill and the quantiles it may be deployed at instead
+    path = train_method("test", steps, tmp_path / "t.pt", tiny_config(num_batches=1))
+    test = read_checkpoint(path)
+    assert test["target_return"] == pytest.approx(target_return_of(steps, 0.9))
+    assert sorted(test["return_quantiles"]) == ["0.5", "0.9", "0.99", "1.0"]
+    assert load_policy(path, target_quantile=1.0).target_return.tolist() == pytest.approx(target_return_of(steps, 1.0))
+    assert not load_policy(path).hold_return and load_policy(path, hold_return=True).hold_return
+    with pytest.raises(ValueError, match=r"quantiles \['0.5', '0.9', '0.99', '1.0'\], not 0.7"):
+        load_policy(path, target_quantile=0.7)
+    with pytest.raises(ValueError, match="not both"):
+        load_policy(path, target_quantile=0.5, target_return=1.0)
     assert "hidden" in load_policy(lstm_checkpoint, record_keys=["hidden"]).out_keys
     actor = load_policy(lstm_checkpoint).actor
-    with pytest.raises(ValueError, match="not finite"):
+    with pytest.raises(ValueError, match="finite"):
         make_policy("lstm_gmm", actor, ckpt["preprocessing"], context_length=5, target_return=float("nan"),
                     modalities=list(ckpt["layout"]))
 
@@ -93,7 +105,7 @@ def test_a_list_of_checkpoints_deploys_as_their_ensemble(steps, tiny_config, tmp
     singles = [load_policy(p, env=env) for p in paths]
     ensemble = load_policy(paths, env=env)
     assert isinstance(ensemble.actor, ActorEnsemble) and len(ensemble.actor.actors) == 2
-    assert ensemble.target_return == pytest.approx(sum(p.target_return for p in singles) / 2)
+    assert ensemble.target_return.tolist() == pytest.approx(((singles[0].target_return + singles[1].target_return) / 2).tolist())
     # The first step's windows are the same for every policy: the ensemble acts with the mean action.
     td = env.reset()
     actions = [p(td.clone())["action"] for p in singles]

@@ -143,10 +143,13 @@ def test_relabeled_windows_get_their_goals_before_the_methods_transform(steps):
     transform, _ = data_transform("test", steps, {})
     plain = window_buffer(steps, transform, {"context_length": H, "batch_size": 16})
     assert "relabeled" not in plain.sample().keys()
-    data = {"context_length": H, "batch_size": 16, "relabel": "future", "relabel_ratio": 1.0}
+    data = {"context_length": H, "batch_size": 16, "relabel": "future", "relabel_copies": 2}
     buffer = window_buffer(steps, transform, data, seed=0)
-    assert [type(t).__name__ for t in buffer.transform] == ["HindsightRelabel", "HoleFrame", "DatasetNorm"]
+    assert [type(t).__name__ for t in buffer.transform] == ["HoleFrame", "DatasetNorm"]
+    stored = buffer.storage[:]
+    assert len(buffer) == 3 * steps.shape[0] and int(stored["relabeled"].sum()) == 2 * steps.shape[0]
     assert bool(buffer.sample()["relabeled"].any())
+    assert "relabeled" not in window_buffer(steps, transform, data, relabel=False).sample().keys()
 
 
 def test_the_evaluation_hook_sees_the_policy_being_trained(steps, tiny_config, tmp_path):
@@ -174,9 +177,86 @@ def test_the_evaluation_hook_sees_the_policy_being_trained(steps, tiny_config, t
     (policy,) = policies
     assert isinstance(policy, HierarchicalPolicy)
     assert [type(t) for t in policy.env_transform] == [HoleFrame, DatasetNorm]
-    assert policy.target_return == pytest.approx(target_return_of(steps, CONFIG_SECTIONS["policy"]["target_quantile"]))
+    assert policy.target_return.tolist() == [0.0] * 5 and policy.hold_return  # LSTM+GMM reads no return
     assert len(actions) == 2 and not torch.equal(actions[0], actions[1])
     with torch.no_grad():
         torch.testing.assert_close(actions[1], load_policy(path).actor(window.clone())["action"], rtol=0, atol=0)
     rows = (tmp_path / "logs" / "run" / "scalars" / "eval" / "probe.csv").read_text().splitlines()
     assert len(rows) == 2
+
+
+def _segments(returns_by_segment, skills, lengths):
+    """Flat steps of consecutive segments with the given skills, lengths and returns (the reward
+    all at each segment's last step, so the first step's reward-to-go is the segment's return)."""
+    from tensordict import TensorDict
+
+    from torchrl_test.skills import segment_return_to_go
+
+    segment = torch.repeat_interleave(torch.arange(len(lengths)), torch.tensor(lengths))
+    reward = torch.zeros(segment.numel(), 1)
+    ends = torch.tensor(lengths).cumsum(0) - 1
+    reward[ends, 0] = torch.tensor(returns_by_segment, dtype=torch.float32)
+    return TensorDict({"segment": segment, "skill": torch.tensor(skills).repeat_interleave(torch.tensor(lengths)),
+                       "return_to_go": segment_return_to_go(reward, segment), "next": {"reward": reward}},
+                      [segment.numel()])
+
+
+def test_the_target_return_is_a_quantile_of_each_skills_segment_returns():
+    # pick segments return -10, -4, -6; reach -3, -1; no insert, screw or adjust segment
+    steps = _segments([-10.0, -3.0, -4.0, -1.0, -6.0], [0, 1, 0, 1, 0], [3, 2, 4, 1, 2])
+    assert target_return_of(steps, 1.0)[:2] == [-4.0, -1.0]
+    assert target_return_of(steps, 0.5)[:2] == [-6.0, -2.0]
+    assert target_return_of(steps, 0.0)[2:] == [-10.0] * 3  # skills the data never shows: every segment's
+    with pytest.raises(ValueError, match="target_quantile"):
+        target_return_of(steps, 1.5)
+    with pytest.raises(ValueError, match="policy.target_quantile"):
+        check_config({"policy": {"target_quantile": -0.1}})
+    with pytest.raises(ValueError, match="data.relabel"):
+        check_config({"data": {"relabel": "sometimes"}})
+
+
+def test_filtered_bc_learns_only_the_top_segments_of_each_skill_with_their_context():
+    from torchrl_test.methods.training import TARGET_KEY, top_segments
+
+    steps = _segments([-10.0, -3.0, -4.0, -1.0, -6.0, -2.0], [0, 1, 0, 1, 0, 1], [3, 2, 4, 1, 2, 2])
+    keep = top_segments(steps, 0.3)  # one of three pick segments (-4), one of three reach segments (-1)
+    assert keep.tolist() == [False] * 5 + [True] * 4 + [True] + [False] * 4
+    steps["observation"] = torch.arange(steps.shape[0]).float().unsqueeze(-1)
+    steps["episode"] = torch.zeros(steps.shape[0], dtype=torch.long)
+    steps[TARGET_KEY] = keep
+    buffer = window_buffer(steps, Compose(), {"context_length": 3, "batch_size": 64}, target_key=TARGET_KEY)
+    batch = buffer.sample()
+    assert bool(keep[batch["index"][:, -1]].all())  # every window ends in a kept segment
+    assert not bool(keep[batch["index"][batch["mask"]]].all())  # its context reaches the others
+
+
+def test_relabeled_copies_recompute_reward_and_return_to_go_to_the_segments_end():
+    """One relabeled copy of a two-segment episode, checked by hand: the goal of each segment is
+    one of its own achieved states, r' = -1 - d(s', g') + 1[d <= 0.1] (the cell's defaults), and
+    the reward-to-go sums r' to the segment's end."""
+    from tensordict import TensorDict
+
+    from torchrl_test.skills import GOAL_DIM, goal_distance
+
+    n = 5
+    achieved = torch.zeros(n, GOAL_DIM)
+    achieved[:, 3] = achieved[:, 10] = 1.0  # identity quaternions
+    achieved[:, 0] = torch.tensor([0.0, 0.02, 0.04, 0.1, 0.15])  # the tool moves along x (pick: ee distance)
+    steps = TensorDict({
+        "segment": torch.tensor([0, 0, 0, 1, 1]), "episode": torch.zeros(n, dtype=torch.long),
+        "skill": torch.zeros(n, dtype=torch.long), "goal": achieved[[2, 2, 2, 4, 4]],
+        "return_to_go": torch.zeros(n, 1), "obs": torch.arange(n).float(),
+        "next": {"state": {"achieved": achieved}, "reward": torch.zeros(n, 1)}}, [n])
+    buffer = window_buffer(steps, Compose(), {"context_length": 2, "batch_size": 2, "relabel": "uniform",
+                                               "relabel_copies": 1}, seed=3)
+    copy = buffer.storage[:][n:]
+    assert copy["relabeled"].all() and (copy["segment"] >= 2**32).all() and (copy["obs"] == steps["obs"]).all()
+    for seg in (0, 1):
+        rows = (copy["segment"] - 2**32) == seg
+        goal = copy["goal"][rows]
+        assert (goal == goal[:1]).all()
+        assert any(torch.equal(goal[0], a) for a in achieved[steps["segment"] == seg])  # a state it achieved
+        d = goal_distance(achieved[rows], goal, 0)
+        reward = -1.0 - d + (d <= 0.1).float()
+        torch.testing.assert_close(copy["next", "reward"][rows, 0], reward)
+        torch.testing.assert_close(copy["return_to_go"][rows, 0], reward.flip(0).cumsum(0).flip(0))

@@ -99,10 +99,36 @@ def test_reward_to_go_update():
         got.append(float(out["return_to_go"]))
     expected = [3.0]
     for r in rewards:
-        expected.append(max(expected[-1] - r, 0.0))
-    assert got == pytest.approx(expected)  # [3, 1, 2, 0, 0]
+        expected.append(expected[-1] - r)
+    assert got == pytest.approx(expected)  # [3, 1, 2, -3, -3.5]: returns of any sign
     # the window the actor saw at the last step holds the whole R history, oldest first
     assert actor.seen[-1]["return_to_go"][0, :, 0].tolist() == pytest.approx(expected)
+
+
+def test_reward_to_go_restarts_at_each_skills_target_on_a_switch():
+    targets = [10.0, 20.0, 30.0, 40.0, 50.0]
+    actor = ScriptedActor()
+    policy = HierarchicalPolicy(actor, context_length=4, target_return=targets, observation_keys=OBS,
+                                skill_source="chain")
+    got = [float(policy(_step(0, reward_sum=0.0))["return_to_go"])]
+    got.append(float(policy(_step(1, reward_sum=-2.0))["return_to_go"]))  # pick goes on: 10 - (-2)
+    out = policy(_step(2, done=True, reward_sum=-3.0))  # pick ends: the reach starts at its own R_0
+    got.append(float(out["return_to_go"]))
+    got.append(float(policy(_step(3, reward_sum=-4.5))["return_to_go"]))
+    assert int(out["skill"]) == 1 and got == pytest.approx([10.0, 12.0, 20.0, 21.5])
+    assert actor.seen[-1]["return_to_go"][0, :, 0].tolist() == pytest.approx(got)
+    assert policy.target_return.tolist() == targets
+
+
+def test_held_return_never_moves_off_the_skills_target():
+    policy = HierarchicalPolicy(ScriptedActor(), context_length=4, target_return=[10.0, 20.0, 30.0, 40.0, 50.0],
+                                observation_keys=OBS, skill_source="chain", hold_return=True)
+    got = [float(policy(_step(t, reward_sum=-2.0 * t, done=t == 2))["return_to_go"]) for t in range(4)]
+    assert got == [10.0, 10.0, 20.0, 20.0]
+    with pytest.raises(ValueError, match="one per skill"):
+        HierarchicalPolicy(ScriptedActor(), context_length=4, target_return=[1.0, 2.0], observation_keys=OBS)
+    with pytest.raises(ValueError, match="finite"):
+        HierarchicalPolicy(ScriptedActor(), context_length=4, target_return=float("nan"), observation_keys=OBS)
 
 
 def test_window_is_left_padded_and_reset_at_timestep_zero():
@@ -128,7 +154,7 @@ def test_batched_rows_switch_independently():
     policy(_step(0, batch=2, done=[False, False], reward_sum=[0.0, 0.0]))
     out = policy(_step(1, batch=2, done=[True, False], reward_sum=[1.0, -1.0]))
     assert out["skill"].tolist() == [2, 0]
-    assert out["return_to_go"][:, 0].tolist() == pytest.approx([0.0, 2.0])
+    assert out["return_to_go"][:, 0].tolist() == pytest.approx([1.0, 2.0])  # row 0 switched: a new segment's R_0
     assert out["action"][:, 0].tolist() == pytest.approx([0.21, 0.01])
 
 

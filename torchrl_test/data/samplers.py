@@ -52,6 +52,10 @@ class ContextWindowSampler(SliceSampler):
             belongs to shard ``p % num_shards``), as a data-parallel job does with one shard per
             rank. Defaults to ``1``.
         shard (int): the shard this sampler draws from, in ``[0, num_shards)``. Defaults to ``0``.
+        target_key (NestedKey, optional): a boolean entry of the storage: only the steps where it
+            is True end a window (the prediction targets, e.g. the steps of the segments a filtered
+            behaviour cloning learns from), while a window's context reaches back over any step of
+            its run. Defaults to ``None`` (every step).
 
     Examples:
         >>> from torchrl.data import TensorDictReplayBuffer, LazyTensorStorage
@@ -83,6 +87,7 @@ class ContextWindowSampler(SliceSampler):
         generator: torch.Generator | None = None,
         num_shards: int = 1,
         shard: int = 0,
+        target_key: NestedKey | None = None,
     ):
         if int(window) < 1:
             raise ValueError(f"window must be a positive number of steps, got {window}")
@@ -105,6 +110,8 @@ class ContextWindowSampler(SliceSampler):
         self.drop_last = drop_last
         self._rng = generator
         self.num_shards, self.shard = int(num_shards), int(shard)
+        self.target_key = None if target_key is None else unravel_key(target_key)
+        self._targets: torch.Tensor | None = None
         self._order: torch.Tensor | None = None
         self._cursor = 0
         self._ran_out = False
@@ -119,15 +126,30 @@ class ContextWindowSampler(SliceSampler):
 
     def extend(self, index: torch.Tensor) -> None:
         super().extend(index)
-        self._order = None
+        self._order = self._targets = None
 
     def add(self, index: torch.Tensor) -> None:
         super().add(index)
-        self._order = None
+        self._order = self._targets = None
 
     def _empty(self):
         super()._empty()
-        self._order = None
+        self._order = self._targets = None
+
+    def _target_positions(self, storage: Storage, start: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """The positions (in the runs laid end to end) of the steps where ``target_key`` is True."""
+        if self._targets is None:
+            data = getattr(storage, "_storage", None)
+            if not isinstance(data, TensorDictBase) or self.target_key not in data.keys(True, True):
+                raise KeyError(f"{type(self).__name__}: the storage has no {self.target_key!r} entry (target_key)")
+            flag = data.get(self.target_key)[: len(storage)].reshape(-1).bool()
+            run = torch.repeat_interleave(torch.arange(lengths.numel(), device=lengths.device), lengths)
+            offset = torch.arange(int(lengths.sum()), device=lengths.device) - (lengths.cumsum(0) - lengths)[run]
+            positions = torch.nonzero(flag[(start[run] + offset) % len(storage)]).squeeze(-1)
+            if positions.numel() == 0:
+                raise ValueError(f"{type(self).__name__}: no stored step has {self.target_key!r} set")
+            self._targets = positions
+        return self._targets
 
     def _check_storage(self, storage: Storage) -> None:
         if len(storage) == 0:
@@ -194,7 +216,11 @@ class ContextWindowSampler(SliceSampler):
                 f"batch_size counts steps and must be a multiple of window={self.window}, got {batch_size}"
             )
         start, lengths = self._runs(storage)
-        ends = self._ends(lengths, batch_size // self.window)
+        if self.target_key is None:
+            ends = self._ends(lengths, batch_size // self.window)
+        else:
+            targets = self._target_positions(storage, start, lengths)
+            ends = targets[self._ends(targets.new_tensor([targets.numel()]), batch_size // self.window)]
         cum = lengths.cumsum(0)
         run = torch.searchsorted(cum, ends, right=True)
         offset = ends - (cum[run] - lengths[run])
@@ -263,11 +289,12 @@ def window_replay_buffer(
     traj_key: NestedKey = "episode",
     num_shards: int = 1,
     shard: int = 0,
+    target_key: NestedKey | None = None,
 ) -> TensorDictReplayBuffer:
     """An in-memory :class:`~torchrl.data.TensorDictReplayBuffer` of flat ``[N]`` ``steps``
     sampled as ``[batch_size, context_length]`` windows by :class:`ContextWindowSampler` (within
     ``traj_key`` runs, left-padded, ``"mask"`` False at padding; the window ends of shard
-    ``shard`` of ``num_shards``).
+    ``shard`` of ``num_shards``, among the steps where ``target_key`` is True if given).
 
     Examples:
         >>> from torchrl_test.data.synthetic import synthetic_trajectories
@@ -280,7 +307,8 @@ def window_replay_buffer(
     for name, value in (("context_length", context_length), ("batch_size", batch_size)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    sampler = ContextWindowSampler(window=context_length, traj_key=traj_key, num_shards=num_shards, shard=shard)
+    sampler = ContextWindowSampler(window=context_length, traj_key=traj_key, num_shards=num_shards, shard=shard,
+                                   target_key=target_key)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(steps.shape[0]), sampler=sampler,
                                     batch_size=batch_size * context_length)
     buffer.extend(steps)

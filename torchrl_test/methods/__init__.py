@@ -26,13 +26,18 @@ from torchrl_test.methods.preprocessing import (
 from torchrl_test.methods.registry import LEARNED_METHODS, METHODS, MethodSpec, get_method
 from torchrl_test.methods.training import (
     CONFIG_SECTIONS,
+    RETURN_QUANTILES,
     check_config,
+    return_quantiles,
+    rtg_scale_of,
+    segment_returns,
     target_return_of,
+    top_segments,
     train_method,
     window_buffer,
 )
 
 __all__ = ["CONFIG_SECTIONS", "LEARNED_METHODS", "METHODS", "POLICY_CHECKPOINT_FORMAT", "PREPROCESS_FIELDS",
-           "LayoutError", "MethodSpec", "check_config", "check_layout", "check_preprocess", "data_transform",
+           "RETURN_QUANTILES", "LayoutError", "MethodSpec", "check_config", "check_layout", "check_preprocess", "data_transform",
            "env_layout", "env_transform", "get_method", "load_policy", "make_policy", "read_checkpoint",
-           "target_return_of", "train_method", "window_buffer", "write_policy_checkpoint"]
+           "return_quantiles", "rtg_scale_of", "segment_returns", "target_return_of", "top_segments", "train_method", "window_buffer", "write_policy_checkpoint"]

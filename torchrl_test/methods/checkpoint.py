@@ -22,7 +22,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -30,20 +29,21 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from torchrl_test._atomic import write_atomically
+from torchrl_test._atomic import save_torch_atomically
 from torchrl_test.data.dataset import SCHEMA_VERSION
 from torchrl_test.envs.observations import ACTION_DIM
 from torchrl_test.methods.preprocessing import env_transform
 from torchrl_test.methods.registry import get_method
-from torchrl_test.modules import ActorEnsemble, HierarchicalPolicy
+from torchrl_test.modules import ActorEnsemble, HierarchicalPolicy, target_returns
 from torchrl_test.modules.skill_transformer import observation_shapes
 
 __all__ = ["POLICY_CHECKPOINT_FORMAT", "POLICY_CHECKPOINT_VERSION", "LayoutError", "check_layout", "env_layout",
            "load_policy", "make_policy", "read_checkpoint", "write_policy_checkpoint"]
 
 POLICY_CHECKPOINT_FORMAT = "torchrl_test.policy_checkpoint"
-#: Checkpoints of another version deployed their preprocessing otherwise: they are refused.
-POLICY_CHECKPOINT_VERSION = 2
+#: Checkpoints of another version deployed their preprocessing or their return conditioning
+#: otherwise (3: ``R_0`` per skill, restarting at every skill switch): they are refused.
+POLICY_CHECKPOINT_VERSION = 3
 
 
 class LayoutError(ValueError):
@@ -52,20 +52,22 @@ class LayoutError(ValueError):
 
 def write_policy_checkpoint(path: str | Path, method: str, net: nn.Module, example: TensorDictBase, *,
                             preprocessing: Mapping, build: Mapping, context_length: int, seed: int,
-                            target_return: float, train: Mapping | None = None,
-                            dataset_schema: int | None = None) -> Path:
+                            target_return: float | Sequence[float], return_quantiles: Mapping | None = None,
+                            train: Mapping | None = None, dataset_schema: int | None = None) -> Path:
     """Write ``net`` as the policy checkpoint :func:`load_policy` reads; atomically, so an
     interrupted write leaves no file.
 
     ``example`` (preprocessed steps) gives the observation layout; ``build`` holds every keyword
     argument the network was built with, ``modalities`` included; ``preprocessing`` is the record
-    of :func:`~torchrl_test.methods.data_transform`; ``train`` is recorded as it is (run length,
+    of :func:`~torchrl_test.methods.data_transform`; ``target_return`` is ``R_0`` (one number or one
+    per skill), ``return_quantiles`` the ``R_0`` of other quantiles of the dataset's segment returns
+    (``{str(q): per-skill values}``, for :func:`load_policy`'s ``target_quantile``); ``train`` is recorded as it is (run length,
     losses, timing); ``dataset_schema`` lets :func:`load_policy` refuse the checkpoint once the
     cell's observations mean something else. Returns ``path``.
     """
     spec = get_method(method)
-    if not math.isfinite(target_return):
-        raise ValueError(f"target return {target_return} is not finite")
+    target_return = target_returns(target_return).tolist()
+    return_quantiles = {str(q): target_returns(v).tolist() for q, v in (return_quantiles or {}).items()}
     build = {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in build.items()}
     checkpoint = {
         "format": POLICY_CHECKPOINT_FORMAT,
@@ -75,7 +77,8 @@ def write_policy_checkpoint(path: str | Path, method: str, net: nn.Module, examp
         "layout": {m: list(s) for m, s in observation_shapes(example[:2], build["modalities"]).items()},
         "build": build,
         "context_length": int(context_length),
-        "target_return": float(target_return),
+        "target_return": target_return,
+        "return_quantiles": return_quantiles,
         "policy": spec.policy_kwargs,
         "preprocessing": {"frame": preprocessing["frame"], "observation_stats": preprocessing["observation_stats"],
                           "action_stats": preprocessing["action_stats"]},
@@ -85,7 +88,7 @@ def write_policy_checkpoint(path: str | Path, method: str, net: nn.Module, examp
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomically(path, lambda tmp: torch.save(checkpoint, tmp))
+    save_torch_atomically(path, checkpoint)
     return path
 
 
@@ -151,15 +154,19 @@ def _same_preprocessing(a: Mapping, b: Mapping) -> bool:
         torch.equal(fa[k], fb[k]) for k in fa.keys(True, True))
 
 
-def load_policy(path: str | Path | Sequence[str | Path], *, env=None, target_return: float | None = None,
-                record_keys=()) -> HierarchicalPolicy:
+def load_policy(path: str | Path | Sequence[str | Path], *, env=None,
+                target_return: float | Sequence[float] | None = None, target_quantile: float | None = None,
+                hold_return: bool | None = None, record_keys=()) -> HierarchicalPolicy:
     """The :class:`~torchrl_test.modules.HierarchicalPolicy` of a checkpoint.
 
     A list of checkpoints (e.g. the seeds of one method) deploys as one policy over their
     :class:`~torchrl_test.modules.ActorEnsemble`; they must agree on the context length, the
     policy's arguments, the observation layout and the preprocessing, and the target return is
     the mean of theirs. With ``env`` given, its observation layout must match the checkpoint's
-    (else :class:`LayoutError`). ``target_return`` overrides the checkpoint's; ``record_keys``
+    (else :class:`LayoutError`). ``target_return`` (one number or one per skill) overrides the
+    checkpoint's ``R_0``; ``target_quantile`` picks the ``R_0`` of another quantile of the dataset's
+    segment returns among those the checkpoint records; ``hold_return`` (default: the method's)
+    holds the return input at ``R_0``; ``record_keys``
     are actor outputs copied to the env's tensordict at each step (e.g. ``["hidden"]``; of the
     first checkpoint in an ensemble). The policy acts on an env transformed by its
     ``env_transform`` (``TransformedEnv(env, policy.env_transform.clone())``).
@@ -181,19 +188,32 @@ def load_policy(path: str | Path | Sequence[str | Path], *, env=None, target_ret
                              "checkpoints of an ensemble must be trained on the same data")
     actors = [_actor(ckpt) for ckpt in checkpoints]
     actor = actors[0] if len(actors) == 1 else ActorEnsemble(actors)
+    if target_return is not None and target_quantile is not None:
+        raise ValueError("load_policy: pass target_return or target_quantile, not both")
+    if target_quantile is not None:
+        key = str(float(target_quantile))
+        for p, ckpt in zip(paths, checkpoints, strict=True):
+            if key not in ckpt["return_quantiles"]:
+                raise ValueError(f"checkpoint {p} records the returns of quantiles {sorted(ckpt['return_quantiles'])}, "
+                                 f"not {key}; pass target_return= instead")
+        target_return = torch.stack([target_returns(c["return_quantiles"][key]) for c in checkpoints]).mean(0).tolist()
     if target_return is None:
-        target_return = sum(ckpt["target_return"] for ckpt in checkpoints) / len(checkpoints)
+        target_return = torch.stack([target_returns(c["target_return"]) for c in checkpoints]).mean(0).tolist()
     return make_policy(first["method"], actor, first["preprocessing"], context_length=first["context_length"],
-                       target_return=target_return, modalities=list(first["layout"]), record_keys=record_keys)
+                       target_return=target_return, modalities=list(first["layout"]), record_keys=record_keys,
+                       hold_return=hold_return)
 
 
-def make_policy(method: str, actor: nn.Module, preprocessing: Mapping, *, context_length: int, target_return: float,
-                modalities, record_keys=()) -> HierarchicalPolicy:
+def make_policy(method: str, actor: nn.Module, preprocessing: Mapping, *, context_length: int,
+                target_return: float | Sequence[float], modalities, record_keys=(),
+                hold_return: bool | None = None) -> HierarchicalPolicy:
     """The :class:`~torchrl_test.modules.HierarchicalPolicy` of ``method`` over ``actor`` (trained on
-    data preprocessed as ``preprocessing`` records), acting on an env with its ``env_transform``."""
-    if not math.isfinite(target_return):
-        raise ValueError(f"target return {target_return} is not finite")
-    return HierarchicalPolicy(actor, context_length=context_length, target_return=float(target_return),
+    data preprocessed as ``preprocessing`` records), acting on an env with its ``env_transform``;
+    ``hold_return`` overrides the method's (:attr:`MethodSpec.policy_kwargs`)."""
+    kwargs = get_method(method).policy_kwargs
+    if hold_return is not None:
+        kwargs["hold_return"] = bool(hold_return)
+    return HierarchicalPolicy(actor, context_length=context_length, target_return=target_returns(target_return),
                               action_dim=ACTION_DIM,
                               observation_keys=[("observation", m) for m in modalities], record_keys=record_keys,
-                              env_transform=env_transform(preprocessing), **get_method(method).policy_kwargs)
+                              env_transform=env_transform(preprocessing), **kwargs)

@@ -7,7 +7,12 @@
 - ``test_wo_stm``: TEST's transformer trained with no skill information (constant skill
   labels, no STM loss): one goal-conditioned policy over the whole horizon;
 - ``test_wo_tepo``: TEST without the tactile modality (skill structure kept);
-- ``test``: TEST (STM + TEPO heads on the tactile skill transformer), STM switching;
+- ``test``: TEST (STM + TEPO heads on the tactile skill transformer), STM switching, trained on
+  the dataset and its hindsight-relabeled copy (the training configuration's ``data.relabel``);
+- ``test_wo_relabel``: TEST trained on the dataset alone (no relabeled copy);
+- ``filtered_bc``: filtered behaviour cloning, the control of a return-conditioned sequence
+  model: TEST's network and skill structure trained on the top 10% of each skill's segments by
+  return, its return input held at 0 in training and deployment;
 - ``heuristic``: the data-collecting demonstrator with privileged state and skill labels
   (:class:`~torchrl_test.data.heuristics.HeuristicPolicy`, not trained).
 
@@ -57,6 +62,14 @@ class MethodSpec:
             deployment).
         drop_modalities: observation modalities it never reads.
         fit: fitted on the preprocessed flat steps before training (``fit(net, steps, seed)``).
+        return_conditioned: its network reads the reward-to-go (its builder then takes the
+            network's ``rtg_scale``, one over the dataset's reward-to-go spread unless the model
+            configuration sets it); else the entry is held at 0 in training and deployment.
+        relabel: trained on the dataset and its hindsight-relabeled copies (when the training
+            configuration asks for relabeling; a method that does not read the reward-to-go
+            never sees the relabeled rewards, and is trained on the dataset alone).
+        top_segments: trained on this share of each skill's segments, those of the highest
+            returns (None: every segment).
     """
 
     name: str
@@ -66,6 +79,9 @@ class MethodSpec:
     skill_conditioned: bool = False
     drop_modalities: tuple[str, ...] = ()
     fit: Callable[[nn.Module, TensorDictBase, int], None] | None = None
+    return_conditioned: bool = True
+    relabel: bool = True
+    top_segments: float | None = None
 
     @property
     def learned(self) -> bool:
@@ -86,7 +102,8 @@ class MethodSpec:
     @property
     def policy_kwargs(self) -> dict:
         """Its :class:`~torchrl_test.modules.HierarchicalPolicy` arguments."""
-        return dict(skill_source="stm" if self.skill_transitions else "chain", condition_on_skill=self.skill_conditioned)
+        return dict(skill_source="stm" if self.skill_transitions else "chain", condition_on_skill=self.skill_conditioned,
+                    hold_return=not self.return_conditioned)
 
 
 def _test_builder(stm: bool) -> Builder:
@@ -114,12 +131,17 @@ def _fit_abstraction(net: GSAPolicyNet, steps: TensorDictBase, seed: int) -> Non
 
 
 METHODS: dict[str, MethodSpec] = {spec.name: spec for spec in (
-    MethodSpec("bc_gsa", "BC+GSA", _bc_builder(GSAPolicyNet, beta=True), fit=_fit_abstraction),
+    MethodSpec("bc_gsa", "BC+GSA", _bc_builder(GSAPolicyNet, beta=True), fit=_fit_abstraction,
+               return_conditioned=False, relabel=False),
     # LSTM+GMM keeps its mixture's plain likelihood (no beta-NLL weight).
-    MethodSpec("lstm_gmm", "LSTM+GMM", _bc_builder(LSTMGMMNet, beta=False)),
+    MethodSpec("lstm_gmm", "LSTM+GMM", _bc_builder(LSTMGMMNet, beta=False), return_conditioned=False, relabel=False),
+    MethodSpec("filtered_bc", "Filtered BC (top 10%)", _test_builder(stm=True), skill_transitions=True,
+               skill_conditioned=True, return_conditioned=False, relabel=False, top_segments=0.1),
     MethodSpec("test_wo_stm", "TEST w/o STM", _test_builder(stm=False)),
     MethodSpec("test_wo_tepo", "TEST w/o TEPO", _test_builder(stm=True), skill_transitions=True,
                skill_conditioned=True, drop_modalities=("tactile",)),
+    MethodSpec("test_wo_relabel", "TEST w/o relabeling", _test_builder(stm=True), skill_transitions=True,
+               skill_conditioned=True, relabel=False),
     MethodSpec("test", "TEST (Ours)", _test_builder(stm=True), skill_transitions=True, skill_conditioned=True),
     MethodSpec("heuristic", "Heuristic Policy"),
 )}

@@ -3,8 +3,10 @@
 The dataset's steps go into a :class:`~torchrl.data.TensorDictReplayBuffer` sampled as
 ``[B, H]`` context windows by :class:`~torchrl_test.data.ContextWindowSampler` (windows stay
 within an episode, left-padded, the padding masked), each sample passing through the method's
-transforms (optionally :class:`~torchrl_test.transforms.HindsightRelabel`, then
-:func:`~torchrl_test.methods.data_transform`); the network and its loss train on TorchRL's
+transform (:func:`~torchrl_test.methods.data_transform`); with ``data.relabel`` the dataset is
+first joined by ``data.relabel_copies`` hindsight-relabeled copies of every segment (Algorithm 1's
+``D ∪ {tau'}``, :meth:`~torchrl_test.transforms.HindsightRelabel.augment`: a goal the segment
+achieved, the rewards recomputed, the reward-to-go summed to the segment's end); the network and its loss train on TorchRL's
 :class:`~torchrl.trainers.Trainer` (:func:`~torchrl_test.trainers.make_offline_trainer`), and
 the run ends with a policy checkpoint for :func:`~torchrl_test.methods.load_policy`. The
 single-method recipe (``recipes/train.py``) and the reproduction (``recipes/reproduce.py``)
@@ -22,6 +24,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -36,15 +39,17 @@ from torchrl_test.methods.checkpoint import make_policy, write_policy_checkpoint
 from torchrl_test.methods.preprocessing import check_preprocess, data_transform
 from torchrl_test.methods.registry import MethodSpec, get_method
 from torchrl_test.modules import HierarchicalPolicy
+from torchrl_test.skills import NUM_SKILLS
 from torchrl_test.trainers import load_checkpoint, make_offline_trainer, truncate_logs
 from torchrl_test.trainers.distributed import DistributedContext
-from torchrl_test.transforms import HindsightRelabel
+from torchrl_test.transforms import STRATEGIES, HindsightRelabel
 
-__all__ = ["CONFIG_SECTIONS", "check_config", "target_return_of", "train_method", "window_buffer"]
+__all__ = ["CONFIG_SECTIONS", "RETURN_QUANTILES", "check_config", "return_quantiles", "rtg_scale_of",
+           "segment_returns", "target_return_of", "top_segments", "train_method", "window_buffer"]
 
 #: The sections of a training configuration and their defaults where one is optional.
 CONFIG_SECTIONS = {
-    "data": {"context_length": 10, "batch_size": 32, "relabel": None, "relabel_ratio": 0.8},
+    "data": {"context_length": 10, "batch_size": 32, "relabel": None, "relabel_copies": 1},
     "preprocess": {},
     "loss": {},
     "optim": {},
@@ -55,13 +60,61 @@ CONFIG_SECTIONS = {
 _OPTIM_FIELDS = ("lr", "weight_decay", "betas", "warmup_steps", "min_lr_ratio", "clip_norm")
 
 
-def target_return_of(steps: TensorDictBase, quantile: float = 0.9) -> float:
-    """The ``quantile`` of the dataset's episode returns (reward-to-go at each episode's first step)."""
-    first = steps.get("timestep").reshape(-1) == 0
-    returns = steps.get("return_to_go").reshape(-1)[first]
-    if returns.numel() == 0:
-        raise ValueError("the steps hold no episode start (timestep 0)")
-    return float(torch.quantile(returns.float(), quantile))
+#: The quantiles of the segment returns a policy checkpoint records (``R_0`` of each, per skill).
+RETURN_QUANTILES = (0.5, 0.9, 0.99, 1.0)
+#: The entry marking the steps a method with :attr:`~torchrl_test.methods.MethodSpec.top_segments` learns to predict.
+TARGET_KEY = "target"
+
+
+def segment_returns(steps: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(returns, skills)`` of the dataset's segments: the reward-to-go at each segment's first
+    step (the segment's return) and the segment's skill."""
+    segment = steps.get("segment").reshape(-1)
+    first = torch.ones_like(segment, dtype=torch.bool)
+    first[1:] = segment[1:] != segment[:-1]
+    if not first.any():
+        raise ValueError("the steps hold no segment")
+    return steps.get("return_to_go").reshape(-1)[first].float(), steps.get("skill").reshape(-1)[first].long()
+
+
+def target_return_of(steps: TensorDictBase, quantile: float = 0.9) -> list[float]:
+    """``R_0`` of each skill: the ``quantile`` of the returns of the dataset's segments of that
+    skill (of all segments for a skill the data never shows)."""
+    if not 0.0 <= float(quantile) <= 1.0:
+        raise ValueError(f"policy.target_quantile must lie in [0, 1], got {quantile!r}")
+    returns, skills = segment_returns(steps)
+    overall = float(torch.quantile(returns, float(quantile)))
+    return [float(torch.quantile(returns[skills == z], float(quantile))) if (skills == z).any() else overall
+            for z in range(NUM_SKILLS)]
+
+
+def return_quantiles(steps: TensorDictBase, levels=RETURN_QUANTILES) -> dict[str, list[float]]:
+    """``{str(q): R_0 of each skill}`` for every quantile ``q`` of ``levels`` (:func:`target_return_of`)."""
+    return {str(float(q)): target_return_of(steps, q) for q in levels}
+
+
+def rtg_scale_of(steps: TensorDictBase) -> float:
+    """The reward-to-go's multiplier before the network's tokenizer: one over its standard
+    deviation across the dataset's steps (returns of every scale enter the network at unit size)."""
+    std = float(steps.get("return_to_go").float().std())
+    return 1.0 / max(std, 1e-3)
+
+
+def top_segments(steps: TensorDictBase, share: float) -> torch.Tensor:
+    """Which steps (``[N]`` booleans) belong to the ``share`` of each skill's segments with the
+    highest returns (at least one segment of each skill the data shows)."""
+    if not 0.0 < float(share) <= 1.0:
+        raise ValueError(f"top_segments: share must lie in (0, 1], got {share!r}")
+    returns, skills = segment_returns(steps)
+    keep = torch.zeros_like(returns, dtype=torch.bool)
+    for z in skills.unique():
+        mine = (skills == z).nonzero().squeeze(-1)
+        k = max(1, math.ceil(float(share) * mine.numel()))
+        keep[mine[returns[mine].topk(k).indices]] = True
+    segment = steps.get("segment").reshape(-1)
+    first = torch.ones_like(segment, dtype=torch.bool)
+    first[1:] = segment[1:] != segment[:-1]
+    return keep[first.long().cumsum(0) - 1]
 
 
 def check_config(config: Mapping) -> dict:
@@ -84,7 +137,13 @@ def _sections(config: Mapping) -> dict:
     unknown = set(out["optim"]) - set(_OPTIM_FIELDS)
     if unknown:
         raise KeyError(f"unknown optim fields {sorted(unknown)}; known: {list(_OPTIM_FIELDS)}")
-    for field in ("context_length", "batch_size"):
+    relabel = out["data"]["relabel"]
+    if relabel is not None and relabel not in STRATEGIES:
+        raise ValueError(f"data.relabel must be null or one of {list(STRATEGIES)}, got {relabel!r}")
+    quantile = out["policy"]["target_quantile"]
+    if isinstance(quantile, bool) or not isinstance(quantile, (int, float)) or not 0.0 <= quantile <= 1.0:
+        raise ValueError(f"policy.target_quantile must be a number in [0, 1], got {quantile!r}")
+    for field in ("context_length", "batch_size", "relabel_copies"):
         value = out["data"][field]
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"data.{field} must be a positive integer, got {value!r}")
@@ -94,18 +153,20 @@ def _sections(config: Mapping) -> dict:
     return out
 
 
-def window_buffer(steps: TensorDictBase, transform, data: Mapping, *, seed: int = 0,
-                  ctx: DistributedContext | None = None) -> TensorDictReplayBuffer:
+def window_buffer(steps: TensorDictBase, transform, data: Mapping, *, seed: int = 0, relabel: bool = True,
+                  target_key=None, ctx: DistributedContext | None = None) -> TensorDictReplayBuffer:
     """``steps`` as a replay buffer of ``[data.batch_size, data.context_length]`` windows within
-    episodes, each sample passing through ``transform`` (after hindsight relabeling with
-    ``data.relabel``: one relabeled goal per skill segment). Under data-parallel training each
-    rank samples the window ends of its own shard."""
+    episodes, each sample passing through ``transform``. With ``relabel`` and ``data.relabel`` (a
+    goal strategy of :data:`~torchrl_test.transforms.STRATEGIES`) the buffer holds the steps and
+    ``data.relabel_copies`` hindsight-relabeled copies of them (drawn from ``seed``; an entry
+    ``"relabeled"`` tells them apart). With ``target_key`` only the steps where that entry is True
+    end a window. Under data-parallel training each rank samples the window ends of its own shard."""
     ctx = ctx or DistributedContext()
+    if relabel and data.get("relabel") is not None:
+        steps = HindsightRelabel(data["relabel"], mode="augment", num_copies=int(data.get("relabel_copies", 1)),
+                                 seed=seed, relabeled_key="relabeled").augment(steps)
     buffer = window_replay_buffer(steps, int(data["context_length"]), int(data["batch_size"]),
-                                  num_shards=ctx.world_size, shard=ctx.rank)
-    if data.get("relabel") is not None:
-        buffer.append_transform(HindsightRelabel(data["relabel"], data["relabel_ratio"], seed=seed + ctx.rank,
-                                                 relabeled_key="relabeled"))
+                                  num_shards=ctx.world_size, shard=ctx.rank, target_key=target_key)
     buffer.append_transform(transform)
     return buffer
 
@@ -147,9 +208,22 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
     if steps.batch_dims != 1:
         raise ValueError(f"train_method needs flat [N] steps, got batch size {tuple(steps.batch_size)}")
     data, preprocess = cfg["data"], cfg["preprocess"]
-    transform, record = data_transform(spec, steps, preprocess)
+    quantile = cfg["policy"]["target_quantile"]
+    if spec.return_conditioned:
+        target_return, quantiles = target_return_of(steps, quantile), return_quantiles(steps)
+    else:
+        target_return, quantiles = [0.0] * NUM_SKILLS, {}
     build = {**cfg["models"].get(spec.name, {}),
              "modalities": spec.modalities(preprocess.get("modalities", ("proprio", "vision", "tactile")))}
+    if spec.return_conditioned and "rtg_scale" not in build:
+        build["rtg_scale"] = rtg_scale_of(steps)
+    target_key = None
+    if spec.top_segments is not None:  # window ends (the targets) in the top segments, their context anywhere
+        target_key = TARGET_KEY
+        steps = steps.copy().set(target_key, top_segments(steps, spec.top_segments))
+    if not spec.return_conditioned:
+        steps = steps.copy().set("return_to_go", torch.zeros_like(steps.get("return_to_go")))
+    transform, record = data_transform(spec, steps, preprocess)
     context_length = int(data["context_length"])
     example = transform(steps[:2].clone())
     torch.manual_seed(seed)
@@ -158,11 +232,10 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
         spec.fit(net, transform(steps.clone(False)), seed)
     if device is not None:
         loss = loss.to(device)
-    buffer = window_buffer(steps, transform, data, seed=seed, ctx=ctx)
+    buffer = window_buffer(steps, transform, data, seed=seed, relabel=spec.relabel, target_key=target_key, ctx=ctx)
     evaluation = None
     if evaluate is not None and eval_interval:
-        evaluation = _evaluation(spec, net, example, build, record, context_length, seed,
-                                 target_return_of(steps, cfg["policy"]["target_quantile"]), evaluate)
+        evaluation = _evaluation(spec, net, example, build, record, context_length, seed, target_return, evaluate)
     resumable = {k: cfg[k] for k in ("data", "preprocess", "loss", "optim")} | {"model": build, "method": spec.name}
     optim = {k: (tuple(v) if k == "betas" else v) for k, v in cfg["optim"].items()}
     trainer = make_offline_trainer(
@@ -186,10 +259,11 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
     if not ctx.is_main:
         return Path(path)
     train = {"num_batches": int(cfg["train"]["num_batches"]), "batch_size": int(data["batch_size"]),
-             "relabel": data["relabel"], "seconds": seconds, "world_size": ctx.world_size, "final": final}
+             "relabel": data["relabel"] if spec.relabel else None, "target_quantile": float(quantile),
+             "seconds": seconds, "world_size": ctx.world_size, "final": final}
     return write_policy_checkpoint(path, spec.name, net.to("cpu"), example, preprocessing=record, build=build,
                                    context_length=context_length, seed=seed,
-                                   target_return=target_return_of(steps, cfg["policy"]["target_quantile"]),
+                                   target_return=target_return, return_quantiles=quantiles,
                                    train=train, dataset_schema=dataset_schema)
 
 

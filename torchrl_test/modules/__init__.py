@@ -19,6 +19,7 @@ from torchrl_test.modules.hierarchical import (
     SKILL_SOURCES,
     HierarchicalPolicy,
     TESTInferenceWrapper,
+    target_returns,
 )
 from torchrl_test.modules.skill_transformer import (
     DEFAULT_MODALITIES,
@@ -39,6 +40,7 @@ __all__ = [
     "GSAPolicyNet",
     "HierarchicalPolicy",
     "TESTInferenceWrapper",
+    "target_returns",
     "LSTMGMMNet",
     "SKILL_CHAIN",
     "SKILL_SOURCES",

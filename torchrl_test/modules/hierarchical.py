@@ -50,12 +50,30 @@ from torchrl.envs.transforms import Transform
 from torchrl_test.modules.skill_transformer import SkillTransformer
 from torchrl_test.skills import NUM_SKILLS, Skill
 
-__all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES", "TESTInferenceWrapper"]
+__all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES", "TESTInferenceWrapper", "target_returns"]
 
 #: The canonical skill order of the one-leg assembly (screw and adjust alternate until threaded).
 SKILL_CHAIN = {Skill.PICK: Skill.REACH, Skill.REACH: Skill.INSERT, Skill.INSERT: Skill.SCREW,
                Skill.SCREW: Skill.ADJUST, Skill.ADJUST: Skill.SCREW}
 SKILL_SOURCES = ("stm", "chain")
+
+
+def target_returns(target_return: float | Sequence[float] | torch.Tensor) -> torch.Tensor:
+    """``R_0`` of each skill (``[NUM_SKILLS]``, float32) from one number or one per skill; a
+    ``ValueError`` for another count or a value that is not finite.
+
+    Examples:
+        >>> target_returns(2.0).tolist()
+        [2.0, 2.0, 2.0, 2.0, 2.0]
+    """
+    values = torch.as_tensor(target_return, dtype=torch.float32).reshape(-1)
+    if values.numel() == 1:
+        values = values.expand(NUM_SKILLS)
+    if values.numel() != NUM_SKILLS:
+        raise ValueError(f"target_return: one number or {NUM_SKILLS} (one per skill), got {values.numel()}")
+    if not torch.isfinite(values).all():
+        raise ValueError(f"target_return must be finite, got {values.tolist()}")
+    return values.clone()
 
 
 class HierarchicalPolicy(TensorDictModuleBase):
@@ -69,7 +87,12 @@ class HierarchicalPolicy(TensorDictModuleBase):
 
     Keyword Args:
         context_length: ``H``.
-        target_return: ``R_0``, the reward-to-go the first step is conditioned on.
+        target_return: ``R_0``, the reward-to-go a segment starts from: one number, or one per
+            skill (:data:`~torchrl_test.skills.NUM_SKILLS` numbers, indexed by skill). At every
+            skill switch the reward-to-go restarts at the new skill's ``R_0`` (the data's
+            reward-to-go sums a segment's rewards); within a segment ``R_i = R_{i-1} - r_i``.
+        hold_return: condition every step on its skill's ``R_0``, never on ``R_{i-1} - r_i`` (the
+            control of a return-conditioned policy whose return input carries no feedback).
         observation_keys: the observation entries copied into the window (default: the actor's
             modality keys if it wraps a TEST model, else proprio, vision and tactile).
         skill_source: ``"stm"`` (argmax of the STM logits over the skills other than the one
@@ -109,7 +132,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
     policy keeps one window per row; a batch of another size restarts every row.
     """
 
-    def __init__(self, actor: TensorDictModuleBase, *, context_length: int, target_return: float,
+    def __init__(self, actor: TensorDictModuleBase, *, context_length: int, target_return: float | Sequence[float],
                  observation_keys: Sequence[NestedKey] | None = None, skill_source: str = "stm",
                  condition_on_skill: bool = True, initial_skill: int = int(Skill.PICK),
                  action_key: NestedKey = "action", skill_key: NestedKey = "skill",
@@ -118,7 +141,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
                  skill_done_key: NestedKey | None = "skill_done", reward_sum_key: NestedKey = "episode_reward",
                  record_keys: Sequence[NestedKey] = (), env_transform: Transform | None = None,
                  action_spec=None, spec=None, action_dim: int | None = None, stm_switching: bool = False,
-                 step_count_key: NestedKey | None = None) -> None:
+                 step_count_key: NestedKey | None = None, hold_return: bool = False) -> None:
         super().__init__()
         if skill_source not in SKILL_SOURCES:
             raise ValueError(f"skill_source must be one of {SKILL_SOURCES}, got {skill_source!r}")
@@ -141,7 +164,8 @@ class HierarchicalPolicy(TensorDictModuleBase):
                 raise ValueError("pass observation_keys: the actor reads no ('observation', ...) entry")
         self.observation_keys = [k if isinstance(k, tuple) else (k,) for k in observation_keys]
         self.context_length = int(context_length)
-        self.target_return = float(target_return)
+        self.register_buffer("_targets", target_returns(target_return), persistent=False)
+        self.hold_return = bool(hold_return)
         self.skill_source = skill_source
         self.condition_on_skill = bool(condition_on_skill)
         self.initial_skill = int(initial_skill)
@@ -171,6 +195,11 @@ class HierarchicalPolicy(TensorDictModuleBase):
         self._skill: torch.Tensor | None = None
         self._rtg: torch.Tensor | None = None
         self._reward_sum: torch.Tensor | None = None
+
+    @property
+    def target_return(self) -> torch.Tensor:
+        """``R_0`` of each skill (``[NUM_SKILLS]``)."""
+        return self._targets
 
     @property
     def current_skill(self) -> torch.Tensor | None:
@@ -225,7 +254,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         window.set(self.action_key, torch.zeros(batch, h, self._action_dim(td, window)))
         self._window = window
         self._skill = torch.full((batch,), self.initial_skill, dtype=torch.long)
-        self._rtg = torch.full((batch,), self.target_return)
+        self._rtg = self._targets[self._skill].clone()
         self._reward_sum = torch.zeros(batch)
 
     def _action_dim(self, td: TensorDictBase, window: TensorDictBase) -> int:
@@ -275,12 +304,12 @@ class HierarchicalPolicy(TensorDictModuleBase):
             self._init_window(td, batch)
         fresh = timestep == 0
         window = self._window
-        # R_i = max(R_{i-1} - r_i, 0), r_i the reward of the step that led here.
+        # R_i = R_{i-1} - r_i, r_i the reward of the step that led here; R_0 of the skill at a start.
         reward = reward_sum - self._reward_sum
-        rtg = torch.where(fresh, torch.full_like(self._rtg, self.target_return), (self._rtg - reward).clamp_min(0.0))
-        self._reward_sum = torch.where(fresh, torch.zeros_like(reward_sum), reward_sum)
-        self._rtg = rtg
         skill = torch.where(fresh, torch.full_like(self._skill, self.initial_skill), self._skill)
+        rtg = self._rtg - reward if not self.hold_return else self._targets[skill]
+        rtg = torch.where(fresh, self._targets[skill], rtg)
+        self._reward_sum = torch.where(fresh, torch.zeros_like(reward_sum), reward_sum)
         # Slide the window by one step (fresh rows: cleared), write step i at the end.
         window = window.apply(lambda x: torch.roll(x, -1, dims=1))
         window.set(self.mask_key, window.get(self.mask_key) & ~fresh[:, None])
@@ -310,14 +339,16 @@ class HierarchicalPolicy(TensorDictModuleBase):
             else:
                 proposed = self._chain[skill]
             skill = torch.where(switch, proposed, skill)
+            rtg = torch.where(switch, self._targets[skill], rtg)  # a new segment: its skill's R_0
+            window.get(self.return_to_go_key)[:, -1, 0] = rtg
             if self.condition_on_skill:
                 window.get(self.skill_key)[:, -1] = skill
-                again = self._act(window)
-                out = out.clone()
-                out.get(self.action_key)[switch] = again.get(self.action_key)[switch]
+            again = self._act(window)
+            out = out.clone()
+            out.get(self.action_key)[switch] = again.get(self.action_key)[switch]
         action = out.get(self.action_key)[:, -1]
         window.get(self.action_key)[:, -1] = action
-        self._window, self._skill = window, skill
+        self._window, self._skill, self._rtg = window, skill, rtg
         result = TensorDict({self.action_key: action, self.skill_key: skill.clone(),
                              self.return_to_go_key: rtg.unsqueeze(-1).clone()}, batch_size=[batch])
         for key in self.record_keys:
@@ -335,7 +366,7 @@ class TESTInferenceWrapper(HierarchicalPolicy):
     transformer: a plain actor from :meth:`TESTModel.make_actor
     <torchrl_test.modules.TESTModel.make_actor>` reads ``[B, H]`` windows, an env step is
     unbatched (or ``[B]``); this wrapper keeps each env's window of the last ``H`` steps
-    (left-padded, masked), conditions it on the reward-to-go ``R_i = max(R_{i-1} - r_i, 0)`` and
+    (left-padded, masked), conditions it on the reward-to-go ``R_i = R_{i-1} - r_i`` and
     writes the last position's action, so ``env.rollout(n, wrapper)`` works on any env. It is
     :class:`HierarchicalPolicy` with defaults that need nothing of the furniture cell:
 

@@ -28,7 +28,7 @@ from torch import nn
 from torchrl.record.loggers import CSVLogger, Logger
 from torchrl.trainers import DefaultOptimizationStepper, LRSchedulerHook, Trainer
 
-from torchrl_test._atomic import write_atomically
+from torchrl_test._atomic import save_torch_atomically, write_atomically
 from torchrl_test.trainers.distributed import (
     DataParallelStepper,
     broadcast_module,
@@ -237,7 +237,7 @@ def save_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
         }
         if ranks is not None:
             payload["ranks"] = ranks
-        write_atomically(path, lambda tmp: torch.save(payload, tmp))
+        save_torch_atomically(path, payload)
     if ctx.enabled:
         torch.distributed.barrier()  # the file exists for every rank once this returns
     return path

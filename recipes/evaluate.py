@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.utils import heuristic_pace, make_heuristic
+from recipes.utils import heuristic_config, make_heuristic
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.evaluation import (
     check_furniture,
@@ -70,7 +70,7 @@ def evaluate(cfg: DictConfig) -> list[dict]:
     learned = {key: load_policy(paths, env=env) for key, paths in sources.items()}
     env.close()
     source = {key: _sha256(paths) for key, paths in sources.items()}
-    source["heuristic"] = heuristic_pace(dataset)
+    source["heuristic"] = heuristic_config(dataset)
     episodes = {}
     for f in furniture:
         states = initial_state_list(f, cfg.episodes, cfg.state_seed)

@@ -3,8 +3,10 @@
 Reuses (or collects) the dataset, trains every learned method for every seed
 (:func:`torchrl_test.methods.train_method`), evaluates every method on the square table and the
 stool on the same fixed initial states (TEST's seeds also deployed as one ensemble), runs TEST's
-vision-noise sweep, and writes Table 1 / Table 2 (Markdown + CSV), the per-skill bar plot, the
-t-SNE of TEST's skill embeddings and a few videos into ``results_dir``. Every stage is skipped
+vision-noise sweep and its return-to-go sweep (``R_0`` at several quantiles of the segment
+returns, and the return input held), and writes Table 1 / Table 2 / the sweep (Markdown + CSV),
+the per-skill bar plot of TEST and the demonstrator, the return/steps correlation, the t-SNE of
+TEST's encoder and a few videos into ``results_dir``. Every stage is skipped
 when its output exists, so an interrupted run resumes. Configuration:
 ``recipes/config/reproduce.yaml`` (with ``training.yaml`` and ``dataset/square_table.yaml``).
 """
@@ -30,6 +32,7 @@ from recipes.utils import (
     log,
     make_dataset,
     row_labels,
+    sweep_targets,
     training_sections,
     tsne_figure,
     videos,
@@ -37,7 +40,7 @@ from recipes.utils import (
     write_report,
 )
 from torchrl_test.evaluation import check_furniture, initial_state_list
-from torchrl_test.methods import check_config, get_method, train_method
+from torchrl_test.methods import RETURN_QUANTILES, check_config, get_method, train_method
 
 
 def check(cfg: Mapping) -> None:
@@ -55,11 +58,22 @@ def check(cfg: Mapping) -> None:
             raise ValueError(f"ensembles names {m!r}: only learned methods deploy as ensembles")
     if cfg["noise"]["levels_cm"] and cfg["noise"]["furniture"] not in cfg["furniture"]:
         raise ValueError(f"noise.furniture {cfg['noise']['furniture']!r} is not among furniture {cfg['furniture']}")
+    returns = cfg["return_sweep"]
+    if returns["furniture"] not in cfg["furniture"]:
+        raise ValueError(f"return_sweep.furniture {returns['furniture']!r} is not among furniture {cfg['furniture']}")
+    if not get_method(returns["method"]).return_conditioned:
+        raise ValueError(f"return_sweep.method {returns['method']!r} does not read the reward-to-go")
+    for q in returns["quantiles"]:
+        if isinstance(q, bool) or not isinstance(q, (int, float)) or not 0.0 <= q <= 1.0:
+            raise ValueError(f"return_sweep.quantiles must be numbers in [0, 1], got {q!r}")
+        if float(q) not in RETURN_QUANTILES:
+            raise ValueError(f"return_sweep.quantiles: {q} is not among the quantiles a checkpoint records "
+                             f"{list(RETURN_QUANTILES)}")
 
 
 def train_all(cfg: Mapping, root: Path) -> None:
-    """Train every learned method x seed whose policy checkpoint is missing (resuming a stopped one)."""
-    learned = [m for m in cfg["methods"] if get_method(m).learned]
+    """Train every learned method x seed whose policy checkpoint is missing (resuming a stopped one), TEST first."""
+    learned = sorted((m for m in cfg["methods"] if get_method(m).learned), key=lambda m: m != "test")
     pending = [(m, s) for m in learned for s in cfg["seeds"] if not checkpoint_path(root, m, s).exists()]
     if not pending:
         return
@@ -76,7 +90,8 @@ def train_all(cfg: Mapping, root: Path) -> None:
 
 
 def evaluate_all(cfg: Mapping, root: Path, states: Mapping[str, list]) -> None:
-    """Every method x furniture x seed (and ensemble), then the noise sweep; the heuristic first (AR's reference)."""
+    """Every method x furniture x seed (and ensemble), then the noise and return-to-go sweeps; the
+    heuristic first (AR's reference)."""
     order = sorted(cfg["methods"], key=lambda m: (get_method(m).learned, m != "test"))
     rows = row_labels(cfg)
     for m in order:
@@ -91,6 +106,13 @@ def evaluate_all(cfg: Mapping, root: Path, states: Mapping[str, list]) -> None:
             for s in cfg["seeds"]:
                 evaluate_one(cfg, root, sweep["method"], sweep["furniture"], s, states[sweep["furniture"]],
                              noise_cm=float(level))
+    returns, table1_target = cfg["return_sweep"], f"q{float(cfg['policy']['target_quantile']):g}"
+    if returns["method"] in cfg["methods"]:
+        for target in sweep_targets(cfg):
+            if target != table1_target:  # Table 1's row is the sweep's own
+                for s in cfg["seeds"]:
+                    evaluate_one(cfg, root, returns["method"], returns["furniture"], s, states[returns["furniture"]],
+                                 target=target)
 
 
 def run(cfg: Mapping) -> dict:
@@ -117,9 +139,9 @@ def run(cfg: Mapping) -> dict:
     runs = previous.get("runs", []) + [{"commit": git_commit(), "methods": list(cfg["methods"]), "timings": timings,
                                         "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
     write_json(summary_path, {"config": cfg, "runs": runs, "references": report["references"]})
-    print((root / "table1.md").read_text())
-    if (root / "table2.md").exists():
-        print((root / "table2.md").read_text())
+    for name in ("table1.md", "table2.md", "return_sweep.md", "correlation.md"):
+        if (root / name).exists():
+            print((root / name).read_text())
     log(f"done in {timings['total_s']:.0f} s; results in {root}")
     return report
 

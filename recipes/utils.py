@@ -22,29 +22,38 @@ from tensordict import TensorDictBase
 
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.data import collect_dataset, load_dataset, read_manifest
-from torchrl_test.data.heuristics import HeuristicPolicy, pace_config
+from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
 from torchrl_test.data.samplers import every_window
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.envs.rendering import record_episode
-from torchrl_test.evaluation import RAW_OBSERVATION_KEY, evaluate_policy, make_eval_env
+from torchrl_test.evaluation import (
+    RAW_OBSERVATION_KEY,
+    evaluate_policy,
+    make_eval_env,
+    return_steps_correlation,
+)
+from torchrl_test.evaluation.figures import TSNE_FILES, barplot_skill_steps, tsne_figures
 from torchrl_test.evaluation.report import (
-    barplot_steps_per_skill,
+    markdown_sweep,
     markdown_table1,
     markdown_table2,
-    plot_tsne,
+    plot_return_vs_steps,
+    plot_sweep,
+    sweep_rows,
     table1_rows,
     table2_rows,
-    tsne_embedding,
     write_csv,
 )
 from torchrl_test.methods import CONFIG_SECTIONS, METHODS, get_method, load_policy
+from torchrl_test.modules import TESTModel
 from torchrl_test.transforms import suffix_sum
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
 __all__ = ["CONFIG_DIR", "as_dict", "check_results_dir", "checkpoint_path", "ensemble_key", "eval_path", "evaluate_one",
            "git_commit", "load_config", "load_evaluations", "log", "make_dataset", "make_heuristic", "make_policy",
-           "heuristic_pace", "policy_name", "row_labels", "skill_embeddings", "training_sections", "tsne_figure", "videos",
+           "heuristic_config", "policy_name", "row_labels", "skill_embeddings", "sweep_targets", "target_kwargs", "training_sections",
+           "tsne_figure", "videos",
            "write_json", "write_report"]
 
 
@@ -124,14 +133,19 @@ def make_dataset(dataset: Mapping, *, num_workers: int = 1, progress: bool = Tru
     return rb[:], int(read_manifest(path)["schema_version"])
 
 
+def _collector_config(dataset: Mapping) -> HeuristicConfig:
+    """The :class:`HeuristicConfig` that :func:`make_dataset` collects ``dataset`` with."""
+    return HeuristicConfig(**dict(dataset.get("heuristic") or {}))
+
+
 def make_heuristic(dataset: Mapping, furniture: str, seed: int = 0, **kwargs) -> HeuristicPolicy:
-    """The heuristic row's policy: the demonstrator of ``dataset`` at its pace, without its noise."""
-    return HeuristicPolicy(furniture, seed=seed, config=pace_config(dataset.get("heuristic")), **kwargs)
+    """The heuristic row's policy: the demonstrator that collects ``dataset``, with all its randomness."""
+    return HeuristicPolicy(furniture, seed=seed, config=_collector_config(dataset), **kwargs)
 
 
-def heuristic_pace(dataset: Mapping) -> dict:
-    """The pace of :func:`make_heuristic`'s demonstrator, as its evaluation files record it."""
-    return asdict(pace_config(dataset.get("heuristic")))
+def heuristic_config(dataset: Mapping) -> dict:
+    """The config of :func:`make_heuristic`'s demonstrator, as its evaluation files record it."""
+    return asdict(_collector_config(dataset))
 
 
 def policy_name(seed: int | tuple[int, ...], sep: str = "") -> str:
@@ -144,14 +158,39 @@ def checkpoint_path(root: Path, method: str, seed: int, kind: str = "policy") ->
     return root / "checkpoints" / (f"{method}_seed{seed}.pt" if kind == "policy" else f"{method}_seed{seed}.trainer.pt")
 
 
-def eval_path(root: Path, method: str, furniture: str, seed: int | tuple[int, ...], noise_cm: float = 0.0) -> Path:
+def eval_path(root: Path, method: str, furniture: str, seed: int | tuple[int, ...], noise_cm: float = 0.0,
+              target: str | None = None) -> Path:
     noise = f"__noise{noise_cm:g}" if noise_cm else ""
-    return root / "eval" / f"{method}__{furniture}{noise}__{policy_name(seed)}.json"
+    tag = f"__{target}" if target else ""
+    return root / "eval" / f"{method}__{furniture}{noise}{tag}__{policy_name(seed)}.json"
 
 
-def make_policy(cfg: Mapping, root: Path, method: str, seed: int | tuple[int, ...], furniture: str, **kwargs):
+def sweep_targets(cfg: Mapping) -> list[str]:
+    """The return-to-go sweep's targets, as its evaluation files name them: ``q<quantile>`` for
+    ``R_0`` at each quantile of the segment returns (Table 1's ``policy.target_quantile`` first
+    among them), then ``held`` (the return input held at Table 1's ``R_0``) if asked."""
+    sweep = cfg["return_sweep"]
+    quantiles = sorted({float(q) for q in sweep["quantiles"]} | {float(cfg["policy"]["target_quantile"])})
+    return [f"q{q:g}" for q in quantiles] + (["held"] if sweep["held"] else [])
+
+
+def target_kwargs(target: str | None) -> dict:
+    """:func:`~torchrl_test.methods.load_policy`'s arguments for a sweep target of :func:`sweep_targets`."""
+    if target is None:
+        return {}
+    if target == "held":
+        return {"hold_return": True}
+    if target.startswith("q"):
+        return {"target_quantile": float(target[1:])}
+    raise ValueError(f"unknown return-to-go target {target!r}: q<quantile> or held")
+
+
+def make_policy(cfg: Mapping, root: Path, method: str, seed: int | tuple[int, ...], furniture: str,
+                target: str | None = None, **kwargs):
     """The policy of ``method``'s training ``seed`` (a tuple of seeds: their ensemble; the
-    heuristic: the demonstrator seeded ``seed``)."""
+    heuristic: the demonstrator seeded ``seed``), at the return-to-go ``target`` of the sweep
+    (:func:`sweep_targets`; None: the checkpoint's)."""
+    kwargs = {**target_kwargs(target), **kwargs}
     if not get_method(method).learned:
         return make_heuristic(cfg["dataset"], furniture, seed=seed)
     seeds = seed if isinstance(seed, tuple) else (seed,)
@@ -194,14 +233,19 @@ def check_results_dir(cfg: Mapping, root: Path) -> None:
                          "or pass the recorded values")
 
 
-def skill_embeddings(policy, rollout: TensorDictBase) -> np.ndarray:
-    """A TEST-family policy's skill-token embeddings (``"hidden"``) along one episode ``rollout``.
+def skill_embeddings(policy, rollout: TensorDictBase, token: str = "observation") -> np.ndarray:
+    """A TEST-family policy's per-step encoder embeddings ``[T, D]`` at ``token`` along one episode ``rollout``.
+
+    ``token`` is one of :meth:`~torchrl_test.modules.TESTModel.embeddings`'s: ``"observation"``
+    (the step's last observation token: it does not read the current step's skill label) or
+    ``"skill"`` (the skill token the STM and TEPO heads read, ``"hidden"``: it reads the label).
+    Of an ensemble policy, the first member's.
 
     The episode (of any policy: the heuristic's, rolled out in the cell's own observations, or
     the policy's own, whose rollout holds them under
     :data:`~torchrl_test.evaluation.RAW_OBSERVATION_KEY`) is laid out as the policy's context
     windows, one ending at every step, with the reward-to-go of its rewards, read through the
-    policy's transforms and its actor.
+    policy's transforms and the encoder of its actor's :class:`~torchrl_test.modules.TESTModel`.
     """
     if "hidden" not in policy.actor.out_keys:
         raise ValueError(f"the policy's actor writes {policy.actor.out_keys}, no 'hidden' skill-token embedding "
@@ -215,8 +259,9 @@ def skill_embeddings(policy, rollout: TensorDictBase) -> np.ndarray:
     steps.set("episode", torch.zeros(steps.shape[0], dtype=torch.long))
     windows = every_window(steps, policy.context_length)
     windows = policy.env_transform(windows) if policy.env_transform is not None else windows
+    model = next(m for m in policy.actor.modules() if isinstance(m, TESTModel))
     with torch.no_grad():
-        hidden = policy.actor(windows)["hidden"][:, -1]
+        hidden = model.embeddings(windows, token=token)[:, -1]
     return hidden.numpy()
 
 
@@ -227,31 +272,32 @@ def _executed_actions(policy, rollout: TensorDictBase) -> torch.Tensor:
 
 
 def evaluate_one(cfg: Mapping, root: Path, method: str, furniture: str, seed: int | tuple[int, ...], states: list,
-                 noise_cm: float = 0.0) -> None:
-    """Evaluate ``method``'s ``seed`` (or ensemble) on ``furniture``'s ``states`` into its file,
-    unless the file holds these states (and, for the heuristic, this pace) already."""
-    path = eval_path(root, method, furniture, seed, noise_cm)
+                 noise_cm: float = 0.0, target: str | None = None) -> None:
+    """Evaluate ``method``'s ``seed`` (or ensemble) on ``furniture``'s ``states`` (at the
+    return-to-go ``target`` of the sweep) into its file, unless the file holds these states (and,
+    for the heuristic, this config) already."""
+    path = eval_path(root, method, furniture, seed, noise_cm, target)
     learned = get_method(method).learned
     asked = {"initial_states": json.loads(json.dumps(states))}
     if not learned:
-        asked["heuristic_pace"] = json.loads(json.dumps(heuristic_pace(cfg["dataset"]), default=float))
+        asked["heuristic_config"] = json.loads(json.dumps(heuristic_config(cfg["dataset"]), default=float))
     if path.exists():
         done = json.loads(path.read_text())
         if all(done.get(k) == v for k, v in asked.items()):
             return
-        log(f"{path.name} was evaluated on other initial states or another heuristic pace: redoing it")
+        log(f"{path.name} was evaluated on other initial states or another heuristic config: redoing it")
     start = time.perf_counter()
     # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
     env_seed = cfg["eval"]["env_seed"] + (0 if learned else 1000 * seed)
     name = policy_name(seed, sep=" ")
-    label = f"{method} {furniture} {name}" + (f" noise {noise_cm}cm" if noise_cm else "")
-    episodes = evaluate_policy(make_policy(cfg, root, method, seed, furniture), furniture, states, seed=env_seed,
+    label = f"{method} {furniture} {name}" + (f" noise {noise_cm}cm" if noise_cm else "") + (f" {target}" if target else "")
+    episodes = evaluate_policy(make_policy(cfg, root, method, seed, furniture, target), furniture, states, seed=env_seed,
                                vision_noise=noise_cm / 100.0 if noise_cm else None,
                                progress=label if cfg["progress"] else False)
     seconds = time.perf_counter() - start
     ensemble = {"ensemble": True, "seed": list(seed)} if isinstance(seed, tuple) else {"seed": seed}
-    write_json(path, {"method": method, "furniture": furniture, **ensemble, "noise_cm": noise_cm, "seconds": seconds,
-                      **asked, "episodes": episodes})
+    write_json(path, {"method": method, "furniture": furniture, **ensemble, "noise_cm": noise_cm, "target": target,
+                      "seconds": seconds, **asked, "episodes": episodes})
     asr = np.mean([e["success"] for e in episodes])
     steps = np.mean([e["steps"] for e in episodes])
     log(f"eval {label}: ASR {asr:.2f} AS {steps:.1f} ({seconds:.0f} s)")
@@ -280,26 +326,32 @@ def load_evaluations(root: Path) -> list[dict]:
 
 
 def write_report(cfg: Mapping, root: Path) -> dict:
-    """Table 1 and Table 2 (Markdown + CSV) and the per-skill bar plot from the evaluation files of ``root``."""
-    table1: dict = {}
-    noise: dict = {}
+    """Table 1 and Table 2 (Markdown + CSV), the per-skill bar plot and the return/steps
+    correlation (``correlation.md``, ``return_vs_steps.png``) from the evaluation files of ``root``."""
+    table1: dict = {}  # (row key, furniture) -> {seed: episodes}; an ensemble's seed is the tuple of its seeds
+    noise: dict = {}  # noise level -> {seed: episodes}
     labels = row_labels(cfg)
-    sweep = cfg["noise"]
+    sweep, returns, targets = cfg["noise"], cfg["return_sweep"], sweep_targets(cfg)
+    swept: dict = {}  # sweep target -> {seed: episodes}
     for r in load_evaluations(root):
         if r["method"] not in cfg["methods"] or r["furniture"] not in cfg["furniture"]:
             continue
-        if r.get("ensemble"):  # only the ensemble of this configuration's seeds
+        seed = tuple(r["seed"]) if isinstance(r["seed"], list) else r["seed"]
+        if r.get("target"):  # the return-to-go sweep
+            if r["method"] == returns["method"] and r["furniture"] == returns["furniture"] and r["target"] in targets:
+                swept.setdefault(r["target"], {}).setdefault(seed, []).extend(r["episodes"])
+        elif r.get("ensemble"):  # only the ensemble of this configuration's seeds
             key = ensemble_key(r["method"])
             if key in labels and not r["noise_cm"] and r["seed"] == list(cfg["seeds"]):
-                table1.setdefault((key, r["furniture"]), []).extend(r["episodes"])
+                table1.setdefault((key, r["furniture"]), {}).setdefault(seed, []).extend(r["episodes"])
         elif r["noise_cm"]:
             if r["method"] == sweep["method"] and r["furniture"] == sweep["furniture"]:
-                noise.setdefault(float(r["noise_cm"]), []).extend(r["episodes"])
+                noise.setdefault(float(r["noise_cm"]), {}).setdefault(seed, []).extend(r["episodes"])
         else:
-            table1.setdefault((r["method"], r["furniture"]), []).extend(r["episodes"])
+            table1.setdefault((r["method"], r["furniture"]), {}).setdefault(seed, []).extend(r["episodes"])
     references = {}
     for f in cfg["furniture"]:
-        eps = table1.get(("heuristic", f))
+        eps = [e for g in table1.get(("heuristic", f), {}).values() for e in g]
         if not eps:
             raise FileNotFoundError(f"{root}: no heuristic evaluation on {f!r}, which AR is normalized by")
         references[f] = float(np.mean([e["return"] for e in eps]))
@@ -313,19 +365,46 @@ def write_report(cfg: Mapping, root: Path) -> dict:
         (root / "table2.md").write_text(markdown_table2(rows2))
         write_csv(rows2, root / "table2.csv")
         out["table2"] = rows2
-    plotted = [r for r in rows if r["key"] in METHODS]
-    barplot_steps_per_skill(plotted, root / "barplot_steps_per_skill.png", cfg["furniture"][0])
+    key = (returns["method"], returns["furniture"])
+    if swept and key in table1:
+        swept[f"q{float(cfg['policy']['target_quantile']):g}"] = table1[key]  # Table 1's row
+        ordered = {t: swept[t] for t in targets if t in swept}
+        rows3 = sweep_rows(ordered, references[returns["furniture"]])
+        (root / "return_sweep.md").write_text(markdown_sweep(rows3))
+        write_csv(rows3, root / "return_sweep.csv")
+        plot_sweep(rows3, root / "return_sweep.png")
+        out["return_sweep"] = rows3
+    compared = {k: v for k, v in table1.items() if k[0] in ("test", "heuristic")}
+    if compared:
+        barplot_skill_steps({k: [e for eps in v.values() for e in eps] for k, v in compared.items()},
+                            root / "barplot_skill_steps.png", cfg["furniture"])
+    by_furniture = {f: [e for (_, g), seeds in table1.items() if g == f for eps in seeds.values() for e in eps]
+                    for f in cfg["furniture"]}
+    out["correlation"] = return_steps_correlation(by_furniture)
+    lines = ["| Episodes of | Pearson r (return, steps) | Episodes |", "|---|---|---|"]
+    for group, c in out["correlation"].items():
+        r = f"{c['r']:.3f}" if np.isfinite(c["r"]) else "n/a (constant or < 2 episodes)"
+        lines.append(f"| {group.replace('_', ' ')} | {r} | {c['episodes']} |")
+    (root / "correlation.md").write_text("All Table 1 rows' episodes; steps as AS counts them (failures at the cap)."
+                                         "\n\n" + "\n".join(lines) + "\n")
+    plot_return_vs_steps(table1, root / "return_vs_steps.png", labels=labels)
     return out
 
 
 def tsne_figure(cfg: Mapping, root: Path, states: Mapping[str, list], method: str = "test") -> None:
-    """The t-SNE of ``method``'s skill-token embeddings along its own and the heuristic's episodes."""
-    path = root / "tsne_skills.png"
+    """The t-SNE figures of ``method``'s encoder along its own and the heuristic's episodes.
+
+    ``tsne_observation.png`` (the main figure) embeds each step's last observation token, which
+    does not read the current step's skill label; ``tsne_skill_token.png`` the skill token, which
+    reads it (:func:`~torchrl_test.evaluation.figures.tsne_figures`). The embeddings go to
+    ``tsne_embeddings.npz``.
+    """
+    paths = [root / name for name in TSNE_FILES.values()]
     n = int(cfg["figures"]["tsne_episodes"])
-    if path.exists() or n <= 0 or method not in cfg["methods"]:
+    if all(p.exists() for p in paths) or n <= 0 or method not in cfg["methods"]:
         return
     policy = make_policy(cfg, root, method, cfg["seeds"][0], cfg["furniture"][0])
-    embeddings, skills, furniture, source = [], [], [], []
+    embeddings, skills, furniture, source = {token: [] for token in TSNE_FILES}, [], [], []
     for f in cfg["furniture"]:
         for name, actor in (("heuristic", make_heuristic(cfg["dataset"], f)), (method, policy)):
             keep = [RAW_OBSERVATION_KEY if name == method else "observation", "skill", "action", "timestep",
@@ -333,15 +412,17 @@ def tsne_figure(cfg: Mapping, root: Path, states: Mapping[str, list], method: st
             for e in evaluate_policy(actor, f, states[f][:n], seed=cfg["eval"]["env_seed"], progress=False,
                                      keep_keys=keep):
                 rollout = e["rollout"]
-                embeddings.append(skill_embeddings(policy, rollout))
+                for token, values in embeddings.items():
+                    values.append(skill_embeddings(policy, rollout, token=token))
                 skills.append(rollout["skill"].numpy())
                 furniture += [f] * rollout.shape[0]
                 source += [name] * rollout.shape[0]
-    embeddings, skills = np.concatenate(embeddings), np.concatenate(skills)
-    np.savez(root / "tsne_skills.npz", embeddings=embeddings, skills=skills, furniture=np.asarray(furniture),
-             source=np.asarray(source))
-    plot_tsne(tsne_embedding(embeddings, seed=0), skills, furniture, path, source=source)
-    log(f"wrote {path}")
+    embeddings = {token: np.concatenate(values) for token, values in embeddings.items()}
+    skills = np.concatenate(skills)
+    np.savez(root / "tsne_embeddings.npz", **{f"{token}_token": values for token, values in embeddings.items()},
+             skills=skills, furniture=np.asarray(furniture), source=np.asarray(source))
+    for path in tsne_figures(embeddings, skills, furniture, root, source=source, seed=0).values():
+        log(f"wrote {path}")
 
 
 def videos(cfg: Mapping, root: Path, states: Mapping[str, list], methods: Sequence[str] = ("test", "heuristic")) -> None:

@@ -11,7 +11,9 @@ import sys
 from pathlib import Path
 
 DOCS = Path(__file__).resolve().parents[1]
-FILES = ("table1.md", "table1.csv", "table2.md", "table2.csv", "tsne_skills.png", "barplot_steps_per_skill.png")
+FILES = ("table1.md", "table1.csv", "table2.md", "table2.csv", "return_sweep.md", "return_sweep.csv",
+         "return_sweep.png", "correlation.md", "return_vs_steps.png", "tsne_observation.png", "tsne_skill_token.png",
+         "barplot_skill_steps.png")
 
 
 def main(results: str) -> list[Path]:

@@ -10,6 +10,7 @@ from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.envs.observations import PROPRIO_DIM, VISION_DIM
 from torchrl_test.evaluation import (
+    MAX_STEPS,
     RAW_OBSERVATION_KEY,
     evaluate_policy,
     evaluate_skill,
@@ -72,7 +73,7 @@ def test_rollout_evaluator_plugs_into_the_evaluation_hook(lstm_policy_path):
     policy = load_policy(lstm_policy_path)
     evaluate = rollout_evaluator(policy, num_episodes=1)
     first = evaluate()
-    assert first["steps"] == 80.0 and first["success"] == 0.0
+    assert first["steps"] == MAX_STEPS and first["success"] == 0.0
     logged = EvaluationHook(evaluate, interval=1)()
     assert logged["eval/return"] == pytest.approx(first["return"])  # same states, deterministic policy
 

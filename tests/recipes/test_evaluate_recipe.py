@@ -42,14 +42,16 @@ def test_recipe_tables_the_checkpoints_against_the_heuristic_and_reuses_its_file
         raise AssertionError("an evaluation already written ran again")
 
     monkeypatch.setattr(evaluate_recipe, "evaluate_policy", no_rollouts)
-    assert evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]")) == rows
+    again = evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]"))
+    assert json.dumps(again) == json.dumps(rows)  # the same rows (one seed: its interval over seeds is NaN)
     with pytest.raises(AssertionError, match="ran again"):  # other noise: other episodes
         evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "vision_noise_cm=0.5"))
-    # the heuristic row runs the pace of the dataset's demonstrator: another pace, another row
+    # the heuristic row runs the dataset's demonstrator, its config in full: another config, another row
     heuristic = json.loads((out / "eval" / "heuristic__square_table.json").read_text())
-    assert heuristic["source"]["max_turn"] == pytest.approx(1.3089969)  # dataset/square_table.yaml's
+    assert heuristic["source"]["max_turn"] == pytest.approx(0.2617994)  # HeuristicConfig's 15 degrees
+    assert heuristic["source"]["perturb_prob"] == pytest.approx(0.3)  # dataset/square_table.yaml's
     with pytest.raises(AssertionError, match="ran again"):
-        evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "dataset.heuristic.max_turn=1.0"))
+        evaluate_recipe.evaluate(config(tmp_path, f"policies=[{checkpoint}]", "++dataset.heuristic.max_turn=1.0"))
 
 
 def test_an_entry_of_several_checkpoints_is_one_ensemble_row(checkpoint, tmp_path, monkeypatch):

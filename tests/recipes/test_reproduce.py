@@ -205,25 +205,25 @@ def test_other_initial_states_are_reevaluated(tmp_path):
     assert after["initial_states"][0] == before["initial_states"][0]
 
 
-def test_the_heuristic_row_runs_at_the_demonstrators_pace_without_its_noise(tmp_path):
+def test_the_heuristic_row_runs_the_collecting_demonstrator_with_its_noise(tmp_path):
     # the heuristic alone: no learned method, so no dataset is collected
-    cfg = tiny(tmp_path, "methods=[heuristic]", "dataset.heuristic.max_turn=1.2", "dataset.heuristic.perturb_prob=0.3")
+    cfg = tiny(tmp_path, "methods=[heuristic]", "++dataset.heuristic.max_turn=1.2", "dataset.heuristic.perturb_prob=0.3")
     run(cfg)
     assert not (tmp_path / "data").exists()
     path = tmp_path / "results" / "eval" / "heuristic__square_table__seed0.json"
     record = json.loads(path.read_text())
-    assert record["heuristic_pace"]["max_turn"] == 1.2 and record["heuristic_pace"]["perturb_prob"] == 0.0
+    assert record["heuristic_config"]["max_turn"] == 1.2 and record["heuristic_config"]["perturb_prob"] == 0.3
     stamp = path.stat().st_mtime_ns
     run(cfg)
-    assert path.stat().st_mtime_ns == stamp  # the same pace: kept
-    # a file without the pace, or of another pace, is redone at the demonstrator's
-    del record["heuristic_pace"]
+    assert path.stat().st_mtime_ns == stamp  # the same config: kept
+    # a file without the config, or of another config, is redone with the demonstrator's
+    del record["heuristic_config"]
     path.write_text(json.dumps(record))
     run(cfg)
-    assert json.loads(path.read_text())["heuristic_pace"]["max_turn"] == 1.2
+    assert json.loads(path.read_text())["heuristic_config"]["max_turn"] == 1.2
     faster = {**cfg, "dataset": {**cfg["dataset"], "heuristic": {**cfg["dataset"]["heuristic"], "max_turn": 1.4}}}
     run({**faster, "results_dir": str(tmp_path / "faster")})  # (another dataset: another results folder)
-    assert json.loads((tmp_path / "faster" / "eval" / path.name).read_text())["heuristic_pace"]["max_turn"] == 1.4
+    assert json.loads((tmp_path / "faster" / "eval" / path.name).read_text())["heuristic_config"]["max_turn"] == 1.4
 
 
 def test_dataset_of_an_old_schema_is_a_clear_error(tmp_path):

@@ -113,11 +113,11 @@ def _example(ckpt):
 
 def test_recipe_relabels_its_windows_in_hindsight(tmp_path):
     relabeled = train(config(tmp_path / "relabeled", "train.num_batches=2", "data.relabel=future",
-                             "data.relabel_ratio=1.0", "logger.backend=none"))
-    plain = train(config(tmp_path / "plain", "train.num_batches=2", "logger.backend=none"))
+                             "data.relabel_copies=2", "logger.backend=none"))
+    plain = train(config(tmp_path / "plain", "train.num_batches=2", "data.relabel=null", "logger.backend=none"))
     assert read_checkpoint(relabeled)["train"]["relabel"] == "future" and read_checkpoint(plain)["train"]["relabel"] is None
     a, b = read_checkpoint(relabeled)["state_dict"], read_checkpoint(plain)["state_dict"]
-    assert any(not torch.equal(a[k], b[k]) for k in a)  # other goals, other gradients
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # other returns, other windows, other gradients
 
 
 def test_recipe_refuses_a_missing_dataset_and_names_the_command(tmp_path):

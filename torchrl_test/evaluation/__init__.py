@@ -2,8 +2,12 @@
 
 - :mod:`~torchrl_test.evaluation.harness`: the evaluation env (:func:`make_eval_env`), fixed
   seeded initial states and evaluation runs;
-- :mod:`~torchrl_test.evaluation.metrics`: ASR, AS, AR, steps per skill, 95% CIs;
-- :mod:`~torchrl_test.evaluation.report`: Table 1 / Table 2 (Markdown, CSV), t-SNE, bar plot.
+- :mod:`~torchrl_test.evaluation.metrics`: ASR, AS, AR, steps per skill, 95% CIs over
+  episodes and over training seeds, the return/steps correlation;
+- :mod:`~torchrl_test.evaluation.report`: Table 1 / Table 2 and the return-to-go
+  sweep (Markdown, CSV), t-SNE, bar plot, return against steps.
+- :mod:`~torchrl_test.evaluation.figures`: the steps-per-skill bar plot of TEST against the
+  demonstrator and the t-SNE of a label-free token and of the skill token.
 
 The policies come from :func:`torchrl_test.methods.load_policy` (a learned method) or
 :class:`torchrl_test.data.heuristics.HeuristicPolicy` (the demonstrator).
@@ -22,9 +26,13 @@ from torchrl_test.evaluation.harness import (
 from torchrl_test.evaluation.metrics import (
     MAX_STEPS,
     aggregate,
+    aggregate_seeds,
     episode_metrics,
     mean_ci,
     normalized_return,
+    return_steps_correlation,
+    seed_ci,
+    t_quantile,
     tracked_tip_error,
 )
 
@@ -33,6 +41,7 @@ __all__ = [
     "MAX_STEPS",
     "RAW_OBSERVATION_KEY",
     "aggregate",
+    "aggregate_seeds",
     "check_furniture",
     "episode_metrics",
     "evaluate_policy",
@@ -41,6 +50,13 @@ __all__ = [
     "make_eval_env",
     "mean_ci",
     "normalized_return",
+    "return_steps_correlation",
     "rollout_evaluator",
+    "seed_ci",
+    "t_quantile",
     "tracked_tip_error",
 ]
+
+from torchrl_test.evaluation.figures import barplot_skill_steps, tsne_figures  # noqa: E402
+
+__all__ += ["barplot_skill_steps", "tsne_figures"]

@@ -128,13 +128,14 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
 
 
 def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, initial_states: Sequence[dict], *,
-                   expert: TensorDictModuleBase | None = None, budget: int = 25, seed: int = 0,
+                   expert: TensorDictModuleBase | None = None, budget: int = 100, seed: int = 0,
                    vision_noise: float | None = None) -> list[dict]:
     """One skill in isolation: ``expert`` drives each episode to the start of ``skill``, then ``policy``.
 
     The expert (default: the heuristic, with privileged state) acts until it announces ``skill``;
     from that step ``policy`` acts, announcing ``skill``, until the env reports the skill's
-    termination ``beta_z`` (``skill_done``), ``budget`` policy steps, or the episode's end. The
+    termination ``beta_z`` (``skill_done``), ``budget`` policy steps (default 100: a skill segment of
+    the demonstrator at half its nominal pace), or the episode's end. The
     policy is called on every step, so a context-window policy has the expert's observations in
     its window; a :class:`~torchrl_test.modules.HierarchicalPolicy` also gets the expert's
     executed actions and skills (``record_executed``) and is set to ``skill`` at the handoff.

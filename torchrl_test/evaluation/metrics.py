@@ -3,12 +3,17 @@
 Per episode (:func:`episode_metrics`, from an ``env.rollout`` of one episode):
 
 - ``success``: the leg is assembled at the last step (ASR is its mean);
-- ``steps``: policy steps, a failed episode counted at the step cap (80; AS is its mean);
+- ``steps``: policy steps, a failed episode counted at the step cap (``TaskConfig.max_steps``, 300; AS is its mean);
 - ``return``: the sum of the cell's rewards;
 - ``steps_<skill>``: policy steps announced with each skill.
 
 A privileged diagnosis, never a score (:func:`tracked_tip_error`): how far the tracked leg tip
 the policy was told about was from the true one while the pads held the leg.
+
+Aggregated (:func:`aggregate`, :func:`aggregate_seeds`): each metric's mean with two 95%
+intervals, one over the pooled episodes (:func:`mean_ci`; it ignores that the episodes of one
+training seed share a policy) and one over the training seeds' means (:func:`seed_ci`; NaN for a
+single seed). :func:`return_steps_correlation` tells how far the return ranks episodes as AS does.
 
 AR normalizes returns by the heuristic's mean return ``R_h`` on the same initial states. The
 cell's returns are often negative (time penalty and goal distances outweigh the arrival
@@ -33,16 +38,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from statistics import NormalDist
 
 import torch
 from tensordict import NestedKey, TensorDictBase
 
 from torchrl_test.envs.observations import PROPRIO, VISION
+from torchrl_test.envs.task import TaskConfig
 from torchrl_test.skills import SKILL_NAMES
 
-__all__ = ["MAX_STEPS", "aggregate", "episode_metrics", "mean_ci", "normalized_return", "tracked_tip_error"]
+__all__ = ["MAX_STEPS", "aggregate", "aggregate_seeds", "episode_metrics", "mean_ci", "normalized_return",
+           "return_steps_correlation", "seed_ci", "t_quantile", "tracked_tip_error"]
 
-MAX_STEPS = 80
+MAX_STEPS = TaskConfig().max_steps
 
 
 def episode_metrics(rollout: TensorDictBase, *, max_steps: int = MAX_STEPS, skill_key: NestedKey = "skill",
@@ -144,4 +152,123 @@ def aggregate(episodes: Iterable[Mapping[str, float]], *, reference_return: floa
     out["ASR"], out["AS"] = out["success"], out["steps"]
     if reference_return is not None:
         out["AR"] = mean_ci([normalized_return(e["return"], reference_return) for e in episodes])
+    return out
+
+
+def t_quantile(p: float, df: int) -> float:
+    """The ``p`` quantile of Student's t with ``df`` degrees of freedom.
+
+    SciPy's when installed; otherwise exact for ``df <= 2`` and the Cornish-Fisher expansion
+    about the normal quantile beyond (within 0.2% of the exact value at ``p = 0.975`` for
+    ``df >= 3``, within 1e-6 for ``df >= 15``).
+
+    Examples:
+        >>> round(t_quantile(0.975, 2), 4), round(t_quantile(0.975, 1), 3)
+        (4.3027, 12.706)
+    """
+    if not 0.0 < p < 1.0 or df < 1:
+        raise ValueError(f"t_quantile needs 0 < p < 1 and df >= 1, got p={p}, df={df}")
+    try:
+        from scipy.stats import t
+    except ImportError:
+        if df == 1:
+            return math.tan(math.pi * (p - 0.5))
+        if df == 2:
+            return (2 * p - 1) / math.sqrt(2 * p * (1 - p))
+        z = NormalDist().inv_cdf(p)
+        g = ((z**3 + z) / 4, (5 * z**5 + 16 * z**3 + 3 * z) / 96, (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384,
+             (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160)
+        return z + sum(gi / df ** (i + 1) for i, gi in enumerate(g))
+    return float(t.ppf(p, df))
+
+
+def seed_ci(per_seed_values: Sequence[float], confidence: float = 0.95) -> tuple[float, float]:
+    """Mean over training seeds of their per-seed values and its Student-t half-width (n - 1
+    degrees of freedom); the half-width is NaN for a single seed, whose spread is unknown.
+
+    Examples:
+        >>> m, h = seed_ci([0.9, 1.0, 0.8])
+        >>> round(m, 6), round(h, 4)
+        (0.9, 0.2484)
+        >>> seed_ci([0.7])
+        (0.7, nan)
+    """
+    values = [float(v) for v in per_seed_values]
+    if not values:
+        raise ValueError("seed_ci of no seeds")
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, float("nan")
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, t_quantile(0.5 + confidence / 2, n - 1) * std / math.sqrt(n)
+
+
+#: The metrics :func:`aggregate_seeds` gives a seed-level interval, with the episode field each averages.
+SEED_METRICS = {"ASR": "success", "AS": "steps", "AR": "return"}
+
+
+def aggregate_seeds(episodes_by_seed: Mapping[object, Sequence[Mapping[str, float]]], *,
+                    reference_return: float | None = None, confidence: float = 0.95) -> dict:
+    """:func:`aggregate` over the pooled episodes of every training seed, plus seed-level intervals.
+
+    ``episodes_by_seed[seed]`` holds one seed's episodes (an ensemble of seeds is one key).
+    Besides :func:`aggregate`'s ``{name: (mean, per-episode half-width)}`` and ``"episodes"``,
+    returns ``"<name>_seed": (mean of the per-seed means, seed-level half-width)`` for ``ASR``,
+    ``AS`` and (with ``reference_return``) ``AR``, by :func:`seed_ci`, and ``"seeds"``.
+
+    Examples:
+        >>> eps = {0: [{"success": 1.0, "steps": 20.0, "return": -4.0}, {"success": 1.0, "steps": 30.0, "return": -6.0}],
+        ...        1: [{"success": 0.0, "steps": 80.0, "return": -12.0}, {"success": 1.0, "steps": 40.0, "return": -6.0}]}
+        >>> agg = aggregate_seeds(eps, reference_return=-8.0)
+        >>> agg["seeds"], agg["episodes"], agg["ASR"][0], agg["ASR_seed"][0], round(agg["ASR_seed"][1], 3)
+        (2, 4, 0.75, 0.75, 3.177)
+    """
+    groups = [list(eps) for eps in episodes_by_seed.values()]
+    if not any(groups):
+        raise ValueError("aggregate_seeds of no episodes")
+    groups = [g for g in groups if g]
+    out = aggregate([e for g in groups for e in g], reference_return=reference_return)
+    out["seeds"] = len(groups)
+    for name, field in SEED_METRICS.items():
+        if name == "AR" and reference_return is None:
+            continue
+        means = [sum(e[field] for e in g) / len(g) for g in groups]
+        if name == "AR":
+            means = [normalized_return(m, reference_return) for m in means]  # linear: the mean of per-episode AR
+        out[f"{name}_seed"] = seed_ci(means, confidence)
+    return out
+
+
+def _pearson(x: Sequence[float], y: Sequence[float]) -> float:
+    """Pearson's r (NaN for fewer than 2 pairs or a constant variable)."""
+    n = len(x)
+    if n < 2:
+        return float("nan")
+    mx, my = sum(x) / n, sum(y) / n
+    sxy = sum((a - mx) * (b - my) for a, b in zip(x, y, strict=True))
+    sxx, syy = sum((a - mx) ** 2 for a in x), sum((b - my) ** 2 for b in y)
+    return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else float("nan")
+
+
+def return_steps_correlation(episodes: Mapping[str, Iterable[Mapping[str, float]]]) -> dict:
+    """Pearson's r across episodes of ``"return"`` with ``"steps"``, per group and pooled.
+
+    ``episodes[group]`` (e.g. a furniture, all methods' episodes on it) holds episode records.
+    Returns ``{group: {"r": r, "episodes": n}, ..., "pooled": {...}}``; r is NaN where fewer than
+    two episodes or a constant variable leave it undefined.
+
+    Examples:
+        >>> eps = {"stool": [{"return": 3.0, "steps": 10.0}, {"return": 1.0, "steps": 30.0}],
+        ...        "square_table": [{"return": 2.0, "steps": 20.0}, {"return": 0.0, "steps": 80.0}]}
+        >>> out = return_steps_correlation(eps)
+        >>> out["stool"], round(out["pooled"]["r"], 4), out["pooled"]["episodes"]
+        ({'r': -1.0, 'episodes': 2}, -0.9135, 4)
+    """
+    out, pooled = {}, []
+    for group, eps in episodes.items():
+        pairs = [(float(e["return"]), float(e["steps"])) for e in eps]
+        pooled += pairs
+        out[group] = {"r": _pearson([p[0] for p in pairs], [p[1] for p in pairs]), "episodes": len(pairs)}
+    out["pooled"] = {"r": _pearson([p[0] for p in pooled], [p[1] for p in pooled]), "episodes": len(pooled)}
     return out

@@ -129,7 +129,8 @@ class SkillTransformer(TensorDictModuleBase):
     """Tokenizers + causal transformer: writes the hidden state of every ``z_t`` token.
 
     Reads a ``[..., H]`` TensorDict (``H`` = context length, left-padded windows) and writes
-    ``out_key`` with shape ``[..., H, embed_dim]``.
+    ``out_key`` with shape ``[..., H, embed_dim]``: every step's ``token`` (:meth:`token_position`)
+    of ``forward(tensordict, token="skill")``.
 
     Args:
         feature_shapes: modality name -> per-step feature shape, e.g.
@@ -289,7 +290,16 @@ class SkillTransformer(TensorDictModuleBase):
                 f"{(*lead, *feature)} (batch {tuple(lead)} x features {feature})"
             )
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def token_position(self, token: str) -> int:
+        """Position of ``token`` within a step: a name of :attr:`token_names`, or ``"observation"``
+        (the last modality token, the last one before the step's skill token)."""
+        name = self.modalities[-1] if token == "observation" and self.modalities else token
+        if name not in self.token_names:
+            raise ValueError(f"unknown token {token!r}: expected 'observation' or one of {self.token_names}")
+        return self.token_names.index(name)
+
+    def forward(self, tensordict: TensorDictBase, *, token: str = "skill") -> TensorDictBase:
+        position = self.skill_token if token == "skill" else self.token_position(token)  # the token read out
         lead = tensordict.batch_size
         if len(lead) == 0:
             raise ValueError(f"{type(self).__name__} needs a TensorDict with a time dimension, got batch_size []")
@@ -352,8 +362,8 @@ class SkillTransformer(TensorDictModuleBase):
                 mask = mask.squeeze(-1)
             self._check(mask, self.mask_key, lead, ())
             valid = mask.reshape(flat).bool().repeat_interleave(self.tokens_per_step, dim=-1)
-        rows = torch.arange(horizon, device=sequence.device) * self.tokens_per_step + self.skill_token
-        hidden = self.backbone(sequence, valid, rows)  # only the z_t tokens are read out
+        rows = torch.arange(horizon, device=sequence.device) * self.tokens_per_step + position
+        hidden = self.backbone(sequence, valid, rows)  # only these tokens are read out
         tensordict.set(self.out_key, hidden.reshape(*lead, dim))
         return tensordict
 
@@ -575,6 +585,17 @@ class TESTModel(TensorDictSequential):
             return_log_prob=return_log_prob,
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
+
+    def embeddings(self, tensordict: TensorDictBase, token: str = "observation") -> torch.Tensor:
+        """The encoder's per-step output ``[..., H, D]`` at ``token`` (``tensordict`` is left as it is).
+
+        ``"observation"``: the step's last observation token, whose causal context holds the step's
+        reward-to-go and observations and the earlier steps' tokens (their skills and actions
+        included) but not the step's skill token: it does not read the current step's label.
+        ``"skill"``: the skill token ``z_t`` the STM and TEPO heads read (``"hidden"``), which reads
+        it. Any other name of :attr:`SkillTransformer.token_names` works too.
+        """
+        return self.encoder(tensordict.copy(), token=token).get(self.encoder.out_key)
 
     def skill_network(self) -> TensorDictSequential:
         """The encoder followed by the STM head only (what :class:`~torchrl_test.objectives.STMLoss` needs)."""

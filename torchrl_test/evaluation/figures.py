@@ -1,0 +1,178 @@
+"""Figures of what TEST learned: the t-SNE of its encoder's tokens and the steps per skill.
+
+- :func:`barplot_skill_steps`: mean policy steps per skill with per-episode 95% error bars, one
+  group per skill and one bar per method, one panel per furniture (the paper's bar plot);
+- :func:`tsne_figures`: the t-SNE of two tokens of the TEST encoder along episodes, coloured by
+  skill: ``tsne_observation.png``, the step's last observation token, which does not read the
+  current step's skill label (the main figure), and ``tsne_skill_token.png``, the skill token
+  the STM and TEPO heads read, which reads it
+  (:meth:`~torchrl_test.modules.TESTModel.embeddings` gives both).
+
+Examples:
+    >>> import tempfile, pathlib
+    >>> eps = {("test", "square_table"): [{"steps_pick": 14.0, "steps_reach": 12.0}, {"steps_pick": 16.0}],
+    ...        ("heuristic", "square_table"): [{"steps_pick": 15.0, "steps_reach": 11.0}]}
+    >>> mean, half_width = skill_steps(eps, "test", "square_table")["pick"]
+    >>> mean, round(half_width, 2)
+    (15.0, 12.71)
+    >>> path = barplot_skill_steps(eps, pathlib.Path(tempfile.mkdtemp()) / "bars.png", ["square_table"])
+    >>> path.name, path.stat().st_size > 0
+    ('bars.png', True)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_test.evaluation.metrics import mean_ci
+from torchrl_test.evaluation.report import tsne_embedding
+from torchrl_test.methods import METHODS
+from torchrl_test.skills import SKILL_NAMES
+
+__all__ = ["TSNE_CAPTIONS", "TSNE_FILES", "barplot_skill_steps", "plot_token_tsne", "skill_steps", "tsne_figures"]
+
+#: File name of each token's t-SNE figure.
+TSNE_FILES = {"observation": "tsne_observation.png", "skill": "tsne_skill_token.png"}
+#: Title and caption of each token's t-SNE figure.
+TSNE_CAPTIONS = {
+    "observation": ("t-SNE of TEST's observation-token embeddings (label-free)",
+                    "Encoder output at each step's last observation token: it reads the step's reward-to-go and "
+                    "observations and the earlier steps' tokens (their skills included); it does not read the "
+                    "current step's skill label."),
+    "skill": ("t-SNE of TEST's skill-token embeddings (reads the label)",
+              "Encoder output at each step's skill token, which the STM and TEPO heads read: it reads the "
+              "current step's skill label as input, so grouping by skill is partly by construction."),
+}
+_FURNITURE_MARKERS = {"square_table": ("o", "x"), "stool": ("^", "+")}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | Path) -> Path:
+    """Write ``fig`` to ``path`` (parents created) and free it."""
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def skill_steps(episodes: Mapping[tuple[str, str], Sequence[Mapping]], method: str,
+                furniture: str) -> dict[str, tuple[float, float]]:
+    """Mean and 95% CI half-width, over the episodes of ``(method, furniture)``, of each skill's
+    steps (the ``steps_<skill>`` of :func:`~torchrl_test.evaluation.metrics.episode_metrics`; an
+    episode without an entry spent no step in that skill). Empty without episodes."""
+    eps = list(episodes.get((method, furniture), ()))
+    if not eps:
+        return {}
+    return {s: mean_ci([float(e.get(f"steps_{s}") or 0.0) for e in eps]) for s in SKILL_NAMES}
+
+
+def barplot_skill_steps(episodes: Mapping[tuple[str, str], Sequence[Mapping]], path: str | Path,
+                        furniture: Sequence[str] = ("square_table", "stool"),
+                        methods: Sequence[str] = ("test", "heuristic")) -> Path:
+    """Bar plot of the mean steps per skill of ``methods``, skill by skill, one panel per furniture.
+
+    ``episodes[(method, furniture)]`` holds per-episode metric dicts (the ``"episodes"`` of the
+    evaluation files, as :func:`~torchrl_test.evaluation.report.table1_rows` reads them). Each
+    bar is the mean over the episodes, its error bar the 95% confidence interval (Student t,
+    :func:`~torchrl_test.evaluation.metrics.mean_ci`); a method without episodes on a furniture
+    is left out of its panel.
+    """
+    if isinstance(furniture, str):
+        furniture = [furniture]
+    panels = [(f, [m for m in methods if episodes.get((m, f))]) for f in furniture]
+    if not any(present for _, present in panels):
+        raise ValueError(f"no episodes of {list(methods)} on {list(furniture)}")
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.6), sharey=True, squeeze=False)
+    x = np.arange(len(SKILL_NAMES))
+    for ax, (f, present) in zip(axes[0], panels, strict=True):
+        width = 0.8 / max(len(present), 1)
+        for i, method in enumerate(methods):
+            if method not in present:
+                continue
+            stats = skill_steps(episodes, method, f)
+            means, half = ([stats[s][k] for s in SKILL_NAMES] for k in (0, 1))
+            label = METHODS[method].label if method in METHODS else method
+            ax.bar(x + (present.index(method) - (len(present) - 1) / 2) * width, means, width, yerr=half,
+                   capsize=3, color=f"C{i}", label=f"{label} (n={len(episodes[(method, f)])})")
+        ax.set_xticks(x, SKILL_NAMES)
+        ax.set_title(f.replace("_", " ").title())
+        if present:
+            ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("mean steps per episode (↓)")
+    fig.suptitle("Steps per skill (error bars: 95% CI over episodes)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_token_tsne(points: np.ndarray, skills: np.ndarray, furniture: Sequence[str], path: str | Path, *,
+                    source: Sequence[str] | None = None, title: str = "", caption: str = "") -> Path:
+    """Scatter of t-SNE ``points`` coloured by skill, one marker per furniture and source.
+
+    ``source`` names the policy that produced each point: ``"test"`` points (TEST's own episodes)
+    are drawn as crosses (``x`` square table, ``+`` stool), the others (the demonstrator's) as
+    filled circles and triangles. ``caption`` is written under the axes.
+    """
+    plt = _pyplot()
+    points, skills = np.asarray(points), np.asarray(skills).reshape(-1)
+    furniture = np.asarray(furniture)
+    source = np.asarray(source) if source is not None else np.full(len(points), "")
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    for own in (False, True):
+        for f in np.unique(furniture):
+            heuristic_marker, own_marker = _FURNITURE_MARKERS.get(str(f), ("s", "1"))
+            for z, name in enumerate(SKILL_NAMES):
+                sel = (skills == z) & (furniture == f) & ((source == "test") == own)
+                if not sel.any():
+                    continue
+                who = "TEST" if own else "heuristic"
+                ax.scatter(points[sel, 0], points[sel, 1], s=14 if own else 9, color=f"C{z}",
+                           marker=own_marker if own else heuristic_marker, alpha=0.9 if own else 0.6,
+                           linewidths=0.8 if own else None,
+                           label=f"{name} ({str(f).replace('_', ' ')}, {who})")
+    ax.set_title(title, fontsize=10)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.legend(fontsize=5.5, ncol=2, markerscale=1.5)
+    if caption:
+        fig.text(0.5, 0.0, caption, ha="center", va="top", fontsize=7, wrap=True)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def tsne_figures(embeddings: Mapping[str, np.ndarray], skills: np.ndarray, furniture: Sequence[str],
+                 root: str | Path, *, source: Sequence[str] | None = None, seed: int = 0) -> dict[str, Path]:
+    """One t-SNE figure per token of ``embeddings`` (``{"observation": [N, D], "skill": [N, D]}``,
+    from :meth:`~torchrl_test.modules.TESTModel.embeddings`) under ``root``, named by
+    :data:`TSNE_FILES` and titled and captioned by :data:`TSNE_CAPTIONS`. Returns the paths.
+
+    Examples:
+        >>> import tempfile
+        >>> rng = np.random.default_rng(0)
+        >>> emb = {"observation": rng.normal(size=(12, 4)), "skill": rng.normal(size=(12, 4))}
+        >>> paths = tsne_figures(emb, np.arange(12) % 5, ["stool"] * 12, tempfile.mkdtemp())
+        >>> sorted(p.name for p in paths.values())
+        ['tsne_observation.png', 'tsne_skill_token.png']
+    """
+    unknown = sorted(set(embeddings) - set(TSNE_FILES))
+    if unknown:
+        raise ValueError(f"no t-SNE figure for tokens {unknown}: expected some of {sorted(TSNE_FILES)}")
+    paths = {}
+    for token, values in embeddings.items():
+        title, caption = TSNE_CAPTIONS[token]
+        paths[token] = plot_token_tsne(tsne_embedding(values, seed=seed), skills, furniture,
+                                       Path(root) / TSNE_FILES[token], source=source, title=title, caption=caption)
+    return paths

@@ -138,3 +138,12 @@ def test_an_ensemble_of_checkpoints_trained_on_other_data_is_refused(steps, tiny
     raw = train_method("lstm_gmm", steps, tmp_path / "raw.pt", tiny_config(preprocess={"standardize_actions": False}))
     with pytest.raises(ValueError, match="preprocessed otherwise"):
         load_policy([base, raw])
+
+
+def test_weights_that_do_not_fit_their_network_name_the_file(lstm_checkpoint, tmp_path):
+    ckpt = torch.load(lstm_checkpoint, weights_only=True)
+    name = next(k for k, v in ckpt["state_dict"].items() if v.ndim == 2)
+    ckpt["state_dict"][name] = torch.zeros(3, 3)
+    torch.save(ckpt, tmp_path / "resized.pt")
+    with pytest.raises(ValueError, match=r"resized.pt: its weights do not fit the 'lstm_gmm' network.*size mismatch"):
+        load_policy(tmp_path / "resized.pt")

@@ -131,13 +131,17 @@ def check_layout(checkpoint_layout: Mapping, layout: Mapping, source: str = "che
                               f"gives {name!r} with shape {list(layout[name])} instead of {list(shape)}")
 
 
-def _actor(ckpt: Mapping) -> nn.Module:
-    """The acting actor of a checkpoint, its network's weights loaded."""
+def _actor(ckpt: Mapping, path: str | Path) -> nn.Module:
+    """The acting actor of the checkpoint read from ``path``, its network's weights loaded."""
     spec = get_method(ckpt["method"])
     fields = {("observation", m): torch.zeros(2, *s) for m, s in ckpt["layout"].items()}
     example = TensorDict({**fields, "action": torch.zeros(2, ACTION_DIM)}, batch_size=[2])
-    net, actor, _ = spec.build(example, ckpt["build"], ckpt["context_length"], ckpt["seed"], {})
-    net.load_state_dict(ckpt["state_dict"])
+    try:
+        net, actor, _ = spec.build(example, ckpt["build"], ckpt["context_length"], ckpt["seed"], {})
+        net.load_state_dict(ckpt["state_dict"])
+    except (RuntimeError, TypeError, ValueError, KeyError) as err:  # weights of another shape, a changed build
+        raise ValueError(f"{path}: its weights do not fit the {spec.name!r} network its build record describes "
+                         f"({type(err).__name__}: {' '.join(str(err).split())[:400]})") from err
     net.eval()
     return actor
 
@@ -186,7 +190,7 @@ def load_policy(path: str | Path | Sequence[str | Path], *, env=None,
         if not _same_preprocessing(ckpt["preprocessing"], first["preprocessing"]):
             raise ValueError(f"checkpoint {p} was preprocessed otherwise than {paths[0]} (frame or statistics): the "
                              "checkpoints of an ensemble must be trained on the same data")
-    actors = [_actor(ckpt) for ckpt in checkpoints]
+    actors = [_actor(ckpt, p) for ckpt, p in zip(checkpoints, paths, strict=True)]
     actor = actors[0] if len(actors) == 1 else ActorEnsemble(actors)
     if target_return is not None and target_quantile is not None:
         raise ValueError("load_policy: pass target_return or target_quantile, not both")

@@ -8,13 +8,17 @@ import numpy as np
 import pytest
 import torch
 
+from recipes.reproduce import check as check_reproduction
+from recipes.utils import load_config
 from torchrl_test.data import collect_dataset
+from torchrl_test.data.heuristics import HeuristicConfig
 from torchrl_test.envs.cell import CellConfig
 from torchrl_test.envs.dm_env import FurnitureDmEnv
 from torchrl_test.envs.furniture import Hole, get_furniture
 from torchrl_test.envs.gym_env import FurnitureGymEnv
 from torchrl_test.envs.task import OneLegAssembly, TaskConfig
 from torchrl_test.envs.torchrl_env import FurnitureEnv
+from torchrl_test.modules import target_returns
 from torchrl_test.skills import skill_index
 
 
@@ -63,6 +67,12 @@ def cell(**fields):
 
 def collect(tmp, **kwargs):
     return collect_dataset(tmp / "ds", progress=False, **{"num_episodes": 1, **kwargs})
+
+
+def reproduction(*overrides):
+    """The reproduction recipe's command line ``python -m recipes.reproduce <overrides>``, checked
+    as the recipe checks it before collecting or training anything."""
+    return check_reproduction(load_config("reproduce", list(overrides)))
 
 
 ZERO7 = [0.0] * 7
@@ -145,6 +155,36 @@ CASES = [
     # the shared skill check
     ("skill_index list", lambda t: skill_index([0]), TypeError, "'skill'"),
     ("skill_index None", lambda t: skill_index(None), TypeError, "'skill'"),
+    # the demonstrator's pace and a policy's target returns
+    ("heuristic pace_range high < low", lambda t: HeuristicConfig(pace_range=(2.0, 1.0)), ValueError,
+     "HeuristicConfig.pace_range"),
+    ("heuristic pace_range 0", lambda t: HeuristicConfig(pace_range=(0.0, 1.0)), ValueError,
+     "HeuristicConfig.pace_range"),
+    ("heuristic pace_range NaN", lambda t: HeuristicConfig(pace_range=(math.nan, 1.0)), ValueError,
+     "HeuristicConfig.pace_range"),
+    ("target returns of 2 skills", lambda t: target_returns([1.0, 2.0]), ValueError, "one per skill"),
+    ("target return inf", lambda t: target_returns(math.inf), ValueError, "finite"),
+    # the reproduction's command line, refused before the dataset is collected
+    ("reproduce target_quantile 1.5", lambda t: reproduction("policy.target_quantile=1.5"), ValueError,
+     "policy.target_quantile"),
+    ("reproduce relabel strategy", lambda t: reproduction("data.relabel=sometimes"), ValueError, "data.relabel"),
+    ("reproduce relabel_copies 0", lambda t: reproduction("data.relabel_copies=0"), ValueError,
+     "data.relabel_copies"),
+    ("reproduce batch_size 0", lambda t: reproduction("data.batch_size=0"), ValueError, "data.batch_size"),
+    ("reproduce num_batches -1", lambda t: reproduction("train.num_batches=-1"), ValueError, "train.num_batches"),
+    ("reproduce sweep quantile 0.7", lambda t: reproduction("return_sweep.quantiles=[0.7]"), ValueError,
+     "return_sweep.quantiles"),
+    ("reproduce sweep quantile 'high'", lambda t: reproduction("return_sweep.quantiles=[high]"), ValueError,
+     "return_sweep.quantiles"),
+    ("reproduce sweep of a BC method", lambda t: reproduction("return_sweep.method=lstm_gmm"), ValueError,
+     "return_sweep.method"),
+    ("reproduce sweep furniture", lambda t: reproduction("return_sweep.furniture=stool", "furniture=[square_table]"),
+     ValueError, "return_sweep.furniture"),
+    ("reproduce no heuristic", lambda t: reproduction("methods=[test]"), ValueError, "'heuristic'"),
+    ("reproduce unknown method", lambda t: reproduction("methods=[tset,heuristic]"), ValueError, "unknown method"),
+    ("reproduce no seed", lambda t: reproduction("seeds=[]"), ValueError, "training seed"),
+    ("reproduce heuristic ensemble", lambda t: reproduction("ensembles=[heuristic]"), ValueError, "ensembles"),
+    ("reproduce unknown furniture", lambda t: reproduction("furniture=[chair]"), ValueError, "chair"),
 ]
 
 
@@ -157,7 +197,7 @@ def test_bad_input_is_refused_with_a_clear_error(tmp_path, name, call, error, ma
 
 
 def test_sweep_count():
-    assert len(CASES) >= 50
+    assert len(CASES) >= 70
 
 
 def test_good_inputs_still_step():

@@ -122,10 +122,8 @@ def mean_ci(values: Sequence[float], confidence: float = 0.95) -> tuple[float, f
     mean = sum(values) / n
     if n < 2:
         return mean, 0.0
-    from scipy.stats import t
-
     var = sum((v - mean) ** 2 for v in values) / (n - 1)
-    return mean, float(t.ppf(0.5 + confidence / 2, n - 1) * math.sqrt(var / n))
+    return mean, t_quantile(0.5 + confidence / 2, n - 1) * math.sqrt(var / n)
 
 
 def aggregate(episodes: Iterable[Mapping[str, float]], *, reference_return: float | None = None) -> dict:
@@ -196,12 +194,9 @@ def seed_ci(per_seed_values: Sequence[float], confidence: float = 0.95) -> tuple
     values = [float(v) for v in per_seed_values]
     if not values:
         raise ValueError("seed_ci of no seeds")
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, float("nan")
-    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    return mean, t_quantile(0.5 + confidence / 2, n - 1) * std / math.sqrt(n)
+    if len(values) < 2:
+        return values[0], float("nan")
+    return mean_ci(values, confidence)
 
 
 #: The metrics :func:`aggregate_seeds` gives a seed-level interval, with the episode field each averages.

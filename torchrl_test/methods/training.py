@@ -66,12 +66,18 @@ RETURN_QUANTILES = (0.5, 0.9, 0.99, 1.0)
 TARGET_KEY = "target"
 
 
-def segment_returns(steps: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(returns, skills)`` of the dataset's segments: the reward-to-go at each segment's first
-    step (the segment's return) and the segment's skill."""
+def _segment_starts(steps: TensorDictBase) -> torch.Tensor:
+    """Which of the flat steps (``[N]`` booleans) start a segment."""
     segment = steps.get("segment").reshape(-1)
     first = torch.ones_like(segment, dtype=torch.bool)
     first[1:] = segment[1:] != segment[:-1]
+    return first
+
+
+def segment_returns(steps: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(returns, skills)`` of the dataset's segments: the reward-to-go at each segment's first
+    step (the segment's return) and the segment's skill."""
+    first = _segment_starts(steps)
     if not first.any():
         raise ValueError("the steps hold no segment")
     return steps.get("return_to_go").reshape(-1)[first].float(), steps.get("skill").reshape(-1)[first].long()
@@ -111,10 +117,7 @@ def top_segments(steps: TensorDictBase, share: float) -> torch.Tensor:
         mine = (skills == z).nonzero().squeeze(-1)
         k = max(1, math.ceil(float(share) * mine.numel()))
         keep[mine[returns[mine].topk(k).indices]] = True
-    segment = steps.get("segment").reshape(-1)
-    first = torch.ones_like(segment, dtype=torch.bool)
-    first[1:] = segment[1:] != segment[:-1]
-    return keep[first.long().cumsum(0) - 1]
+    return keep[_segment_starts(steps).long().cumsum(0) - 1]
 
 
 def check_config(config: Mapping) -> dict:

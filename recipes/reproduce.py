@@ -56,8 +56,12 @@ def check(cfg: Mapping) -> None:
     for m in cfg["ensembles"]:  # those not in methods are not run
         if not get_method(m).learned:
             raise ValueError(f"ensembles names {m!r}: only learned methods deploy as ensembles")
-    if cfg["noise"]["levels_cm"] and cfg["noise"]["furniture"] not in cfg["furniture"]:
-        raise ValueError(f"noise.furniture {cfg['noise']['furniture']!r} is not among furniture {cfg['furniture']}")
+    noise = cfg["noise"]
+    if not isinstance(noise["furniture"], list):
+        raise ValueError(f"noise.furniture must be a list of furniture names, got {noise['furniture']!r}")
+    for f in noise["furniture"] if noise["levels_cm"] else []:
+        if f not in cfg["furniture"]:
+            raise ValueError(f"noise.furniture {f!r} is not among furniture {cfg['furniture']}")
     returns = cfg["return_sweep"]
     if returns["furniture"] not in cfg["furniture"]:
         raise ValueError(f"return_sweep.furniture {returns['furniture']!r} is not among furniture {cfg['furniture']}")
@@ -102,10 +106,10 @@ def evaluate_all(cfg: Mapping, root: Path, states: Mapping[str, list]) -> None:
                 evaluate_one(cfg, root, m, f, tuple(cfg["seeds"]), states[f])
     sweep = cfg["noise"]
     if sweep["method"] in cfg["methods"]:
-        for level in sweep["levels_cm"]:
-            for s in cfg["seeds"]:
-                evaluate_one(cfg, root, sweep["method"], sweep["furniture"], s, states[sweep["furniture"]],
-                             noise_cm=float(level))
+        for f in sweep["furniture"]:
+            for level in sweep["levels_cm"]:
+                for s in cfg["seeds"]:
+                    evaluate_one(cfg, root, sweep["method"], f, s, states[f], noise_cm=float(level))
     returns, table1_target = cfg["return_sweep"], f"q{float(cfg['policy']['target_quantile']):g}"
     if returns["method"] in cfg["methods"]:
         for target in sweep_targets(cfg):

@@ -329,7 +329,7 @@ def write_report(cfg: Mapping, root: Path) -> dict:
     """Table 1 and Table 2 (Markdown + CSV), the per-skill bar plot and the return/steps
     correlation (``correlation.md``, ``return_vs_steps.png``) from the evaluation files of ``root``."""
     table1: dict = {}  # (row key, furniture) -> {seed: episodes}; an ensemble's seed is the tuple of its seeds
-    noise: dict = {}  # noise level -> {seed: episodes}
+    noise: dict = {}  # furniture -> noise level -> {seed: episodes}
     labels = row_labels(cfg)
     sweep, returns, targets = cfg["noise"], cfg["return_sweep"], sweep_targets(cfg)
     swept: dict = {}  # sweep target -> {seed: episodes}
@@ -345,8 +345,9 @@ def write_report(cfg: Mapping, root: Path) -> dict:
             if key in labels and not r["noise_cm"] and r["seed"] == list(cfg["seeds"]):
                 table1.setdefault((key, r["furniture"]), {}).setdefault(seed, []).extend(r["episodes"])
         elif r["noise_cm"]:
-            if r["method"] == sweep["method"] and r["furniture"] == sweep["furniture"]:
-                noise.setdefault(float(r["noise_cm"]), {}).setdefault(seed, []).extend(r["episodes"])
+            if r["method"] == sweep["method"] and r["furniture"] in sweep["furniture"]:
+                levels = noise.setdefault(r["furniture"], {})
+                levels.setdefault(float(r["noise_cm"]), {}).setdefault(seed, []).extend(r["episodes"])
         else:
             table1.setdefault((r["method"], r["furniture"]), {}).setdefault(seed, []).extend(r["episodes"])
     references = {}
@@ -359,9 +360,11 @@ def write_report(cfg: Mapping, root: Path) -> dict:
     (root / "table1.md").write_text(markdown_table1(rows, cfg["furniture"]))
     write_csv(rows, root / "table1.csv")
     out = {"table1": rows, "references": references}
-    if noise and (sweep["method"], sweep["furniture"]) in table1:
-        noise[0.0] = table1[(sweep["method"], sweep["furniture"])]
-        rows2 = table2_rows(noise, references[sweep["furniture"]])
+    rows2 = []
+    for f in sweep["furniture"]:  # the config's order
+        if f in noise and (sweep["method"], f) in table1:
+            rows2 += table2_rows({**noise[f], 0.0: table1[(sweep["method"], f)]}, references[f], furniture=f)
+    if rows2:
         (root / "table2.md").write_text(markdown_table2(rows2))
         write_csv(rows2, root / "table2.csv")
         out["table2"] = rows2

@@ -29,9 +29,9 @@ return_sweep:                     # R_0 at other quantiles of each skill's segme
   furniture: square_table
   quantiles: [0.5, 0.99, 1.0]
   held: true
-noise:                            # Table 2: the vision-noise sweep
+noise:                            # Table 2: the vision-noise sweep (the paper's is on the square table)
   method: test
-  furniture: square_table
+  furniture: [square_table, stool]
   levels_cm: [0.1, 0.2, 0.5, 1.0]
 figures:
   tsne_episodes: 4                # TEST episodes per furniture embedded in the t-SNE

@@ -84,6 +84,12 @@ def test_table2_pools_seeds_with_both_intervals():
     assert rows[0]["ASR_seed_ci"] == pytest.approx(T3 * math.sqrt(1 / 12) / math.sqrt(3), rel=1e-6)
     md = markdown_table2(rows)
     assert md.splitlines()[3] == "| 0.0 | 1.00 ± 1.15 (± 6.35) | 0.75 ± 0.80 (± 3.18) | 42.5 ± 41.8 (± 222.4) | 2 |"
+    square = table2_rows({0.0: eps, 1.0: {0: eps[1], 1: eps[0], 2: eps[0]}}, -6.0, furniture="square_table")
+    stool = table2_rows({0.0: eps}, -6.0, furniture="stool")
+    assert [r["furniture"] for r in square + stool] == ["square_table"] * 2 + ["stool"]
+    named = markdown_table2(square + stool).splitlines()  # rows of several furniture: a column names each
+    assert named[0].startswith("| Furniture | Noise level (cm) |") and named[1] == "|---" * 6 + "|"
+    assert named[2].startswith("| square table | 1.0 | ") and named[4] == "| stool " + md.splitlines()[3]
 
 
 def test_sweep_rows_and_markdown():

@@ -47,7 +47,9 @@ def test_missing_results_folder(tmp_path):
     ("seeds=[]", ValueError, "at least one training seed"),
     ("ensembles=[ppo]", ValueError, "unknown method 'ppo'"),
     ("ensembles=[heuristic]", ValueError, "only learned methods"),
-    ("noise.furniture=stool", None, None),  # the sweep's furniture among furniture: fine
+    ("noise.furniture=[stool]", None, None),  # the sweep's furniture among furniture: fine
+    ("noise.furniture=stool", ValueError, "noise.furniture must be a list"),
+    ("noise.furniture=[stool,chair]", ValueError, "noise.furniture 'chair' is not among furniture"),
     ("preprocess.ignore=[tcp_pos,hole_xyz]", KeyError, "unknown observation field 'hole_xyz'"),
     ("+preprocess.squash.tip_xyz=0.01", KeyError, "unknown observation field 'tip_xyz'"),
     ("preprocess.squash={tip_offset:0}", ValueError, "squash scale of 'tip_offset' must be a number > 0"),
@@ -75,7 +77,7 @@ def test_bad_configuration_is_refused_before_any_work(tmp_path, monkeypatch, ove
 TINY = ["dataset.num_segments=null", "dataset.num_episodes=2", "methods=[lstm_gmm,heuristic]",
         "furniture=[square_table]", "seeds=[0]", "train.num_batches=2", "data.batch_size=4", "optim.warmup_steps=1",
         "models.lstm_gmm.hidden_size=8", "eval.episodes=1", "noise.method=lstm_gmm", "noise.levels_cm=[1.0]",
-        "figures.tsne_episodes=0", "figures.videos=false", "progress=false"]
+        "noise.furniture=[square_table]", "figures.tsne_episodes=0", "figures.videos=false", "progress=false"]
 
 
 def tiny(tmp_path, *overrides):

@@ -108,25 +108,33 @@ def markdown_table1(rows: Sequence[Mapping], furniture: Sequence[str] = ("square
     return "\n".join(lines) + f"\n\n{_LEGEND}\n"
 
 
-def table2_rows(episodes: Mapping[float, Mapping[object, Sequence[Mapping]]], reference: float) -> list[dict]:
+def table2_rows(episodes: Mapping[float, Mapping[object, Sequence[Mapping]]], reference: float,
+                furniture: str | None = None) -> list[dict]:
     """One row per noise level (cm; the paper's order: increasing, then 0.0 last).
 
-    ``episodes[level]`` maps each training seed to its episodes (a plain list counts as one seed).
+    ``episodes[level]`` maps each training seed to its episodes (a plain list counts as one seed);
+    ``reference`` is the heuristic's mean return on that furniture (AR's normalizer). With
+    ``furniture`` every row also carries it (``markdown_table2`` then adds a column for it).
     """
     levels = sorted(k for k in episodes if k > 0) + [k for k in episodes if k == 0]
     rows = []
     for level in levels:
         agg = aggregate_seeds(_by_seed(episodes[level]), reference_return=reference)
-        rows.append({"noise_cm": level, "episodes": agg["episodes"], "seeds": agg["seeds"], **_metric_columns(agg)})
+        row = {"furniture": furniture} if furniture is not None else {}
+        rows.append({**row, "noise_cm": level, "episodes": agg["episodes"], "seeds": agg["seeds"],
+                     **_metric_columns(agg)})
     return rows
 
 
 def markdown_table2(rows: Sequence[Mapping]) -> str:
-    """Table 2 ("robustness") as Markdown."""
-    lines = ["| Noise level (cm) | Reward (↑) | ASR (↑) | AS (↓) | Seeds |", "|---|---|---|---|---|"]
+    """Table 2 ("robustness") as Markdown; a first column names the furniture when the rows carry it."""
+    named = any("furniture" in row for row in rows)
+    head = "| Furniture " * named + "| Noise level (cm) | Reward (↑) | ASR (↑) | AS (↓) | Seeds |"
+    lines = [head, "|---" * (5 + named) + "|"]
     for row in rows:
         cells = [_interval(row, name, fmt) for name, fmt in _METRICS]
-        lines.append(f"| {row['noise_cm']:.1f} | " + " | ".join(cells) + f" | {row['seeds']} |")
+        first = f"| {row['furniture'].replace('_', ' ')} " if named else ""
+        lines.append(first + f"| {row['noise_cm']:.1f} | " + " | ".join(cells) + f" | {row['seeds']} |")
     return "\n".join(lines) + f"\n\n{_LEGEND}\n"
 
 

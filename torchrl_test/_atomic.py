@@ -7,6 +7,8 @@ over ``path`` and flushes the directory, so a crash at any point leaves the old 
 one. A temporary that a killed process left behind is removed by the next write of the same
 file. :func:`save_torch_atomically` writes a ``torch.save`` archive whose bytes depend only on
 its content (not on the temporary's name), so the same objects give the same file.
+:func:`fsync_tree` flushes the files a directory holds (a memmap storage's rows) before a
+manifest that declares them is written.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["save_torch_atomically", "write_atomically", "write_json_atomically"]
+__all__ = ["fsync_tree", "save_torch_atomically", "write_atomically", "write_json_atomically"]
 
 
 def _alive(pid: int) -> bool:
@@ -47,6 +49,25 @@ def _fsync(path: Path, directory: bool = False) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def fsync_tree(root: str | Path) -> None:
+    """Flush every file under the directory ``root`` to disk, then every directory's entries
+    (the deepest first, ``root``'s parent last), so that the files and their names survive a
+    crash. Memory-mapped files included: their written pages are the file's page cache, which an
+    ``fsync`` of the file writes out (as ``msync`` would). Another writer's temporaries
+    (``*.tmp``) are left to that writer."""
+    root = Path(root)
+    directories = []
+    for directory, _, files in os.walk(root):
+        directory = Path(directory)
+        directories.append(directory)
+        for name in sorted(files):
+            if not name.endswith(".tmp"):
+                _fsync(directory / name)
+    for directory in reversed(directories):
+        _fsync(directory, directory=True)
+    _fsync(root.parent, directory=True)
 
 
 def write_atomically(path: str | Path, write: Callable[[Path], None]) -> None:

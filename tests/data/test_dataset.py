@@ -227,3 +227,48 @@ def test_a_dataset_of_another_simulator_release(dataset_copy, small_config):
     with pytest.raises(DatasetError, match=r"ran under mujoco 0\.0\.1, dm-control .*this run has mujoco "):
         collect_dataset(dataset_copy, **small_config)
     assert sorted(p.name for p in dataset_copy.rglob("*")) == before
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="names each fsynced descriptor through /proc")
+def test_rows_reach_the_disk_before_the_manifest_that_declares_them(tmp_path, monkeypatch):
+    """Between two renames of manifest.json, every file and directory of the storage the new
+    manifest names is fsynced: a crash never leaves a manifest declaring rows that are not on disk."""
+    from pathlib import Path
+
+    from torchrl_test.data import DatasetWriter
+
+    path = (tmp_path / "ds").resolve()
+    fsync, replace = os.fsync, os.replace
+    synced, commits = set(), []
+
+    def recording_fsync(fd):
+        synced.add(Path(os.readlink(f"/proc/self/fd/{fd}")))
+        return fsync(fd)
+
+    def recording_replace(src, dst, *args, **kwargs):
+        replace(src, dst, *args, **kwargs)
+        if Path(dst).resolve() == path / "manifest.json":
+            storage = json.loads(Path(dst).read_text())["storage"]
+            root = path / storage["dir"]
+            on_disk = {root, *root.rglob("*")} if root.exists() else set()
+            commits.append((storage["dir"], storage["rows"], {p.relative_to(path) for p in on_disk - synced}))
+            synced.clear()
+
+    td = synthetic_trajectories(2, seed=0)
+    td["furniture"] = td["episode"] * 0
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    monkeypatch.setattr(os, "replace", recording_replace)
+    writer = DatasetWriter(path, furniture="square_table", config={"num_episodes": 1}, capacity=200)
+    writer.append(td[td["episode"] == 0])
+    writer.finalize(verify=False)
+    writer = DatasetWriter(path, furniture="square_table", config={"num_episodes": 2}, capacity=200)  # extended
+    writer.append(td[td["episode"] == 1])
+    writer.finalize(verify=False)
+    monkeypatch.undo()
+    # start, append, finalize; the extension's copy of the rows, append, finalize
+    first, both = int((td["episode"] == 0).sum()), td.shape[0]
+    assert [(d, rows) for d, rows, _ in commits] == [
+        ("collecting", 0), ("collecting", first), ("data", first), ("collecting", first), ("collecting", both),
+        ("data", both)]
+    assert all(not unsynced for _, _, unsynced in commits), [(d, sorted(map(str, u))) for d, _, u in commits]
+    assert len(load_dataset(path)) == both

@@ -8,8 +8,9 @@ A dataset directory holds::
     collecting/        only while a collection runs: the storage being written
 
 The manifest is the single source of truth: it is replaced atomically after each committed
-batch of episodes, so after any interruption the storage holds exactly the committed rows plus,
-possibly, rows of a partial batch that a resume overwrites. A finished collection copies the
+batch of episodes, once the storage it declares is flushed to disk (every file and directory
+fsynced), so after any interruption, a power loss included, the storage holds exactly the
+committed rows plus, possibly, rows of a partial batch that a resume overwrites. A finished collection copies the
 committed rows into ``data/`` at their exact size, records their checksums and only then marks
 the manifest ``"complete"``.
 
@@ -53,7 +54,7 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
-from torchrl_test._atomic import write_json_atomically
+from torchrl_test._atomic import fsync_tree, write_json_atomically
 from torchrl_test.skills import SKILL_NAMES
 
 __all__ = ["DatasetError", "SCHEMA_VERSION", "SIMULATION_PACKAGES", "REQUIRED_KEYS", "FURNITURE_IDS", "furniture_id",
@@ -518,6 +519,8 @@ class DatasetWriter:
         return None
 
     def _commit(self) -> None:
+        """Replace the manifest, once the storage directory it names is on disk."""
+        fsync_tree(self.path / self.manifest["storage"]["dir"])
         write_json_atomically(self.path / MANIFEST, self.manifest)
 
     @property

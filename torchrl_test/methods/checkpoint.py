@@ -33,6 +33,7 @@ from torchrl_test._atomic import save_torch_atomically
 from torchrl_test.data.dataset import SCHEMA_VERSION
 from torchrl_test.envs.observations import ACTION_DIM
 from torchrl_test.methods.preprocessing import env_transform
+from torchrl_test.methods.pretrained import resolve_checkpoint
 from torchrl_test.methods.registry import get_method
 from torchrl_test.modules import ActorEnsemble, HierarchicalPolicy, target_returns
 from torchrl_test.modules.skill_transformer import observation_shapes
@@ -93,8 +94,10 @@ def write_policy_checkpoint(path: str | Path, method: str, net: nn.Module, examp
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """The policy checkpoint at ``path`` (``weights_only=True``), checked for format, version and method."""
-    path = Path(path)
+    """The policy checkpoint at ``path`` (``weights_only=True``), checked for format, version and
+    method; ``"pretrained:<name>"`` reads a policy shipped with the package
+    (:func:`~torchrl_test.methods.pretrained.resolve_checkpoint`)."""
+    path = resolve_checkpoint(path)
     if not path.is_file():
         raise FileNotFoundError(f"no policy checkpoint at {path}")
     try:
@@ -161,7 +164,8 @@ def _same_preprocessing(a: Mapping, b: Mapping) -> bool:
 def load_policy(path: str | Path | Sequence[str | Path], *, env=None,
                 target_return: float | Sequence[float] | None = None, target_quantile: float | None = None,
                 hold_return: bool | None = None, record_keys=()) -> HierarchicalPolicy:
-    """The :class:`~torchrl_test.modules.HierarchicalPolicy` of a checkpoint.
+    """The :class:`~torchrl_test.modules.HierarchicalPolicy` of a checkpoint (a path, or
+    ``"pretrained:<name>"`` for a policy shipped with the package, e.g. ``"pretrained:test"``).
 
     A list of checkpoints (e.g. the seeds of one method) deploys as one policy over their
     :class:`~torchrl_test.modules.ActorEnsemble`; they must agree on the context length, the

@@ -50,7 +50,7 @@ import zlib
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
@@ -345,12 +345,25 @@ def _target_grows(stored: dict, config: dict) -> bool:
     return False
 
 
+def _sorted_keys(td: TensorDictBase) -> TensorDict:
+    """``td`` with its keys in sorted order at every level, whatever order it was built or loaded in."""
+    out = TensorDict({}, batch_size=td.batch_size)
+    for key in sorted(td.keys()):
+        value = td.get(key)
+        out.set(key, _sorted_keys(value) if isinstance(value, TensorDictBase) else value)
+    return out
+
+
 def _copy_rows(source, rows: int, capacity: int, root: Path) -> TensorDictReplayBuffer:
-    """The first ``rows`` rows of ``source`` in a new memmap storage of ``capacity`` rows in ``root``."""
+    """The first ``rows`` rows of ``source`` in a new memmap storage of ``capacity`` rows in ``root``.
+
+    The storage lays out its keys in sorted order, so its files (``meta.json`` included) are the
+    same bytes for the same rows, whether ``source`` was written in one run or reopened by a resume.
+    """
     rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(capacity, scratch_dir=root))
     with _quiet_torchrl():
         for start in range(0, rows, _CHUNK):
-            rb.extend(source[start:min(rows, start + _CHUNK)].exclude("index"))
+            rb.extend(_sorted_keys(source[start:min(rows, start + _CHUNK)].exclude("index")))
     return rb
 
 

@@ -62,9 +62,10 @@ def write_policy_checkpoint(path: str | Path, method: str, net: nn.Module, examp
     argument the network was built with, ``modalities`` included; ``preprocessing`` is the record
     of :func:`~torchrl_test.methods.data_transform`; ``target_return`` is ``R_0`` (one number or one
     per skill), ``return_quantiles`` the ``R_0`` of other quantiles of the dataset's segment returns
-    (``{str(q): per-skill values}``, for :func:`load_policy`'s ``target_quantile``); ``train`` is recorded as it is (run length,
-    losses, timing); ``dataset_schema`` lets :func:`load_policy` refuse the checkpoint once the
-    cell's observations mean something else. Returns ``path``.
+    (``{str(q): per-skill values}``, for :func:`load_policy`'s ``target_quantile``); ``train`` is
+    recorded as it is (run length, losses; no wall-clock time, so the same run gives the same
+    bytes); ``dataset_schema`` lets :func:`load_policy` refuse the checkpoint once the cell's
+    observations mean something else. Returns ``path``.
     """
     spec = get_method(method)
     target_return = target_returns(target_return).tolist()

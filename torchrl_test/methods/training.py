@@ -25,7 +25,6 @@ Examples:
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -190,7 +189,7 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
     ``beta``), ``optim`` (``lr``, ``weight_decay``, ``betas``, ``warmup_steps``, ``min_lr_ratio``,
     ``clip_norm``), ``train.num_batches``, ``policy.target_quantile`` (``R_0``: this quantile of
     the dataset's episode returns) and ``models.<method>`` (the network's keyword arguments).
-    Same ``seed``, same batches and weights.
+    Same ``seed``, same batches and weights, and the same bytes in ``path``.
 
     ``checkpoint_path`` (with ``checkpoint_interval`` batches, 0: only at the end) saves the
     trainer's state; ``resume`` continues from it (a configuration that differs is refused), first
@@ -252,9 +251,7 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
         load_checkpoint(trainer, checkpoint_path, resumable)
         if ctx.is_main:  # rows a killed run logged past the checkpoint: logged again below
             truncate_logs(logger, trainer.collected_frames)
-    start = time.perf_counter()
     trainer.train()
-    seconds = time.perf_counter() - start
     net.eval()
     with torch.no_grad():
         probe = buffer.sample().to(next(net.parameters()).device)
@@ -263,7 +260,7 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
         return Path(path)
     train = {"num_batches": int(cfg["train"]["num_batches"]), "batch_size": int(data["batch_size"]),
              "relabel": data["relabel"] if spec.relabel else None, "target_quantile": float(quantile),
-             "seconds": seconds, "world_size": ctx.world_size, "final": final}
+             "world_size": ctx.world_size, "final": final}
     return write_policy_checkpoint(path, spec.name, net.to("cpu"), example, preprocessing=record, build=build,
                                    context_length=context_length, seed=seed,
                                    target_return=target_return, return_quantiles=quantiles,

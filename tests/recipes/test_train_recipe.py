@@ -164,8 +164,8 @@ def test_resumed_run_logs_one_row_per_step(tmp_path, monkeypatch):
     killed = tmp_path / "killed"
     call = CheckpointHook.__call__
 
-    def kill_at_batch_3(self):
-        call(self)
+    def kill_at_batch_3(self, batch=None):
+        call(self, batch)
         if self.batches == 3:
             raise KeyboardInterrupt("killed")
 

@@ -159,6 +159,27 @@ def test_evaluation_hook_logs_without_changing_training(steps, tmp_path):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
 
 
+
+def test_a_checkpoint_follows_every_row_its_batch_logs(steps, tmp_path, monkeypatch):
+    """Killed just after the checkpoint of batch 2 (where an evaluation also runs): the batch's
+    evaluation row is already written, so resuming from that checkpoint loses no row."""
+    from torchrl_test.trainers import offline
+
+    save = offline.save_checkpoint
+
+    def save_then_die(*args, **kwargs):
+        save(*args, **kwargs)
+        raise KeyboardInterrupt("killed")
+
+    trainer, _ = build(steps, tmp_path, evaluate=lambda: {"success_rate": 0.5}, checkpoint_interval=2)
+    monkeypatch.setattr(offline, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train()
+    state = torch.load(tmp_path / "ckpt.pt", weights_only=True)["trainer"]
+    assert state["collector"]["batches_done"] == 2
+    rows = read_csv(tmp_path / "logs" / "run" / "scalars" / "eval" / "success_rate.csv")
+    assert rows == [(state["state"]["collected_frames"], 0.5)]
+
 def test_loggers_and_schedule():
     with pytest.raises(ValueError, match="unknown logger"):
         make_logger("stdout", "logs", "run")

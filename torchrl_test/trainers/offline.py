@@ -346,6 +346,10 @@ def truncate_logs(logger: Logger | None, step: int) -> list[pathlib.Path]:
 class CheckpointHook:
     """Save a checkpoint every ``interval`` batches (``0``: only at the end) and when training ends.
 
+    It runs as the batch's last logging hook (``post_steps_log``, after an :class:`EvaluationHook`
+    registered before it): the checkpoint of a batch follows every row that batch logs, so a run
+    killed after it and resumed from it has lost no row.
+
     Examples:
         >>> CheckpointHook("ckpt.pt", interval=10).interval
         10
@@ -358,7 +362,7 @@ class CheckpointHook:
         self.trainer: Trainer | None = None
         self.batches = 0
 
-    def __call__(self) -> None:
+    def __call__(self, batch: TensorDictBase | None = None) -> None:
         self.batches += 1
         if self.interval and self.batches % self.interval == 0:
             self.save()
@@ -374,7 +378,7 @@ class CheckpointHook:
 
     def register(self, trainer: Trainer, name: str = "checkpoint") -> None:
         self.trainer = trainer
-        trainer.register_op("post_steps", self)
+        trainer.register_op("post_steps_log", self)
         trainer.register_op("shutdown", self.save)
         trainer.register_module(name, self)
 

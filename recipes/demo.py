@@ -1,102 +1,105 @@
-"""`make demo`: the quickstart, a small end-to-end run of the whole pipeline (about 5-10 minutes on 2 cores).
+"""``make demo``: the reproduction's TEST policy against its demonstrator, in about two minutes on 2 cores.
 
-1. a scripted assembly: the heuristic skill policies, chained by their finite state machine, on
-   the square table in the tactile cell (per-episode steps in each skill);
-2. collect a small heuristic dataset on the square table;
-3. train TEST and one baseline (LSTM+GMM) briefly on it;
-4. evaluate them and the heuristic on the square table (in distribution) and the stool (zero-shot)
-   on the same fixed initial states, and print Table 1's layout.
+1. the TEST policy shipped with the package (``load_policy("pretrained:test")``, seed 0 of the
+   reproduction) and the demonstrator that collected its data, on the same seeded initial states
+   of the square table (in distribution) and the stool (never in the data): a small table with
+   the paper's columns;
+2. a video of one TEST episode per furniture and a plot of that episode's touch against its
+   skills, written to ``--results-dir``;
+3. the commands that collect, train and reproduce from scratch.
 
-The full reproduction is ``python -m recipes.reproduce`` (see ``docs/results.rst``). Rerunning the
-demo reuses what it already wrote under ``--results-dir`` (delete the folder for a fresh run).
+The states are the first ``--episodes`` of the reproduction's evaluation states, so the table is
+a slice of Table 1's seed-0 and heuristic cells (``docs/results.rst``).
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
 import time
+from pathlib import Path
 
 import torch
 
-from recipes.reproduce import run
-from recipes.utils import load_config
-from torchrl_test.data.heuristics import HeuristicPolicy
-from torchrl_test.envs import FurnitureEnv
-from torchrl_test.skills import SKILL_NAMES
+from recipes.utils import load_config, log, make_heuristic
+from torchrl_test.envs.observations import PROPRIO
+from torchrl_test.envs.rendering import record_episode
+from torchrl_test.evaluation import (
+    FURNITURE,
+    MAX_STEPS,
+    RAW_OBSERVATION_KEY,
+    evaluate_policy,
+    initial_state_list,
+    make_eval_env,
+    plot_tactile_episode,
+)
+from torchrl_test.evaluation.report import markdown_table1, table1_rows
+from torchrl_test.methods import load_policy, pretrained_manifest
+
+COMMANDS = """From scratch:
+  python -m recipes.collect num_workers=2             # the 16,000-segment dataset (about 20 min)
+  python -m recipes.train                             # TEST on it (about 8 min a seed)
+  python -m recipes.evaluate policies=[outputs/train/policy.pt]
+  python -m recipes.reproduce num_workers=2           # every table and figure of docs/results.rst (hours)
+  python -m recipes.from_scratch                      # all of it scaled down (about 10 min; a weak policy)"""
 
 
-def scripted_assembly(furniture: str = "square_table", episodes: int = 3, seed: int = 0) -> list[dict]:
-    """Heuristic assemblies of ``furniture``: per-episode success, steps and steps per skill."""
-    env = FurnitureEnv(furniture, seed=seed)
-    results = []
-    for episode in range(episodes):
-        env.set_seed(seed + episode)
-        policy = HeuristicPolicy(furniture, seed=seed + episode)
-        with torch.no_grad():
-            td = env.rollout(env.task.config.max_steps, policy, break_when_any_done=True)
-        per_skill = collections.Counter(SKILL_NAMES[z] for z in td["skill"].tolist())
-        results.append({
-            "episode": episode,
-            "success": bool(td["next", "success"][-1]),
-            "steps": td.shape[0],
-            "per_skill": {name: per_skill.get(name, 0) for name in SKILL_NAMES},
-            "thread_depth_mm": 1e3 * float(td["next", "state", "thread_depth"][-1]),
-        })
+def compare(policy, cfg: dict, episodes: int, progress: bool) -> dict:
+    """TEST's and the demonstrator's episodes on the first ``episodes`` evaluation states of each furniture."""
+    e = cfg["eval"]
+    out = {}
+    for f in FURNITURE:
+        states = initial_state_list(f, episodes, e["state_seed"])
+        for name, actor in (("test", policy), ("heuristic", make_heuristic(cfg["dataset"], f))):
+            label = f"{name} {f}" if progress else False
+            out[(name, f)] = {0: evaluate_policy(actor, f, states, seed=e["env_seed"], progress=label)}
+    return out
+
+
+def show_episode(policy, furniture: str, state: dict, root: Path, seed: int) -> tuple[Path, Path, int, bool]:
+    """A video of TEST's episode from ``state`` and the plot of its touch; returns both paths, its steps and success."""
+    env = make_eval_env(furniture, transform=policy.env_transform, initial_states=[state], seed=seed)
+    video, rollout = record_episode(env, policy, root / f"test_{furniture}.mp4")
     env.close()
-    return results
+    raw = ("next", RAW_OBSERVATION_KEY)
+    figure = plot_tactile_episode(rollout[(*raw, "tactile")].numpy(), rollout["skill"].numpy(),
+                                  root / f"tactile_{furniture}.png",
+                                  pad_force=rollout[(*raw, "proprio")][:, PROPRIO.slice("pad_force")].numpy(),
+                                  title=f"TEST on the {furniture.replace('_', ' ')}: touch per pad against its skills")
+    return video, figure, rollout.shape[0], bool(rollout["next", "success"][-1])
 
 
-def print_scripted(furniture: str, results: list[dict], seconds: float) -> None:
-    print(f"Scripted one-leg assembly of the {furniture} (heuristic skill policies + FSM)")
-    print("episode  success  steps  " + "  ".join(f"{name:>6s}" for name in SKILL_NAMES) + "  thread(mm)")
-    for r in results:
-        skills = "  ".join(f"{r['per_skill'][name]:6d}" for name in SKILL_NAMES)
-        print(f"{r['episode']:7d}  {str(r['success']):>7s}  {r['steps']:5d}  {skills}  {r['thread_depth_mm']:10.2f}")
-    rate = sum(r["success"] for r in results) / len(results)
-    print(f"success rate {rate:.2f}, mean steps {sum(r['steps'] for r in results) / len(results):.1f}, "
-          f"{seconds:.1f} s\n")
-
-
-def demo_config(args: argparse.Namespace) -> dict:
-    """The reproduction's configuration (``recipes/config/reproduce.yaml``), scaled to a quickstart."""
-    return load_config("reproduce", [
-        f"results_dir={args.results_dir}",
-        f"dataset.path={args.dataset}",
-        "dataset.num_segments=null",
-        f"dataset.num_episodes={args.collect_episodes}",
-        "methods=[lstm_gmm,test,heuristic]",
-        f"seeds=[{args.seed}]",
-        f"train.num_batches={args.batches}",
-        f"optim.warmup_steps={min(100, args.batches // 10)}",
-        f"eval.episodes={args.eval_episodes}",
-        "noise.levels_cm=[]",
-        "figures.tsne_episodes=0",
-        "figures.videos=false",
-        f"progress={not args.quiet}",
-    ])
-
-
-def main(argv: list[str] | None = None) -> dict:
+def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results-dir", default="results/demo")
-    parser.add_argument("--dataset", default="datasets/demo")
-    parser.add_argument("--collect-episodes", type=int, default=60)
-    parser.add_argument("--batches", type=int, default=800)
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--scripted-episodes", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--results-dir", default="results/demo", help="where the videos and plots go")
+    parser.add_argument("--episodes", type=int, default=5, help="initial states per furniture")
+    parser.add_argument("--no-video", action="store_true", help="skip the videos and touch plots")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    torch.set_num_threads(1)
     start = time.perf_counter()
-    if args.scripted_episodes > 0:
-        t = time.perf_counter()
-        print_scripted("square_table", scripted_assembly("square_table", args.scripted_episodes, args.seed),
-                       time.perf_counter() - t)
-    report = run(demo_config(args))
-    print(f"quickstart finished in {time.perf_counter() - start:.0f} s (AR: return normalized by the heuristic's; "
-          "ASR: success rate; AS: policy steps, failures at 80). Full run: python -m recipes.reproduce")
-    return report
+    cfg = load_config("reproduce", [])
+    manifest = pretrained_manifest("test")
+    policy = load_policy("pretrained:test")
+    log(f"TEST: the shipped policy (seed {manifest['seed']}, {manifest['train']['num_batches']} batches on "
+        f"{manifest['dataset']['counts']['episodes']} demonstration episodes)")
+    episodes = compare(policy, cfg, args.episodes, not args.quiet)
+    references = {f: sum(e["return"] for e in episodes[("heuristic", f)][0]) / args.episodes for f in FURNITURE}
+    rows = table1_rows(episodes, references, FURNITURE)
+    table = markdown_table1(rows, FURNITURE)
+    print(f"\nTEST and its demonstrator on {args.episodes} states per furniture (state seed "
+          f"{cfg['eval']['state_seed']}; failures counted at {MAX_STEPS} steps)\n\n{table}")
+    if not args.no_video:
+        root = Path(args.results_dir)
+        for f in FURNITURE:
+            state = initial_state_list(f, 1, cfg["eval"]["state_seed"])[0]
+            video, figure, steps, success = show_episode(policy, f, state, root, cfg["eval"]["env_seed"])
+            log(f"{f}: TEST {'assembled' if success else 'did not assemble'} in {steps} steps; wrote {video} "
+                f"and {figure}")
+    print(f"\n{COMMANDS}\n")
+    log(f"demo finished in {time.perf_counter() - start:.0f} s")
+    return table
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The figures of what TEST learned: label-free and skill-token embeddings, steps-per-skill bars, t-SNE files."""
+"""The figures of what TEST learned and does: token embeddings, steps per skill, t-SNE files, touch per episode."""
 
 import numpy as np
 import pytest
@@ -9,6 +9,7 @@ from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.evaluation.figures import (
     TSNE_FILES,
     barplot_skill_steps,
+    plot_tactile_episode,
     skill_steps,
     tsne_figures,
 )
@@ -106,3 +107,16 @@ def test_tsne_figures_write_the_label_free_and_the_skill_token_figures(tmp_path)
     assert all(p.read_bytes()[:4] == b"\x89PNG" for p in paths.values())
     with pytest.raises(ValueError, match="no t-SNE figure"):
         tsne_figures({"action": embeddings["skill"]}, np.zeros(n), furniture, tmp_path)
+
+
+def test_plot_tactile_episode_draws_an_episode_and_refuses_other_shapes(tmp_path):
+    rng = np.random.default_rng(0)
+    tactile = np.abs(rng.normal(size=(12, 2, 4, 9, 7)))
+    skills = np.repeat(np.arange(4), 3)
+    path = plot_tactile_episode(tactile, skills, tmp_path / "touch.png", pad_force=np.ones((12, 2)), title="t")
+    assert path.stat().st_size > 10_000
+    with pytest.raises(ValueError, match=r"tactile must be \[T, 2, 4, rows, cols\].*\(12, 4, 9, 7\)"):
+        plot_tactile_episode(tactile[:, 0], skills, tmp_path / "bad.png")
+    with pytest.raises(ValueError, match="skills has 11 steps, tactile 12"):
+        plot_tactile_episode(tactile, skills[:-1], tmp_path / "bad.png")
+    assert not (tmp_path / "bad.png").exists()

@@ -57,6 +57,6 @@ __all__ = [
     "tracked_tip_error",
 ]
 
-from torchrl_test.evaluation.figures import barplot_skill_steps, tsne_figures  # noqa: E402
+from torchrl_test.evaluation.figures import barplot_skill_steps, plot_tactile_episode, tsne_figures  # noqa: E402
 
-__all__ += ["barplot_skill_steps", "tsne_figures"]
+__all__ += ["barplot_skill_steps", "plot_tactile_episode", "tsne_figures"]

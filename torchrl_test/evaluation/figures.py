@@ -1,4 +1,5 @@
-"""Figures of what TEST learned: the t-SNE of its encoder's tokens and the steps per skill.
+"""Figures of what TEST learned and does: the t-SNE of its encoder's tokens, the steps per skill,
+and one episode's touch against its skills.
 
 - :func:`barplot_skill_steps`: mean policy steps per skill with per-episode 95% error bars, one
   group per skill and one bar per method, one panel per furniture (the paper's bar plot);
@@ -6,7 +7,10 @@
   skill: ``tsne_observation.png``, the step's last observation token, which does not read the
   current step's skill label (the main figure), and ``tsne_skill_token.png``, the skill token
   the STM and TEPO heads read, which reads it
-  (:meth:`~torchrl_test.modules.TESTModel.embeddings` gives both).
+  (:meth:`~torchrl_test.modules.TESTModel.embeddings` gives both);
+- :func:`plot_tactile_episode`: one episode's tactile signals per pad (contact depth, marker
+  shear, slip speed) and normal forces over its policy steps, on the band of the skill each
+  step executed.
 
 Examples:
     >>> import tempfile, pathlib
@@ -32,7 +36,8 @@ from torchrl_test.evaluation.report import tsne_embedding
 from torchrl_test.methods import METHODS
 from torchrl_test.skills import SKILL_NAMES
 
-__all__ = ["TSNE_CAPTIONS", "TSNE_FILES", "barplot_skill_steps", "plot_token_tsne", "skill_steps", "tsne_figures"]
+__all__ = ["TSNE_CAPTIONS", "TSNE_FILES", "barplot_skill_steps", "plot_tactile_episode", "plot_token_tsne",
+           "skill_steps", "tsne_figures"]
 
 #: File name of each token's t-SNE figure.
 TSNE_FILES = {"observation": "tsne_observation.png", "skill": "tsne_skill_token.png"}
@@ -176,3 +181,50 @@ def tsne_figures(embeddings: Mapping[str, np.ndarray], skills: np.ndarray, furni
         paths[token] = plot_token_tsne(tsne_embedding(values, seed=seed), skills, furniture,
                                        Path(root) / TSNE_FILES[token], source=source, title=title, caption=caption)
     return paths
+
+
+def plot_tactile_episode(tactile: np.ndarray, skills: np.ndarray, path: str | Path, *,
+                         pad_force: np.ndarray | None = None, title: str = "") -> Path:
+    """One episode's touch over its policy steps, on coloured bands of the skill each step executed.
+
+    ``tactile`` is the episode's ``[T, 2, 4, rows, cols]`` tactile images (per pad: depth in mm,
+    marker displacement along x and y in mm, slip speed in mm/s; the cell's own observation, not a
+    standardized one), ``skills`` the ``[T]`` skill indices, ``pad_force`` optionally the ``[T, 2]``
+    normal force on each pad (N). Panels: the pads' summed contact depth, their mean marker shear
+    (the displacement's magnitude over the taxels in contact), their peak slip speed and, with
+    ``pad_force``, the normal forces.
+    """
+    tactile, skills = np.asarray(tactile, dtype=np.float64), np.asarray(skills).reshape(-1)
+    if tactile.ndim != 5 or tactile.shape[1:3] != (2, 4):
+        raise ValueError(f"tactile must be [T, 2, 4, rows, cols] (pads, channels), got shape {tactile.shape}")
+    if skills.shape[0] != tactile.shape[0]:
+        raise ValueError(f"skills has {skills.shape[0]} steps, tactile {tactile.shape[0]}")
+    depth, slip = tactile[:, :, 0], tactile[:, :, 3]
+    shear = np.linalg.norm(tactile[:, :, 1:3], axis=2)
+    touching = depth > 0
+    mean_shear = np.where(touching.any(axis=(2, 3)),
+                          (shear * touching).sum(axis=(2, 3)) / np.maximum(touching.sum(axis=(2, 3)), 1), 0.0)
+    panels = [("contact depth, summed (mm)", depth.sum(axis=(2, 3))), ("marker shear in contact (mm)", mean_shear),
+              ("peak slip speed (mm/s)", slip.max(axis=(2, 3)))]
+    if pad_force is not None:
+        panels.append(("normal force (N)", np.asarray(pad_force, dtype=np.float64).reshape(-1, 2)))
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8.0, 1.7 * len(panels) + 0.8), sharex=True, squeeze=False)
+    steps = np.arange(len(skills))
+    colours = plt.get_cmap("tab10")
+    starts = np.flatnonzero(np.r_[True, skills[1:] != skills[:-1]])
+    ends = np.r_[starts[1:], len(skills)]
+    for ax, (label, values) in zip(axes[:, 0], panels, strict=True):
+        for a, b in zip(starts, ends, strict=True):
+            ax.axvspan(a - 0.5, b - 0.5, color=colours(int(skills[a])), alpha=0.15, lw=0)
+        for pad, style in ((0, "-"), (1, "--")):
+            ax.plot(steps, values[:, pad], style, color="k", lw=1.0, label=f"pad {pad}")
+        ax.set_ylabel(label, fontsize=8)
+    axes[0, 0].legend(loc="upper right", fontsize=7)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colours(i), alpha=0.3) for i in range(len(SKILL_NAMES))]
+    axes[-1, 0].set_xlabel("policy step")
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.suptitle(title, y=0.985, fontsize=10)
+    fig.legend(handles, SKILL_NAMES, loc="upper center", bbox_to_anchor=(0.5, 0.955), ncol=len(SKILL_NAMES),
+               fontsize=8, frameon=False)
+    return _save(fig, path)

@@ -5,7 +5,7 @@ functions, under ``if TYPE_CHECKING:``) is an edge; relative imports are resolve
 must have no cycle, and imports must point backwards along the package's flow::
 
     base (torchrl_test/__init__.py, skills.py, _atomic.py) <- envs <- data <- transforms
-        <- modules <- objectives <- trainers <- methods <- evaluation <- recipes
+        <- modules <- objectives <- trainers <- methods <- evaluation <- viz <- recipes
 
 A module's layer is that of its first subpackage; base modules may be imported by anyone and
 import only base modules. Also: no file outside ``tests/`` is named like a test module
@@ -27,11 +27,11 @@ PACKAGE = "torchrl_test"
 
 #: Layer of each first subpackage; a module may import modules of its own layer or lower ones.
 LAYERS = {"envs": 0, "data": 1, "transforms": 2, "modules": 3, "objectives": 4, "trainers": 5,
-          "methods": 6, "evaluation": 7}
+          "methods": 6, "evaluation": 7, "viz": 8}
 #: Top-level modules anyone may import (they import only each other).
 BASE_MODULES = {PACKAGE, f"{PACKAGE}.skills", f"{PACKAGE}._atomic"}
 BASE_LAYER = -1
-RECIPES_LAYER = 8
+RECIPES_LAYER = 9
 LAYER_NAMES = {BASE_LAYER: "base", **{v: k for k, v in LAYERS.items()}, RECIPES_LAYER: "recipes"}
 
 TEST_FILE_PATTERNS = ("test_*.py", "*_test.py")
@@ -266,10 +266,13 @@ def test_layer_check_flags_a_forward_import():
     edges = [Edge("torchrl_test.data.x", "torchrl_test.evaluation.y", "x.py", 3),
              Edge("torchrl_test.evaluation.y", "torchrl_test.data.x", "y.py", 1),
              Edge("torchrl_test.skills", "torchrl_test.envs.task", "skills.py", 9),
-             Edge("torchrl_test.envs.task", "torchrl_test.skills", "task.py", 2)]
+             Edge("torchrl_test.envs.task", "torchrl_test.skills", "task.py", 2),
+             Edge("torchrl_test.evaluation.y", "torchrl_test.viz.recording", "y.py", 5),
+             Edge("torchrl_test.viz.recording", "torchrl_test.evaluation.y", "recording.py", 4)]
     assert layer_violations(edges) == [
         "skills.py:9: torchrl_test.skills (base) imports torchrl_test.envs.task (envs)",
         "x.py:3: torchrl_test.data.x (data) imports torchrl_test.evaluation.y (evaluation)",
+        "y.py:5: torchrl_test.evaluation.y (evaluation) imports torchrl_test.viz.recording (viz)",
     ]
 
 
@@ -290,7 +293,7 @@ def test_imports_point_backwards_along_the_flow():
     _, edges = import_graph()
     violations = layer_violations(edges)
     assert not violations, "imports against the flow (base <- envs <- data <- transforms <- modules <- " \
-                           "objectives <- trainers <- methods <- evaluation):\n" + "\n".join(violations)
+                           "objectives <- trainers <- methods <- evaluation <- viz):\n" + "\n".join(violations)
 
 
 def test_every_module_has_a_layer():

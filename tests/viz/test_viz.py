@@ -109,6 +109,14 @@ def test_a_policys_rollout_is_the_evaluations_episode(checkpoint, tmp_path, caps
     np.testing.assert_allclose(tool, PROPRIO.get(evaluated[key], "tcp_pos").numpy(), rtol=1e-6)
 
 
+def test_the_shipped_policy_is_a_source(tmp_path):
+    out = main(["pretrained:test", "--furniture", "stool", "--max-steps", "2", "--no-progress"] +
+               ["--out", str(tmp_path / "shipped.rrd")])
+    rows = read_recording(out)
+    assert rows["reward"]["step"] == [0, 1] and rows["world/tool"]["step"] == [0, 1, 2]
+    assert "return_to_go" in rows  # TEST conditions on a return
+
+
 @pytest.mark.skipif(not _can_render(), reason="no offscreen OpenGL backend (EGL or OSMesa)")
 def test_a_rendered_rollout_has_a_camera_frame_per_step(tmp_path):
     states = initial_state_list("stool", 1, 0)
@@ -144,6 +152,7 @@ def test_bad_arguments_are_refused_before_anything_is_written(dataset, checkpoin
         ([str(checkpoint), "--max-steps", "0"], "--max-steps"),
         ([str(checkpoint), "--verify"], "--verify"),
         (["heuristic", "--width", "0"], "--width"),
+        (["pretrained:no_such_policy"], "source"),
     ]
     for argv, argument in cases:
         _refused([*argv, "--out", str(out), "--no-progress"], capsys, argument)

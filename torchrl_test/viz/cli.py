@@ -2,9 +2,9 @@
 
 ``SOURCE`` is a dataset directory (:func:`~torchrl_test.data.load_dataset`; ``--episode`` picks
 the episode by its ``"episode"`` entry), a policy checkpoint
-(:func:`~torchrl_test.methods.load_policy`) or ``heuristic`` (the demonstrator). A policy is
-rolled out on ``--furniture``'s initial state ``--episode`` of the seeded list that
-``recipes.evaluate`` uses (:func:`~torchrl_test.evaluation.initial_state_list` with
+(:func:`~torchrl_test.methods.load_policy`; ``pretrained:test`` for the one shipped with the
+package) or ``heuristic`` (the demonstrator). A policy is rolled out on ``--furniture``'s
+initial state ``--episode`` of the seeded list that ``recipes.evaluate`` uses (:func:`~torchrl_test.evaluation.initial_state_list` with
 ``--state-seed``), seeded as the evaluation seeds that episode; ``--render`` adds the camera's
 frames. The recording goes to ``--out`` (default ``outputs/viz/<source>_episode<K>.rrd``) and an
 existing file is kept unless ``--overwrite``. Every argument is checked before anything is
@@ -36,6 +36,7 @@ from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.rendering import render_frame
 from torchrl_test.evaluation import FURNITURE, MAX_STEPS, check_furniture, initial_state_list
 from torchrl_test.methods import load_policy, read_checkpoint
+from torchrl_test.methods.pretrained import PRETRAINED_PREFIX
 from torchrl_test.viz.recording import write_recording
 from torchrl_test.viz.sources import RecordedEpisode, dataset_episode, policy_episode
 
@@ -55,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The command line's parser (policy options default to ``None``: given or not is known)."""
     parser = argparse.ArgumentParser(prog="python -m torchrl_test.viz", description=__doc__.splitlines()[0],
                                      epilog="Open the file with `rerun FILE.rrd`.")
-    parser.add_argument("source", help=f"dataset directory, policy checkpoint (.pt), or {HEURISTIC!r}")
+    parser.add_argument("source", help=f"dataset directory, policy checkpoint (.pt, or {PRETRAINED_PREFIX}<name> for "
+                                       f"a shipped one), or {HEURISTIC!r}")
     parser.add_argument("--episode", type=int, default=0,
                         help="dataset: the episode's 'episode' entry; policy: the index of its seeded initial state "
                              "(default 0)")
@@ -80,6 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _source_kind(parser: argparse.ArgumentParser, source: str) -> str:
     path = Path(source)
+    if source.startswith(PRETRAINED_PREFIX):
+        try:
+            read_checkpoint(source)
+        except (FileNotFoundError, KeyError, ValueError) as e:
+            parser.error(f"argument source: {e.args[0] if isinstance(e, KeyError) else e}")
+        return "checkpoint"
     if not path.exists():
         if source == HEURISTIC:
             return HEURISTIC
@@ -132,7 +140,7 @@ def _check_options(parser: argparse.ArgumentParser, args: argparse.Namespace, ki
 def _output(parser: argparse.ArgumentParser, args: argparse.Namespace, kind: str) -> Path:
     if args.out is None:
         name = Path(args.source).name if kind == "dataset" else (
-            HEURISTIC if kind == HEURISTIC else Path(args.source).stem)
+            HEURISTIC if kind == HEURISTIC else Path(args.source).stem.replace(":", "_"))
         if kind != "dataset":
             name += f"_{args.furniture}"
         out = Path("outputs") / "viz" / f"{name}_episode{args.episode}.rrd"
@@ -167,7 +175,7 @@ def main(argv: list[str] | None = None) -> Path:
         name = f"{Path(args.source).name} episode {args.episode}"
     else:
         recorded = _rollout(parser, args, kind, progress)
-        name = f"{Path(args.source).stem if kind != HEURISTIC else HEURISTIC} {args.furniture} episode {args.episode}"
+        name = f"{Path(args.source).stem} {args.furniture} episode {args.episode}"
     properties = {"source": str(args.source), "episode": args.episode, **recorded.metrics}
     path = write_recording(out, recorded.episode, furniture=recorded.furniture, sim_time=recorded.sim_time,
                            frames=recorded.frames, name=name, properties=properties, progress=progress)

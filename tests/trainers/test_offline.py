@@ -1,5 +1,9 @@
 """Offline training on torchrl's Trainer: logs, checkpoints, resume, evaluation hook."""
 
+import os
+import pathlib
+import time
+
 import pytest
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -15,6 +19,7 @@ from torchrl_test.trainers import (
     make_logger,
     make_offline_trainer,
     save_checkpoint,
+    truncate_logs,
 )
 
 H, B, BATCHES = 4, 8, 6
@@ -53,7 +58,7 @@ def build(
         lr=1e-3,
         optim_steps_per_batch=2 if mode == "alternating" else 1,
         frames_per_batch=B * H,
-        logger=make_logger("csv", tmp_path / "logs", "run") if logger else None,
+        logger=make_logger("csv" if logger is True else logger, tmp_path / "logs", "run") if logger else None,
         progress_bar=False,
         seed=0,
         checkpoint_path=tmp_path / "ckpt.pt",
@@ -179,6 +184,74 @@ def test_a_checkpoint_follows_every_row_its_batch_logs(steps, tmp_path, monkeypa
     assert state["collector"]["batches_done"] == 2
     rows = read_csv(tmp_path / "logs" / "run" / "scalars" / "eval" / "success_rate.csv")
     assert rows == [(state["state"]["collected_frames"], 0.5)]
+
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="names each fsynced descriptor through /proc")
+def test_a_checkpoint_is_written_once_the_rows_before_it_are_on_disk(steps, tmp_path, monkeypatch):
+    fsync, replace = os.fsync, os.replace
+    events = []
+
+    def recording_fsync(fd):
+        events.append(("fsync", pathlib.Path(os.readlink(f"/proc/self/fd/{fd}"))))
+        return fsync(fd)
+
+    def recording_replace(src, dst, *args, **kwargs):
+        replace(src, dst, *args, **kwargs)
+        events.append(("replace", pathlib.Path(dst).resolve()))
+
+    trainer, _ = build(steps, tmp_path, checkpoint_interval=2)
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    monkeypatch.setattr(os, "replace", recording_replace)
+    trainer.train()
+    monkeypatch.undo()
+    checkpoint, log = (tmp_path / "ckpt.pt").resolve(), (tmp_path / "logs" / "run" / "scalars" / "loss_nll.csv").resolve()
+    synced, saves = False, 0
+    for kind, path in events:
+        if kind == "fsync" and path == log:
+            synced = True
+        elif kind == "replace" and path == checkpoint:
+            assert synced, f"checkpoint {saves + 1} renamed before {log.name} was fsynced"
+            synced, saves = False, saves + 1
+    assert saves == BATCHES // 2 + 1  # every 2 batches, and at the end
+
+def test_a_resumed_run_has_one_tensorboard_scalar_per_step(steps, tmp_path):
+    """Killed after batch 3 (checkpoint at batch 2) with batch 3's events on disk, resumed: TensorBoard
+    reads one scalar per step, the uninterrupted run's."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def scalars(run):
+        events = EventAccumulator(str(run / "logs" / "run"))
+        events.Reload()
+        return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+    full, _ = build(steps, tmp_path / "full", logger="tensorboard")
+    full.train()
+    full.logger.experiment.close()
+    killed, _ = build(steps, tmp_path / "split", logger="tensorboard", checkpoint_interval=2)
+
+    def die_at_batch_3():
+        if killed.collector.batches_done == 3:
+            raise KeyboardInterrupt("killed")
+
+    killed.register_op("post_steps", die_at_batch_3)
+    with pytest.raises(KeyboardInterrupt):
+        killed.train()
+    frames = B * H
+    killed.logger.flush()  # the worst case: the steps past the checkpoint reached the disk too
+    assert [s for s, _ in scalars(tmp_path / "split")["loss_nll"]] == [frames, 2 * frames, 3 * frames]
+    time.sleep(1.1)  # a later process: its event files sort after the killed one's
+    resumed, _ = build(steps, tmp_path / "split", logger="tensorboard", checkpoint_interval=2)
+    load_checkpoint(resumed, tmp_path / "split" / "ckpt.pt", CONFIG)
+    assert resumed.collected_frames == 2 * frames and truncate_logs(resumed.logger, resumed.collected_frames) == []
+    resumed.train()
+    resumed.logger.experiment.close()
+    got, want = scalars(tmp_path / "split"), scalars(tmp_path / "full")
+    assert "loss_nll" in want and got.keys() == want.keys()
+    for tag, values in want.items():
+        assert [s for s, _ in values] == [frames * (i + 1) for i in range(BATCHES)], tag
+        assert got[tag] == values, tag
 
 def test_loggers_and_schedule():
     with pytest.raises(ValueError, match="unknown logger"):

@@ -193,7 +193,9 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
 
     ``checkpoint_path`` (with ``checkpoint_interval`` batches, 0: only at the end) saves the
     trainer's state; ``resume`` continues from it (a configuration that differs is refused), first
-    dropping the rows a CSV ``logger`` holds past the checkpoint's step (one row per step).
+    discarding what ``logger`` holds past the checkpoint's step
+    (:func:`~torchrl_test.trainers.truncate_logs`: CSV rows removed, TensorBoard events purged,
+    W&B left as it is), so the logs hold one value per step.
     ``evaluate(policy)``, given the policy a checkpoint of the model being trained would deploy
     (over a CPU copy of the network, refreshed before each evaluation), returns the zero-argument
     evaluation logged every ``eval_interval`` batches (e.g.

@@ -25,10 +25,10 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 from torchrl.trainers import DefaultOptimizationStepper, LRSchedulerHook, Trainer
 
-from torchrl_test._atomic import save_torch_atomically, write_atomically
+from torchrl_test._atomic import fsync_tree, save_torch_atomically, write_atomically
 from torchrl_test.trainers.distributed import (
     DataParallelStepper,
     broadcast_module,
@@ -42,6 +42,7 @@ __all__ = [
     "EvaluationHook",
     "OfflineBatches",
     "WarmupCosine",
+    "flush_logs",
     "load_checkpoint",
     "make_logger",
     "make_offline_trainer",
@@ -183,8 +184,6 @@ def make_logger(backend: str | None, log_dir: str | pathlib.Path, exp_name: str)
     if backend == "tensorboard":
         if importlib.util.find_spec("tensorboard") is None:
             raise ImportError("logger 'tensorboard' needs the tensorboard package: pip install 'torchrl_test[tensorboard]'")
-        from torchrl.record.loggers import TensorboardLogger
-
         return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
     if backend == "wandb":
         if importlib.util.find_spec("wandb") is None:
@@ -213,7 +212,9 @@ def save_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
 
     ``config`` (a JSON-serialisable mapping, e.g. the model and loss configuration) is stored so
     :func:`load_checkpoint` can refuse a checkpoint of another configuration. The file is written
-    atomically and loads with ``torch.load(path, weights_only=True)``.
+    atomically and loads with ``torch.load(path, weights_only=True)``, after the trainer's logger
+    is flushed and its local files (CSV, TensorBoard) are on disk: every row logged up to the
+    checkpoint survives whatever kills the run after it.
 
     In a multi-rank job (:mod:`torchrl_test.trainers.distributed`) every rank must call it at the
     same point: the ranks' sampler and RNG states are gathered to rank 0, which alone writes the
@@ -227,6 +228,7 @@ def save_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
         ranks = [None] * ctx.world_size
         torch.distributed.all_gather_object(ranks, {"collector": trainer.collector.state_dict(), "rng": rng})
     if ctx.is_main:
+        flush_logs(getattr(trainer, "logger", None))
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "format": CHECKPOINT_FORMAT,
@@ -317,11 +319,52 @@ def load_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
     return payload
 
 
+def _log_dir(logger: Logger | None) -> pathlib.Path | None:
+    """The local directory ``logger`` writes its files to (CSV, TensorBoard); None for another."""
+    if isinstance(logger, (CSVLogger, TensorboardLogger)):
+        return pathlib.Path(logger.experiment.log_dir)
+    return None
+
+
+def flush_logs(logger: Logger | None) -> None:
+    """Write what ``logger`` holds to disk: its pending events flushed (TensorBoard queues them for
+    up to two minutes), then the files of a local logger fsynced. :func:`save_checkpoint` calls it
+    before writing a checkpoint."""
+    if logger is None:
+        return
+    logger.flush()
+    directory = _log_dir(logger)
+    if directory is not None and directory.exists():
+        fsync_tree(directory)
+
+
 def truncate_logs(logger: Logger | None, step: int) -> list[pathlib.Path]:
-    """Drop the rows a :class:`~torchrl.record.loggers.CSVLogger` holds past ``step`` (the
-    Trainer's ``collected_frames`` at a checkpoint), so that a run resumed from that checkpoint
-    logs one row per step instead of repeating the steps a killed run logged after it. Each file is
-    rewritten atomically; returns the files changed (none for another logger)."""
+    """Discard what ``logger`` recorded past ``step`` (the Trainer's ``collected_frames`` at a
+    checkpoint), so that a run resumed from that checkpoint has one value per step instead of
+    repeating the steps a killed run logged after it. What each TorchRL logger does:
+
+    * :class:`~torchrl.record.loggers.CSVLogger`: the rows past ``step`` are removed from every
+      ``.csv`` file of the run, each file rewritten atomically; returns the files changed.
+    * :class:`~torchrl.record.loggers.TensorboardLogger`: event files are append-only, so the
+      logger's writer is replaced by a ``SummaryWriter(purge_step=step + 1)`` on the same
+      directory, whose first event tells TensorBoard (and its ``EventAccumulator``) to drop the
+      events of every tag at steps past ``step`` that earlier files of the run hold; the files
+      themselves are unchanged. Returns ``[]``.
+    * :class:`~torchrl.record.loggers.WandbLogger`: nothing is discarded (returns ``[]``). Each
+      process starts its own W&B run (unless ``WANDB_RUN_ID`` names one), so a resumed run logs
+      into a new W&B run from the checkpoint's next step on, and the killed run's W&B history
+      keeps what it logged past the checkpoint (with ``WANDB_RUN_ID``, one W&B run holds those
+      steps twice); rewinding a W&B run (``wandb.init(resume_from=...)``) needs the W&B server
+      and is not attempted.
+    * any other logger (or None): nothing, ``[]``.
+    """
+    if isinstance(logger, TensorboardLogger):  # it exists, so tensorboard is installed
+        from torch.utils.tensorboard import SummaryWriter
+
+        log_dir = logger.experiment.log_dir
+        logger.experiment.close()
+        logger.experiment = SummaryWriter(log_dir=log_dir, purge_step=int(step) + 1)
+        return []
     if not isinstance(logger, CSVLogger):
         return []
     changed = []

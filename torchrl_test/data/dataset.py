@@ -355,11 +355,8 @@ def _sorted_keys(td: TensorDictBase) -> TensorDict:
 
 
 def _copy_rows(source, rows: int, capacity: int, root: Path) -> TensorDictReplayBuffer:
-    """The first ``rows`` rows of ``source`` in a new memmap storage of ``capacity`` rows in ``root``.
-
-    The storage lays out its keys in sorted order, so its files (``meta.json`` included) are the
-    same bytes for the same rows, whether ``source`` was written in one run or reopened by a resume.
-    """
+    """The first ``rows`` rows of ``source`` in a new memmap storage of ``capacity`` rows in ``root``,
+    its keys in sorted order: the same rows give the same files, however ``source`` was opened."""
     rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(capacity, scratch_dir=root))
     with _quiet_torchrl():
         for start in range(0, rows, _CHUNK):

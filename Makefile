@@ -17,7 +17,7 @@ $(PY):
 # and pip never pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet "torch==2.13.0"
-	$(PY) -m pip install --quiet -e ".[test,docs,ray,rerun,minari,lerobot]"
+	$(PY) -m pip install --quiet -e ".[test,docs,ray,tensorboard,rerun,minari,lerobot]"
 	touch $(STAMP)
 
 demo: $(STAMP)

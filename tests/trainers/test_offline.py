@@ -43,7 +43,8 @@ def replay_buffer(steps):
 
 
 def build(
-    steps, tmp_path, *, mode="joint", logger=True, evaluate=None, checkpoint_interval=0, config=CONFIG, buffer=None
+    steps, tmp_path, *, mode="joint", logger=True, evaluate=None, checkpoint_interval=0, config=CONFIG, buffer=None,
+    progress=False,
 ):
     windows = window_replay_buffer(steps, H, B) if buffer is None else buffer
     model = TESTModel.from_example(
@@ -59,7 +60,7 @@ def build(
         optim_steps_per_batch=2 if mode == "alternating" else 1,
         frames_per_batch=B * H,
         logger=make_logger("csv" if logger is True else logger, tmp_path / "logs", "run") if logger else None,
-        progress_bar=False,
+        progress_bar=progress,
         seed=0,
         checkpoint_path=tmp_path / "ckpt.pt",
         checkpoint_interval=checkpoint_interval,
@@ -77,6 +78,20 @@ def params(model):
 
 def read_csv(path):
     return [tuple(float(x) for x in line.split(",")) for line in path.read_text().splitlines()]
+
+
+def test_the_progress_bar_counts_batches_from_where_the_run_is(steps, tmp_path, capsys):
+    trainer, _ = build(steps, tmp_path / "full", progress=True)
+    trainer.train()
+    out, err = capsys.readouterr()
+    assert f"{BATCHES}/{BATCHES}" in err and ("batch/s" in err or "s/batch" in err)
+    assert "loss=" in err and "lr=" in err
+    assert f"train: batches 0-{BATCHES} of {BATCHES} in" in out
+    resumed, _ = build(steps, tmp_path / "resumed", progress=True)
+    resumed.collector.batches_done = 3  # as load_checkpoint leaves a run stopped after 3 batches
+    resumed.train()
+    out, err = capsys.readouterr()
+    assert f"3/{BATCHES}" in err and f"train: batches 3-{BATCHES} of {BATCHES} in" in out
 
 
 def test_short_run_writes_logs_and_a_checkpoint(steps, tmp_path):

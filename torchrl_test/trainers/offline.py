@@ -2,7 +2,7 @@
 
 :class:`OfflineBatches` is the small iterable the Trainer iterates in place of a data collector;
 :func:`make_offline_trainer` assembles a Trainer with AdamW, linear warmup (then cosine decay),
-gradient clipping, a logger, a progress bar, an evaluation hook point and checkpoints
+gradient clipping, a logger, a progress bar in batches (:mod:`~torchrl_test.trainers.logs`), an evaluation hook point and checkpoints
 (:func:`save_checkpoint` / :func:`load_checkpoint`, loadable with ``weights_only=True``).
 
 Examples:
@@ -15,7 +15,6 @@ Examples:
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import pathlib
@@ -25,15 +24,16 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
+from torchrl.record.loggers import Logger
 from torchrl.trainers import DefaultOptimizationStepper, LRSchedulerHook, Trainer
 
-from torchrl_test._atomic import fsync_tree, save_torch_atomically, write_atomically
+from torchrl_test._atomic import save_torch_atomically
 from torchrl_test.trainers.distributed import (
     DataParallelStepper,
     broadcast_module,
     distributed_context,
 )
+from torchrl_test.trainers.logs import BatchProgress, LearningRateLog, flush_logs
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -42,13 +42,10 @@ __all__ = [
     "EvaluationHook",
     "OfflineBatches",
     "WarmupCosine",
-    "flush_logs",
     "load_checkpoint",
-    "make_logger",
     "make_offline_trainer",
     "make_optimizer",
     "save_checkpoint",
-    "truncate_logs",
 ]
 
 CHECKPOINT_FORMAT = "torchrl_test.trainer_checkpoint"
@@ -167,31 +164,6 @@ def make_optimizer(module: nn.Module, lr: float = 3e-4, weight_decay: float = 0.
             (decay if param.ndim >= 2 else no_decay).append(param)
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas))
-
-
-def make_logger(backend: str | None, log_dir: str | pathlib.Path, exp_name: str) -> Logger | None:
-    """A TorchRL logger: ``"csv"`` (default, no dependency), ``"tensorboard"``, ``"wandb"`` or ``"none"``.
-
-    Examples:
-        >>> make_logger("none", "logs", "run") is None
-        True
-    """
-    backend = (backend or "none").lower()
-    if backend == "none":
-        return None
-    if backend == "csv":
-        return CSVLogger(exp_name=exp_name, log_dir=str(log_dir))
-    if backend == "tensorboard":
-        if importlib.util.find_spec("tensorboard") is None:
-            raise ImportError("logger 'tensorboard' needs the tensorboard package: pip install 'torchrl_test[tensorboard]'")
-        return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
-    if backend == "wandb":
-        if importlib.util.find_spec("wandb") is None:
-            raise ImportError("logger 'wandb' needs the wandb package: pip install 'torchrl_test[wandb]'")
-        from torchrl.record.loggers import WandbLogger
-
-        return WandbLogger(exp_name=exp_name, save_dir=str(log_dir))
-    raise ValueError(f"unknown logger backend {backend!r}; choose csv, tensorboard, wandb or none")
 
 
 class CheckpointError(RuntimeError):
@@ -319,73 +291,6 @@ def load_checkpoint(trainer: Trainer, path: str | pathlib.Path, config: Mapping 
     return payload
 
 
-def _log_dir(logger: Logger | None) -> pathlib.Path | None:
-    """The local directory ``logger`` writes its files to (CSV, TensorBoard); None for another."""
-    if isinstance(logger, (CSVLogger, TensorboardLogger)):
-        return pathlib.Path(logger.experiment.log_dir)
-    return None
-
-
-def flush_logs(logger: Logger | None) -> None:
-    """Write what ``logger`` holds to disk: its pending events flushed (TensorBoard queues them for
-    up to two minutes), then the files of a local logger fsynced. :func:`save_checkpoint` calls it
-    before writing a checkpoint."""
-    if logger is None:
-        return
-    logger.flush()
-    directory = _log_dir(logger)
-    if directory is not None and directory.exists():
-        fsync_tree(directory)
-
-
-def truncate_logs(logger: Logger | None, step: int) -> list[pathlib.Path]:
-    """Discard what ``logger`` recorded past ``step`` (the Trainer's ``collected_frames`` at a
-    checkpoint), so that a run resumed from that checkpoint has one value per step instead of
-    repeating the steps a killed run logged after it. What each TorchRL logger does:
-
-    * :class:`~torchrl.record.loggers.CSVLogger`: the rows past ``step`` are removed from every
-      ``.csv`` file of the run, each file rewritten atomically; returns the files changed.
-    * :class:`~torchrl.record.loggers.TensorboardLogger`: event files are append-only, so the
-      logger's writer is replaced by a ``SummaryWriter(purge_step=step + 1)`` on the same
-      directory, whose first event tells TensorBoard (and its ``EventAccumulator``) to drop the
-      events of every tag at steps past ``step`` that earlier files of the run hold; the files
-      themselves are unchanged. Returns ``[]``.
-    * :class:`~torchrl.record.loggers.WandbLogger`: nothing is discarded (returns ``[]``). Each
-      process starts its own W&B run (unless ``WANDB_RUN_ID`` names one), so a resumed run logs
-      into a new W&B run from the checkpoint's next step on, and the killed run's W&B history
-      keeps what it logged past the checkpoint (with ``WANDB_RUN_ID``, one W&B run holds those
-      steps twice); rewinding a W&B run (``wandb.init(resume_from=...)``) needs the W&B server
-      and is not attempted.
-    * any other logger (or None): nothing, ``[]``.
-    """
-    if isinstance(logger, TensorboardLogger):  # it exists, so tensorboard is installed
-        from torch.utils.tensorboard import SummaryWriter
-
-        log_dir = logger.experiment.log_dir
-        logger.experiment.close()
-        logger.experiment = SummaryWriter(log_dir=log_dir, purge_step=int(step) + 1)
-        return []
-    if not isinstance(logger, CSVLogger):
-        return []
-    changed = []
-    for csv in sorted(pathlib.Path(logger.experiment.log_dir).rglob("*.csv")):
-        lines = csv.read_text().splitlines(keepends=True)
-        keep = []
-        for line in lines:
-            head = line.split(",", 1)[0]
-            try:
-                past = float(head) > step
-            except ValueError:
-                past = False  # not a step row: kept as it is
-            if not past:
-                keep.append(line)
-        if len(keep) != len(lines):
-            text = "".join(keep)
-            write_atomically(csv, lambda tmp, text=text: pathlib.Path(tmp).write_text(text))
-            changed.append(csv)
-    return changed
-
-
 class CheckpointHook:
     """Save a checkpoint every ``interval`` batches (``0``: only at the end) and when training ends.
 
@@ -480,20 +385,6 @@ class _DetachedStepper(DefaultOptimizationStepper):
         return super().step(trainer, sub_batch).detach()
 
 
-class _LearningRateLog:
-    """Log the learning rate (and the summed loss in the progress bar) after each batch."""
-
-    def __init__(self, optimizer: torch.optim.Optimizer) -> None:
-        self.optimizer = optimizer
-
-    def __call__(self, optim_steps: int, average_losses: TensorDictBase | None) -> dict:
-        out = {"lr": self.optimizer.param_groups[0]["lr"], "log_pbar": True}
-        if average_losses is not None:
-            losses = [v for k, v in average_losses.items() if k.startswith("loss_") and v.ndim == 0]
-            out["loss"] = float(sum(losses)) if losses else float("nan")
-        return out
-
-
 def make_offline_trainer(
     loss_module: nn.Module,
     buffer,
@@ -526,8 +417,9 @@ def make_offline_trainer(
     Each batch gets ``optim_steps_per_batch`` optimiser steps (2 for
     ``TESTLoss(mode="alternating")``: an STM then a TEPO step, as Algorithm 1). The learning rate
     follows :class:`WarmupCosine` over all optimiser steps. ``frames_per_batch`` (what the Trainer
-    counts per batch; default ``buffer.batch_size``, the steps of a batch) sets the progress bar
-    and ``log_interval`` (in batches). Resume with :func:`load_checkpoint` before ``train()``.
+    counts per batch, and its checkpoints record; default ``buffer.batch_size``, the steps of a
+    batch) scales ``log_interval`` (in batches); the progress bar counts batches
+    (:class:`BatchProgress`). Resume with :func:`load_checkpoint` before ``train()``.
 
     Data-parallel training (``ddp=True``, or ``None``: when a multi-rank process group is
     initialised, see :func:`~torchrl_test.trainers.distributed.init_distributed`): rank 0's
@@ -585,13 +477,16 @@ def make_offline_trainer(
         logger=logger,
         clip_grad_norm=True,
         clip_norm=clip_norm,
-        progress_bar=progress_bar,
+        progress_bar=False,  # the Trainer's own bar counts frames: BatchProgress counts batches
         seed=seed,
         log_interval=max(0, log_interval * frames_per_batch - 1),
     )
     schedule = WarmupCosine(warmup_steps, num_batches * optim_steps_per_batch, min_lr_ratio)
     LRSchedulerHook(torch.optim.lr_scheduler.LambdaLR(optimizer, schedule), interval="optim").register(trainer)
-    trainer.register_op("post_optim_complete_log", _LearningRateLog(optimizer))
+    losses = LearningRateLog(optimizer)
+    trainer.register_op("post_optim_complete_log", losses)
+    if progress_bar:
+        BatchProgress(source, losses=losses).register(trainer)
     if evaluate is not None and eval_interval and (not ddp or ctx.is_main):  # rank 0 evaluates and logs
         EvaluationHook(evaluate, eval_interval, module=eval_module).register(trainer)
     if checkpoint_path is not None:

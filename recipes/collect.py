@@ -9,10 +9,14 @@ Rerunning after an interrupt resumes the collection.
 
 from __future__ import annotations
 
+import time
+
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from recipes.utils import log
 from torchrl_test.data import collect_dataset
+from torchrl_test.data.dataset import read_manifest
 from torchrl_test.data.summary import format_summary, summarize
 
 
@@ -24,6 +28,7 @@ def collect(cfg: DictConfig):
     """
     ray_init = OmegaConf.select(cfg, "ray.init", default=None)
     d = cfg.dataset
+    start = time.perf_counter()
     rb = collect_dataset(
         d.path,
         furniture=d.furniture,
@@ -44,6 +49,9 @@ def collect(cfg: DictConfig):
     )
     if cfg.summary:
         print(format_summary(summarize(d.path, verify=False)))
+    counts = read_manifest(d.path)["counts"]
+    log(f"dataset {d.path}: {counts['episodes']} episodes, {counts['segments']} segments, {counts['steps']} steps "
+        f"(this run: {time.perf_counter() - start:.0f} s)")
     return rb
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from pathlib import Path
 
 import hydra
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.utils import heuristic_config, make_heuristic
+from recipes.utils import heuristic_config, log, make_heuristic
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.evaluation import (
     check_furniture,
@@ -83,9 +84,13 @@ def evaluate(cfg: DictConfig) -> list[dict]:
             if {k: v for k, v in recorded.items() if k in asked} == asked:
                 episodes[(key, f)] = recorded["episodes"]
                 continue
+            start = time.perf_counter()
             episodes[(key, f)] = evaluate_policy(policy, f, states, seed=cfg.env_seed,
                                                  vision_noise=noise_cm / 100.0 if noise_cm else None,
                                                  progress=f"{labels[key]} {f}" if cfg.progress else False)
+            eps = episodes[(key, f)]
+            log(f"{labels[key]} on the {f.replace('_', ' ')}: {sum(e['success'] for e in eps):.0f} of {len(eps)} "
+                f"assembled, AS {np.mean([e['steps'] for e in eps]):.1f}, in {time.perf_counter() - start:.0f} s")
             write_json_atomically(file, {**asked, "label": labels[key], "furniture": f, "episodes": episodes[(key, f)]},
                                   default=float)
     references = {f: float(np.mean([e["return"] for e in episodes[("heuristic", f)]])) for f in furniture}

@@ -183,8 +183,8 @@ def test_the_seeds_deployed_as_one_ensemble_are_a_row_of_table1(tmp_path):
 
 
 @pytest.mark.slow
-def test_quickstart_end_to_end(tmp_path, capsys):
-    from recipes.demo import main
+def test_the_run_from_scratch_end_to_end(tmp_path, capsys):
+    from recipes.from_scratch import main
 
     report = main(["--results-dir", str(tmp_path / "demo"), "--dataset", str(tmp_path / "data"),
                    "--collect-episodes", "3", "--batches", "5", "--eval-episodes", "2", "--scripted-episodes", "1",

@@ -1,9 +1,9 @@
-"""``make demo``: the reproduction's TEST policy against its demonstrator, in about two minutes on 2 cores.
+"""``make demo``: the reproduction's TEST policy against its demonstrator, in about a minute and a half on 2 cores.
 
 1. the TEST policy shipped with the package (``load_policy("pretrained:test")``, seed 0 of the
    reproduction) and the demonstrator that collected its data, on the same seeded initial states
    of the square table (in distribution) and the stool (never in the data): a small table with
-   the paper's columns;
+   the paper's columns, and the steps of the episodes each assembled;
 2. a video of one TEST episode per furniture and a plot of that episode's touch against its
    skills, written to ``--results-dir``;
 3. the commands that collect, train and reproduce from scratch.
@@ -18,6 +18,7 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from recipes.utils import load_config, log, make_heuristic
@@ -55,6 +56,19 @@ def compare(policy, cfg: dict, episodes: int, progress: bool) -> dict:
     return out
 
 
+def assembled_steps(episodes: dict) -> str:
+    """One line per furniture: how many episodes each assembled and their median steps."""
+    lines = ["Assembled episodes (median steps):"]
+    for f in FURNITURE:
+        parts = []
+        for name, label in (("test", "TEST"), ("heuristic", "the demonstrator")):
+            steps = sorted(e["steps"] for e in episodes[(name, f)][0] if e["success"])
+            median = f"{np.median(steps):.0f} steps" if steps else "-"
+            parts.append(f"{label} {len(steps)} of {len(episodes[(name, f)][0])} ({median})")
+        lines.append(f"  {f.replace('_', ' ')}: " + ", ".join(parts))
+    return "\n".join(lines)
+
+
 def show_episode(policy, furniture: str, state: dict, root: Path, seed: int) -> tuple[Path, Path, int, bool]:
     """A video of TEST's episode from ``state`` and the plot of its touch; returns both paths, its steps and success."""
     env = make_eval_env(furniture, transform=policy.env_transform, initial_states=[state], seed=seed)
@@ -71,7 +85,7 @@ def show_episode(policy, furniture: str, state: dict, root: Path, seed: int) -> 
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results-dir", default="results/demo", help="where the videos and plots go")
-    parser.add_argument("--episodes", type=int, default=5, help="initial states per furniture")
+    parser.add_argument("--episodes", type=int, default=10, help="initial states per furniture")
     parser.add_argument("--no-video", action="store_true", help="skip the videos and touch plots")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
@@ -90,6 +104,7 @@ def main(argv: list[str] | None = None) -> str:
     table = markdown_table1(rows, FURNITURE)
     print(f"\nTEST and its demonstrator on {args.episodes} states per furniture (state seed "
           f"{cfg['eval']['state_seed']}; failures counted at {MAX_STEPS} steps)\n\n{table}")
+    print(assembled_steps(episodes))
     if not args.no_video:
         root = Path(args.results_dir)
         for f in FURNITURE:

@@ -11,4 +11,5 @@ def test_demo_compares_the_shipped_policy_with_the_demonstrator(tmp_path, capsys
     assert {p.name for p in tmp_path.iterdir()} >= {"tactile_square_table.png", "tactile_stool.png"}
     assert [p.suffix for p in tmp_path.glob("test_stool.*")] in ([".mp4"], [".gif"])  # the video
     out = capsys.readouterr().out
+    assert "Assembled episodes (median steps):" in out and "  stool: TEST " in out
     assert "python -m recipes.reproduce" in out and "python -m recipes.from_scratch" in out

@@ -13,8 +13,6 @@ there it starts; with a run of the same configuration it resumes from ``checkpoi
 ``train.num_batches`` extends it), or, if that run is finished (``policy.pt``), says so and does
 nothing; with a run of another configuration it refuses (:class:`RunFolderError`, naming the
 folder and the differing fields) unless ``overwrite=true``, which deletes that run's files first.
-``resume=true`` is kept for old command lines: a rerun resumes by itself, and on a folder with no
-checkpoint yet it starts.
 
 Data-parallel: ``torchrun --nproc_per_node=N -m recipes.train ...`` (gloo on CPU, NCCL on GPU;
 ``data.batch_size`` is per rank): each rank samples its own shard of windows, gradients are
@@ -91,7 +89,7 @@ def plan_run(cfg: Mapping) -> str:
             log(f"overwrite=true: deleted the run in {run_dir}")
         return "fresh"
     if not present:
-        return "fresh"  # also a job killed before its first checkpoint (and resume=true there)
+        return "fresh"  # also a job killed before its first checkpoint
     current = run_record(cfg)
     if not record.exists():
         if checkpoint.exists():

@@ -21,7 +21,6 @@ logger:
   backend: csv               # csv | tensorboard | wandb | none
   log_interval: 10           # batches
 checkpoint_interval: 500     # batches between trainer checkpoints (0: only at the end)
-resume: false                # kept for old command lines: a rerun resumes by itself (and starts if no checkpoint)
 overwrite: false             # true: delete the run of another configuration in run_dir (its policy, checkpoint, logs) and train
 eval:                        # rollouts of the policy being trained, logged under eval/ (rank 0)
   interval: 0                # batches between evaluations (0: none)

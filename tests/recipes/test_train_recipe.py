@@ -40,12 +40,12 @@ def test_recipe_trains_and_resumes(tmp_path):
     assert len(rows) == 3
     optim_steps = (tmp_path / "logs" / "test" / "scalars" / "optim_steps.csv").read_text().splitlines()
     assert float(optim_steps[-1].split(",")[1]) == 6  # alternating: an STM and a TEPO step per batch
-    train(config(tmp_path, "train.num_batches=5", "+loss.mode=alternating", "resume=true"))
+    train(config(tmp_path, "train.num_batches=5", "+loss.mode=alternating"))  # a longer run resumes
     assert trainer_state(tmp_path)["collector"]["batches_done"] == 5
     assert read_checkpoint(tmp_path / "policy.pt")["train"]["num_batches"] == 5
     assert len((tmp_path / "logs" / "test" / "scalars" / "loss_stm.csv").read_text().splitlines()) == 5
     with pytest.raises(RuntimeError, match=rf"{re.escape(str(tmp_path))}.*another configuration.*'loss.mode'"):
-        train(config(tmp_path, "train.num_batches=6", "resume=true"))  # a resumed run keeps its configuration
+        train(config(tmp_path, "train.num_batches=6"))  # a resumed run keeps its configuration
 
 
 def test_recipe_ablation_without_tactile(tmp_path):
@@ -142,11 +142,11 @@ def test_recipe_is_safe_to_rerun(tmp_path, capsys):
     assert path.read_bytes() == before[0]  # refused before any write
     train(config(tmp_path, "train.num_batches=2", "seed=1", "overwrite=true"))
     assert read_checkpoint(path)["seed"] == 1 and len(_rows(tmp_path)) == 2  # replaced, logs included
-    # resume=true where no checkpoint is yet (a job killed before its first one): it starts
+    # a folder with no checkpoint yet (a job killed before its first one): it starts
     fresh = tmp_path / "fresh"
-    train(config(fresh, "train.num_batches=2", "resume=true"))
+    train(config(fresh, "train.num_batches=2"))
     assert trainer_state(fresh)["collector"]["batches_done"] == 2 and len(_rows(fresh)) == 2
-    # a killed run (checkpoint, no policy) resumes without resume=true
+    # a killed run (checkpoint, no policy) resumes
     (fresh / "policy.pt").unlink()
     train(config(fresh, "train.num_batches=3"))
     assert trainer_state(fresh)["collector"]["batches_done"] == 3 and len(_rows(fresh)) == 3

@@ -207,7 +207,7 @@ def test_torchrun_recipe_trains_and_resumes(tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port", str(free_port()),
            "-m", "recipes.train"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for overrides in (["train.num_batches=2"], ["train.num_batches=3", "resume=true"]):
+    for overrides in (["train.num_batches=2"], ["train.num_batches=3"]):  # the rerun resumes
         done = subprocess.run([*cmd, *common, *overrides], cwd=ROOT, env=env, capture_output=True, text=True,
                               timeout=300)
         assert done.returncode == 0, done.stderr[-3000:]

@@ -43,7 +43,7 @@ class _SameBatch:
 
     def __init__(self, batch):
         self.batch = batch
-        self.batch_size, self.context_length = batch.batch_size
+        self.batch_size = batch.numel()  # steps per sample, as window_replay_buffer's: what the Trainer counts
 
     def sample(self):
         return self.batch

@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> str:
     log(f"TEST: the shipped policy (seed {manifest['seed']}, {manifest['train']['num_batches']} batches on "
         f"{manifest['dataset']['counts']['episodes']} demonstration episodes)")
     episodes = compare(policy, cfg, args.episodes, not args.quiet)
-    references = {f: sum(e["return"] for e in episodes[("heuristic", f)][0]) / args.episodes for f in FURNITURE}
+    references = {f: float(np.mean([e["return"] for e in episodes[("heuristic", f)][0]])) for f in FURNITURE}
     rows = table1_rows(episodes, references, FURNITURE)
     table = markdown_table1(rows, FURNITURE)
     print(f"\nTEST and its demonstrator on {args.episodes} states per furniture (state seed "

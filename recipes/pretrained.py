@@ -23,6 +23,7 @@ from recipes.utils import as_dict, checkpoint_path, eval_path, git_commit, log
 from torchrl_test import __version__
 from torchrl_test._atomic import write_atomically, write_json_atomically
 from torchrl_test.data.dataset import read_manifest
+from torchrl_test.evaluation import FURNITURE
 from torchrl_test.methods import read_checkpoint
 from torchrl_test.methods.pretrained import PRETRAINED_DIR, file_sha256
 
@@ -32,7 +33,7 @@ def evaluation_record(root: Path, method: str, seed: int) -> dict:
     summary = root / "summary.json"
     state_seed = json.loads(summary.read_text())["config"]["eval"]["state_seed"] if summary.exists() else None
     out = {}
-    for furniture in ("square_table", "stool"):
+    for furniture in FURNITURE:
         path = eval_path(root, method, furniture, seed)
         if path.exists():
             r = json.loads(path.read_text())
@@ -53,7 +54,8 @@ def publish(cfg: Mapping, directory: Path = PRETRAINED_DIR) -> Path:
     ckpt = read_checkpoint(source)  # the format, version and method are checked
     if ckpt["method"] != cfg["method"] or ckpt["seed"] != int(cfg["seed"]):
         raise ValueError(f"{source} holds {ckpt['method']} seed {ckpt['seed']}, not {cfg['method']} seed {cfg['seed']}")
-    megabytes = source.stat().st_size / 2**20
+    size = source.stat().st_size
+    megabytes = size / 2**20
     if megabytes > float(cfg["max_megabytes"]):
         raise ValueError(f"{source} is {megabytes:.1f} MB, over max_megabytes={cfg['max_megabytes']}")
     dataset = read_manifest(cfg["dataset"]["path"])
@@ -65,7 +67,7 @@ def publish(cfg: Mapping, directory: Path = PRETRAINED_DIR) -> Path:
     if target.exists() and file_sha256(target) != digest and not cfg["overwrite"]:
         raise FileExistsError(f"{target} ships other weights: pass overwrite=true to replace them")
     manifest = {
-        "name": name, "file": target.name, "sha256": digest, "bytes": source.stat().st_size,
+        "name": name, "file": target.name, "sha256": digest, "bytes": size,
         "method": ckpt["method"], "seed": ckpt["seed"], "context_length": ckpt["context_length"],
         "target_return": ckpt["target_return"], "train": ckpt["train"],
         "dataset": {"schema_version": dataset["schema_version"], "sha256": dataset["checksums"]["sha256"],

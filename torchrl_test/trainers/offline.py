@@ -2,8 +2,9 @@
 
 :class:`OfflineBatches` is the small iterable the Trainer iterates in place of a data collector;
 :func:`make_offline_trainer` assembles a Trainer with AdamW, linear warmup (then cosine decay),
-gradient clipping, a logger, a progress bar in batches (:mod:`~torchrl_test.trainers.logs`), an evaluation hook point and checkpoints
-(:func:`save_checkpoint` / :func:`load_checkpoint`, loadable with ``weights_only=True``).
+gradient clipping, a logger, a progress bar in batches (:mod:`~torchrl_test.trainers.logs`), an
+evaluation hook point and checkpoints (:func:`save_checkpoint` / :func:`load_checkpoint`,
+loadable with ``weights_only=True``).
 
 Examples:
     >>> import torch

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "register_furniture",
     "get_furniture",
     "furniture_names",
+    "on_register",
     "GRIPPER_MAX_OPENING",
 ]
 
@@ -174,6 +176,7 @@ class FurnitureSpec:
 
 
 _REGISTRY: dict[str, FurnitureSpec] = {}
+_LISTENERS: list[Callable[[FurnitureSpec], None]] = []
 
 
 def register_furniture(spec: FurnitureSpec, *, overwrite: bool = False) -> None:
@@ -183,6 +186,16 @@ def register_furniture(spec: FurnitureSpec, *, overwrite: bool = False) -> None:
     if spec.name in _REGISTRY and not overwrite and _REGISTRY[spec.name] != spec:
         raise ValueError(f"furniture {spec.name!r} is already registered; pass overwrite=True to replace it")
     _REGISTRY[spec.name] = spec
+    for listener in _LISTENERS:
+        listener(spec)
+
+
+def on_register(listener: Callable[[FurnitureSpec], None]) -> None:
+    """Call ``listener(spec)`` for every registered spec, now and at each later registration
+    (how the Gymnasium ids follow the registry)."""
+    _LISTENERS.append(listener)
+    for spec in list(_REGISTRY.values()):
+        listener(spec)
 
 
 def get_furniture(name: str | FurnitureSpec) -> FurnitureSpec:

@@ -103,7 +103,7 @@ def leg_geometry(spec: FurnitureSpec) -> dict:
 
     Returns the bar's centre and quaternion, the grasp point (upper part of the bar), the tag
     on the bar's far end, the bar axis, and ``side_tags``: the (position, quaternion) of a tag on
-    each of the bar's four side faces, a quarter of the way up from the stub (below the pads, so
+    each of the bar's four side faces (on a round bar, its four quadrants' tangent planes), a quarter of the way up from the stub (below the pads, so
     the camera can still see a held leg), each site's z axis along the face's outward normal.
     """
     slant = axis_angle_quat([math.radians(spec.leg_slant), 0.0, 0.0])
@@ -210,9 +210,12 @@ def _add_leg(world, spec: FurnitureSpec, names: SceneNames):
         size=[spec.thread_radius, spec.thread_length / 2], rgba=[0.55, 0.55, 0.58, 1],
         mass=spec.leg_mass * 0.15, friction=[0.4, 0.005, 0.0001],
     )
+    if spec.leg_profile == "round":
+        shape = dict(type="cylinder", size=[spec.leg_width / 2, spec.leg_length / 2])
+    else:
+        shape = dict(type="box", size=[spec.leg_width / 2, spec.leg_width / 2, spec.leg_length / 2])
     leg.add(
-        "geom", name="leg_bar", type="box", pos=geo["bar_pos"], quat=geo["bar_quat"],
-        size=[spec.leg_width / 2, spec.leg_width / 2, spec.leg_length / 2], rgba=spec.leg_rgba,
+        "geom", name="leg_bar", pos=geo["bar_pos"], quat=geo["bar_quat"], **shape, rgba=spec.leg_rgba,
         mass=spec.leg_mass * 0.85, friction=[spec.friction, 0.005, 0.0001],
     )
     leg.add("site", name="leg_tip", pos=[0, 0, 0], size=[0.003], group=4)

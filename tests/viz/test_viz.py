@@ -184,3 +184,17 @@ def test_log_episode_refuses_clocks_and_frames_of_another_length(tmp_path):
         write_recording(tmp_path / "x.rrd", episode, sim_time=[0.0, 1.0])
     assert not (tmp_path / "x.rrd").exists() and list(tmp_path.iterdir()) == []
     assert torch.equal(episode["timestep"], synthetic_trajectories(1, seed=0)["timestep"])  # nothing modified
+
+
+@pytest.mark.parametrize("profile, archetype", [("square", "Boxes3D"), ("round", "Cylinders3D")])
+def test_the_leg_is_drawn_with_its_profile(tmp_path, profile, archetype):
+    from torchrl_test.envs.furniture import get_furniture
+
+    spec = get_furniture("square_table").replace(name=f"viz_{profile}", leg_profile=profile)
+    env = FurnitureEnv(spec, seed=0)
+    episode = env.rollout(3, HeuristicPolicy(spec, seed=0))
+    write_recording(tmp_path / "leg.rrd", episode, furniture=spec)
+    columns = [str(c) for c in rr.chunk.RrdReader(tmp_path / "leg.rrd").store().schema().component_columns()]
+    assert any(f"/world/leg:{archetype}:centers" in c for c in columns)
+    other = "Boxes3D" if archetype == "Cylinders3D" else "Cylinders3D"
+    assert not any(f"/world/leg:{other}:" in c for c in columns)

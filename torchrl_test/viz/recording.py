@@ -133,11 +133,13 @@ def _log_static_geometry(rec: rr.RecordingStream, spec: FurnitureSpec | None, tc
         return
     if has_leg:
         geo = leg_geometry(spec)
-        rec.log("world/leg", rr.Boxes3D(centers=[geo["bar_pos"]], half_sizes=[[spec.leg_width / 2, spec.leg_width / 2,
-                                                                              spec.leg_length / 2]],
-                                        quaternions=[rr.Quaternion(xyzw=_xyzw(geo["bar_quat"]))],
-                                        colors=[tuple(int(255 * c) for c in spec.leg_rgba[:3])], labels=["leg"]),
-                static=True)
+        pose = dict(centers=[geo["bar_pos"]], quaternions=[rr.Quaternion(xyzw=_xyzw(geo["bar_quat"]))],
+                    colors=[tuple(int(255 * c) for c in spec.leg_rgba[:3])], labels=["leg"])
+        if spec.leg_profile == "round":
+            bar = rr.Cylinders3D(lengths=[spec.leg_length], radii=[spec.leg_width / 2], **pose)
+        else:
+            bar = rr.Boxes3D(half_sizes=[[spec.leg_width / 2, spec.leg_width / 2, spec.leg_length / 2]], **pose)
+        rec.log("world/leg", bar, static=True)
     if has_top:
         sx, sy, t = spec.top_size
         rec.log("world/top", rr.Boxes3D(centers=[[0.0, 0.0, t / 2]], half_sizes=[[sx / 2, sy / 2, t / 2]],

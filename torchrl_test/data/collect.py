@@ -14,6 +14,12 @@ the worker count and a killed run could not be replayed episode by episode. Whol
 index keep the dataset reproducible and resumable; they scale the same way (one env per worker,
 results streamed back in order, rows never held in RAM beyond one commit batch).
 
+The piece is a registered name or a :class:`~torchrl_test.envs.furniture.FurnitureSpec`; the
+workers receive the spec itself (a frozen dataclass, pickled), so a piece registered in this
+process only, or not registered at all, is collected alike under every start method (``fork``,
+``spawn``, ``forkserver``) and on Ray. The manifest records its name and its fields
+(:func:`~torchrl_test.data.dataset.spec_to_dict`).
+
 ``backend="ray"`` runs the workers as TorchRL :class:`~torchrl.collectors.distributed.RayCollector`
 actors on a Ray cluster instead, over the same episode indices, writer and manifest (see
 :mod:`torchrl_test.data.distributed`); the dataset is the same.
@@ -44,8 +50,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
 
-from torchrl_test.data.dataset import DatasetWriter
-from torchrl_test.data.distributed import RayEpisodeStream, require_ray
+from torchrl_test.data.dataset import DatasetWriter, resolve_furniture
+from torchrl_test.data.distributed import RayEpisodeStream, episode_cap, require_ray
 from torchrl_test.data.episodes import (
     EpisodeRunner,
     episode_seed,
@@ -54,6 +60,7 @@ from torchrl_test.data.episodes import (
     task_config,
 )
 from torchrl_test.data.heuristics import HeuristicConfig
+from torchrl_test.envs.furniture import FurnitureSpec
 from torchrl_test.envs.task import TaskConfig
 
 __all__ = ["episode_seed", "segment_ids", "label_episode", "task_config", "EpisodeRunner", "collect_dataset"]
@@ -130,7 +137,7 @@ class _EpisodeStream:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_segments: int | None = None,
+def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec = "square_table", num_segments: int | None = None,
                     num_episodes: int | None = None, seed: int = 0, num_workers: int = 1,
                     heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
                     vision_noise: float | None = None, task: TaskConfig | dict | None = None,
@@ -151,7 +158,8 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
 
     Args:
         path: dataset directory (created).
-        furniture: furniture name.
+        furniture: a registered furniture name or a
+            :class:`~torchrl_test.envs.furniture.FurnitureSpec` (registered or not).
         num_segments: stop once this many skill segments are stored (default: the paper's 2,000).
         num_episodes: stop after this many episodes instead.
         seed: collection seed.
@@ -184,6 +192,7 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
         >>> len(rb) == len(rb2)
         True
     """
+    spec = resolve_furniture(furniture)
     if num_segments is not None and num_episodes is not None:
         raise ValueError("give one of num_segments and num_episodes, not both")
     if num_segments is None and num_episodes is None:
@@ -207,15 +216,16 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
         heuristic = HeuristicConfig(**heuristic)
     heuristic = heuristic or HeuristicConfig()
     task = task_config(task, max_steps=max_steps, vision_noise=vision_noise)
-    runner_kwargs = dict(furniture=furniture, seed=seed, heuristic=dataclasses.asdict(heuristic),
+    # The spec itself, not its name: a worker process need not know the registry of this one.
+    runner_kwargs = dict(furniture=spec, seed=seed, heuristic=dataclasses.asdict(heuristic),
                          max_steps=task.max_steps, task=dataclasses.asdict(task))
-    config = dict(furniture=furniture, seed=int(seed), num_segments=num_segments, num_episodes=num_episodes,
+    config = dict(furniture=spec.name, seed=int(seed), num_segments=num_segments, num_episodes=num_episodes,
                   heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task))
     # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
-    capacity = int(target) * task.max_steps
+    capacity = int(target) * episode_cap(task.max_steps, spec)
     # A manifest without a later option is read with its default.
     defaults = dict(heuristic=dataclasses.asdict(HeuristicConfig()), task=dataclasses.asdict(TaskConfig()))
-    writer = DatasetWriter(path, furniture=furniture, config=config, capacity=capacity, overwrite=overwrite,
+    writer = DatasetWriter(path, furniture=spec, config=config, capacity=capacity, overwrite=overwrite,
                            defaults=defaults)
     if writer.complete:
         return writer.open()
@@ -239,7 +249,7 @@ def collect_dataset(path: str | Path, *, furniture: str = "square_table", num_se
         from tqdm.auto import tqdm
 
         bar = tqdm(total=int(target), initial=min(int(target), counts["segments" if num_segments else "episodes"]),
-                   unit="seg" if num_segments else "ep", desc=f"collect {furniture}", dynamic_ncols=True)
+                   unit="seg" if num_segments else "ep", desc=f"collect {spec.name}", dynamic_ncols=True)
     batch, pending = [], {"episodes": 0, "segments": 0}
     try:
         while not done(_counts_plus(counts, pending)):

@@ -38,6 +38,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import importlib.metadata
 import json
@@ -47,6 +48,7 @@ import platform
 import shutil
 import warnings
 import zlib
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -55,9 +57,11 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
 from torchrl_test._atomic import fsync_tree, write_json_atomically
+from torchrl_test.envs.furniture import FurnitureSpec, Hole, furniture_names, get_furniture
 from torchrl_test.skills import SKILL_NAMES
 
 __all__ = ["DatasetError", "SCHEMA_VERSION", "SIMULATION_PACKAGES", "REQUIRED_KEYS", "FURNITURE_IDS", "furniture_id",
+           "resolve_furniture", "spec_to_dict", "spec_from_dict", "dataset_furniture",
            "read_manifest", "load_dataset", "dataset_checksum", "simulation_versions", "DatasetWriter"]
 
 FORMAT = "torchrl_test.offline_dataset"
@@ -100,13 +104,118 @@ class DatasetError(ValueError):
     """A dataset directory that cannot be read or written as asked; the message names the file or key."""
 
 
-def furniture_id(name: str) -> int:
-    """The int64 id stored in ``"furniture"``: fixed for built-ins, a stable hash otherwise.
+#: How a user's piece becomes nameable (the end of every unknown-furniture error).
+REGISTER_HINT = ("register a piece with torchrl_test.envs.register_furniture(FurnitureSpec(...)) in a module of "
+                 "yours, and name that module on a recipe's command line (furniture_module=my_pieces) so it is "
+                 "imported before any furniture name is read")
+
+
+def resolve_furniture(furniture: str | FurnitureSpec, *, field: str = "furniture") -> FurnitureSpec:
+    """The :class:`~torchrl_test.envs.furniture.FurnitureSpec` that ``furniture`` names (a spec
+    passes through), read from the registry; an unknown name raises a ``ValueError`` that lists
+    the registered pieces and says how to register one, anything else a ``TypeError`` naming
+    ``field``.
+
+    Examples:
+        >>> resolve_furniture("stool").name
+        'stool'
+        >>> try:
+        ...     resolve_furniture("chair")
+        ... except ValueError as e:
+        ...     print(str(e).startswith("unknown furniture 'chair'; registered furniture: ["), "furniture_module=" in str(e))
+        True True
+    """
+    if isinstance(furniture, FurnitureSpec):
+        return furniture
+    if not isinstance(furniture, str):
+        raise TypeError(f"{field} must be a furniture name or a FurnitureSpec, got {furniture!r} "
+                        f"({type(furniture).__name__})")
+    if furniture not in furniture_names():
+        raise ValueError(f"unknown furniture {furniture!r}; registered furniture: {furniture_names()}. To use "
+                         f"another piece, {REGISTER_HINT}")
+    return get_furniture(furniture)
+
+
+def spec_to_dict(spec: FurnitureSpec) -> dict:
+    """``spec`` as a JSON-ready dict of its fields (:func:`dataclasses.asdict`; holes as dicts);
+    :func:`spec_from_dict` rebuilds it.
+
+    Examples:
+        >>> from torchrl_test.envs.furniture import get_furniture
+        >>> d = spec_to_dict(get_furniture("stool"))
+        >>> d["name"], sorted(d["holes"][0])
+        ('stool', ['tilt', 'tilt_direction', 'x', 'y'])
+        >>> spec_from_dict(json.loads(json.dumps(d))) == get_furniture("stool")
+        True
+    """
+    if not isinstance(spec, FurnitureSpec):
+        raise TypeError(f"spec_to_dict expects a FurnitureSpec, got {type(spec).__name__}")
+    return json.loads(json.dumps(dataclasses.asdict(spec)))
+
+
+def _fields_of(cls, data: Mapping, where: str) -> dict:
+    if not isinstance(data, Mapping):
+        raise TypeError(f"{where} must be a dict of {cls.__name__} fields, got {type(data).__name__}")
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ValueError(f"{where}: {cls.__name__} has no field {unknown[0]!r} (fields: {names})")
+    missing = [f.name for f in dataclasses.fields(cls) if f.name not in data
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ValueError(f"{where}: the {cls.__name__} field {missing[0]!r} is missing")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+
+
+def spec_from_dict(data: Mapping) -> FurnitureSpec:
+    """The :class:`~torchrl_test.envs.furniture.FurnitureSpec` of a :func:`spec_to_dict` dict (as a
+    JSON file reads it back: lists for tuples), validated; an unknown or missing field raises a
+    ``ValueError`` naming it.
+
+    Examples:
+        >>> spec_from_dict({"name": "x"})
+        Traceback (most recent call last):
+        ...
+        ValueError: furniture spec: the FurnitureSpec field 'top_size' is missing
+    """
+    fields = _fields_of(FurnitureSpec, data, "furniture spec")
+    if "holes" in fields:
+        fields["holes"] = tuple(Hole(**_fields_of(Hole, h, f"furniture spec holes[{i}]")) if isinstance(h, Mapping)
+                                else h for i, h in enumerate(fields["holes"]))
+    return FurnitureSpec(**fields)
+
+
+def _spec_identity(spec_dict: Mapping) -> dict:
+    """The fields of a :func:`spec_to_dict` dict that tell two pieces apart (those a spec compares)."""
+    compared = {f.name for f in dataclasses.fields(FurnitureSpec) if f.compare}
+    return {k: v for k, v in spec_dict.items() if k in compared}
+
+
+def dataset_furniture(manifest: Mapping) -> FurnitureSpec:
+    """The piece a dataset holds, from its manifest (:func:`read_manifest`): a built-in by its name,
+    any other piece as its recorded spec (so it need not be registered to be read), else the
+    registered spec of that name.
+
+    Examples:
+        >>> dataset_furniture({"furniture": "square_table"}).name
+        'square_table'
+    """
+    name, recorded = manifest["furniture"], manifest.get("furniture_spec")
+    if recorded is not None and name not in FURNITURE_IDS:
+        return spec_from_dict(recorded)
+    return resolve_furniture(name)
+
+
+def furniture_id(name: str | FurnitureSpec) -> int:
+    """The int64 id stored in ``"furniture"`` (of a name or a spec's name): fixed for built-ins, a
+    stable hash otherwise.
 
     Examples:
         >>> furniture_id("square_table"), furniture_id("stool")
         (0, 1)
     """
+    if isinstance(name, FurnitureSpec):
+        name = name.name
     if name in FURNITURE_IDS:
         return FURNITURE_IDS[name]
     return 2 + zlib.crc32(name.encode()) % (2**31)
@@ -263,7 +372,7 @@ def _open_storage(root: Path, rows: int, capacity: int) -> LazyMemmapStorage:
     return storage
 
 
-def load_dataset(path: str | Path, furniture: str | None = None, *, batch_size: int | None = None, sampler=None,
+def load_dataset(path: str | Path, furniture: str | FurnitureSpec | None = None, *, batch_size: int | None = None, sampler=None,
                  transform=None, verify: bool = True) -> TensorDictReplayBuffer:
     """The dataset at ``path`` as a :class:`~torchrl.data.TensorDictReplayBuffer` ready for sampling.
 
@@ -272,7 +381,8 @@ def load_dataset(path: str | Path, furniture: str | None = None, *, batch_size: 
 
     Args:
         path: dataset directory written by :func:`~torchrl_test.data.collect.collect_dataset`.
-        furniture: if given, the furniture the dataset must hold.
+        furniture: if given, the furniture the dataset must hold (a name or a spec; a spec must
+            also equal the one the dataset records, when it records one).
         batch_size, sampler, transform: passed to the replay buffer (default sampler:
             :class:`~torchrl.data.replay_buffers.RandomSampler`; see
             :class:`~torchrl_test.data.samplers.ContextWindowSampler` for windows).
@@ -301,8 +411,15 @@ def load_dataset(path: str | Path, furniture: str | None = None, *, batch_size: 
         c = manifest["counts"]
         raise DatasetError(f"{file}: the collection is unfinished ({c.get('episodes')} episodes committed); "
                            "rerun recipes/collect.py with the same configuration to resume it")
-    if furniture is not None and manifest["furniture"] != furniture:
-        raise DatasetError(f"{file}: the dataset holds {manifest['furniture']!r}, not the requested {furniture!r}")
+    if furniture is not None:
+        name = furniture.name if isinstance(furniture, FurnitureSpec) else furniture
+        if manifest["furniture"] != name:
+            raise DatasetError(f"{file}: the dataset holds {manifest['furniture']!r}, not the requested {name!r}")
+        recorded = manifest.get("furniture_spec")
+        if isinstance(furniture, FurnitureSpec) and recorded is not None and \
+                _spec_identity(recorded) != _spec_identity(spec_to_dict(furniture)):
+            raise DatasetError(f"{file}: the dataset holds another piece named {name!r} (its furniture_spec differs "
+                               "from the requested spec)")
     schema = manifest.get("schema") or {}
     for key in REQUIRED_KEYS:
         if key not in schema:
@@ -385,7 +502,8 @@ class DatasetWriter:
     """Writes episodes into a dataset directory with atomic commits; resumes an unfinished one.
 
     Opening a directory: a missing or empty one starts a collection; one whose manifest has the
-    same ``furniture`` and ``config`` resumes it (rows past the last commit are dropped) or, if
+    same ``furniture`` (its name and, for a piece other than the built-ins, its recorded spec) and
+    ``config`` resumes it (rows past the last commit are dropped) or, if
     complete, is left as is (:attr:`complete`); one whose ``config`` differs only by a larger
     target (``num_segments`` or ``num_episodes``) is extended: its committed rows are kept and
     the collection goes on from its next episode (a complete one is checked against its
@@ -398,7 +516,9 @@ class DatasetWriter:
 
     Args:
         path: dataset directory.
-        furniture: furniture name recorded in the manifest.
+        furniture: the piece: a name, recorded as ``"furniture"``, or a
+            :class:`~torchrl_test.envs.furniture.FurnitureSpec`, recorded as its name and its
+            fields (``"furniture_spec"``, :func:`spec_to_dict`; :func:`dataset_furniture` reads it back).
         config: the collection's configuration (JSON-serializable); it identifies the dataset.
         capacity: maximum number of rows the collection may write.
         overwrite: replace an existing dataset.
@@ -419,12 +539,18 @@ class DatasetWriter:
         (1, 26)
     """
 
-    def __init__(self, path: str | Path, *, furniture: str, config: dict, capacity: int, overwrite: bool = False,
-                 defaults: dict | None = None):
+    def __init__(self, path: str | Path, *, furniture: str | FurnitureSpec, config: dict, capacity: int,
+                 overwrite: bool = False, defaults: dict | None = None):
         self.path = Path(path)
         self.config = json.loads(json.dumps(config))  # as it reads back from JSON
         self.defaults = json.loads(json.dumps(defaults or {}))
-        self.furniture = furniture
+        if isinstance(furniture, FurnitureSpec):
+            self.furniture, self.furniture_spec = furniture.name, spec_to_dict(furniture)
+        elif isinstance(furniture, str):
+            self.furniture, self.furniture_spec = furniture, None
+        else:
+            raise TypeError(f"DatasetWriter: furniture must be a name or a FurnitureSpec, got {type(furniture).__name__}")
+        furniture = self.furniture
         self.capacity = int(capacity)
         self.complete = False
         self.rb: TensorDictReplayBuffer | None = None
@@ -436,6 +562,7 @@ class DatasetWriter:
             self.manifest = {
                 "format": FORMAT, "schema_version": SCHEMA_VERSION, "status": "collecting",
                 "furniture": furniture, "furniture_ids": {furniture: furniture_id(furniture)},
+                **({"furniture_spec": self.furniture_spec} if self.furniture_spec is not None else {}),
                 "config": self.config, "seeds": {"seed": self.config.get("seed"),
                                                  "episode_seed": "SeedSequence([seed, episode])"},
                 "counts": _empty_counts(), "schema": None,
@@ -488,17 +615,30 @@ class DatasetWriter:
                 return self._wipe()
             raise
         stored = _with_defaults(manifest["config"], self.defaults)
-        same = manifest["furniture"] == self.furniture and (stored == self.config or _target_grows(stored, self.config))
+        piece = manifest["furniture"] == self.furniture and self._same_spec(manifest)
+        same = piece and (stored == self.config or _target_grows(stored, self.config))
         if same and not overwrite:
+            if self.furniture_spec is not None:
+                manifest.setdefault("furniture_spec", self.furniture_spec)
             return manifest
         if overwrite:
             return self._wipe()
         differ = sorted(k for k in set(stored) | set(self.config) if stored.get(k) != self.config.get(k))
         if manifest["furniture"] != self.furniture:
             differ.insert(0, "furniture")
+        elif not piece:
+            differ.insert(0, "furniture_spec")
         hint = " (a dataset is extended to a larger target, never cut)" if set(differ) <= set(_TARGETS) else ""
         raise FileExistsError(f"{path / MANIFEST} holds a dataset of another configuration (differs in {differ}"
                               f"{hint}); pass overwrite=True to replace it, or choose another directory")
+
+    def _same_spec(self, manifest: dict) -> bool:
+        """Whether the stored piece is this one: a built-in by its name, any other by its recorded
+        spec as well (when both record one; the description aside)."""
+        recorded = manifest.get("furniture_spec")
+        if self.furniture in FURNITURE_IDS or recorded is None or self.furniture_spec is None:
+            return True
+        return _spec_identity(recorded) == _spec_identity(self.furniture_spec)
 
     def _reopen(self) -> None:
         """Turn the stored dataset into an unfinished collection of this larger target.

@@ -35,10 +35,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase, pad
 from torchrl.collectors import BaseCollector
 
+from torchrl_test.data.dataset import resolve_furniture
 from torchrl_test.data.episodes import EpisodeRunner
+from torchrl_test.envs import task as task_module
+from torchrl_test.envs.furniture import FurnitureSpec
 from torchrl_test.envs.task import TaskConfig
 
-__all__ = ["RAY_INSTALL", "EpisodeCollector", "RayEpisodeStream", "ray_available", "require_ray"]
+__all__ = ["RAY_INSTALL", "EpisodeCollector", "RayEpisodeStream", "episode_cap", "ray_available", "require_ray"]
 
 RAY_INSTALL = "pip install 'torchrl_test[ray]'"
 _MASK = ("collector", "mask")
@@ -68,6 +71,21 @@ def require_ray(what: str = "backend='ray'"):
     import ray
 
     return ray
+
+
+def episode_cap(max_steps: int | None, furniture: str | FurnitureSpec) -> int:
+    """The episode cap of a collection: ``max_steps``, else the task's default
+    (``TaskConfig.max_steps``), else (that default being ``None``) the piece's own cap
+    (:func:`torchrl_test.envs.task.step_cap`).
+
+    Examples:
+        >>> episode_cap(40, "square_table")
+        40
+    """
+    cap = max_steps if max_steps is not None else TaskConfig().max_steps
+    if cap is None:
+        cap = task_module.step_cap(resolve_furniture(furniture))
+    return int(cap)
 
 
 def pad_episode(rows: TensorDictBase, length: int) -> TensorDict:
@@ -145,7 +163,7 @@ class EpisodeCollector(BaseCollector):
         if num_threads:
             torch.set_num_threads(int(num_threads))
         self.runner = create_env_fn()
-        self.max_steps = int(self.runner.max_steps)
+        self.max_steps = episode_cap(self.runner.max_steps, self.runner.furniture)
         self.start_episode, self.num_workers = int(start_episode), int(num_workers)
         self.episodes_per_batch = int(episodes_per_batch)
         self.worker_idx = 0 if worker_idx is None else int(worker_idx)
@@ -206,7 +224,9 @@ class RayEpisodeStream:
     (same interface: iterate, then :meth:`close`). Needs ``ray``.
 
     Args:
-        runner_kwargs: :class:`~torchrl_test.data.episodes.EpisodeRunner` keyword arguments.
+        runner_kwargs: :class:`~torchrl_test.data.episodes.EpisodeRunner` keyword arguments (its
+            ``furniture`` best a :class:`~torchrl_test.envs.furniture.FurnitureSpec`: the actors
+            receive it pickled, so they need not have registered the piece).
         start: first episode index.
         num_workers: Ray actors (each reserves ``num_cpus_per_worker`` CPUs).
         max_episodes: an upper bound of the episodes this run may need (sizes ``total_frames``).
@@ -233,7 +253,7 @@ class RayEpisodeStream:
         require_ray("collection with backend='ray'")
         from torchrl.collectors.distributed import RayCollector
 
-        max_steps = runner_kwargs.get("max_steps") or TaskConfig().max_steps
+        max_steps = episode_cap(runner_kwargs.get("max_steps"), runner_kwargs.get("furniture", "square_table"))
         self.next_episode = start
         init = {"address": ray_address, "include_dashboard": False, "log_to_driver": False,
                 **({"num_cpus": math.ceil(num_workers * num_cpus_per_worker)} if ray_address is None else {}),

@@ -1,7 +1,10 @@
 """Gymnasium interface of the one-leg assembly, registered as ``torchrl_test/OneLeg-<Furniture>-v0``.
 
-Registration happens when :mod:`torchrl_test.envs` is imported (or through gymnasium's
-``"module:id"`` form), after which ``gymnasium.make`` builds the task.
+Every registered piece gets an id (:func:`gym_id`: its name in CamelCase, so ``square_table`` is
+``torchrl_test/OneLeg-SquareTable-v0`` and a user's ``my_leg`` ``torchrl_test/OneLeg-MyLeg-v0``):
+the built-ins when :mod:`torchrl_test.envs` is imported (or through gymnasium's ``"module:id"``
+form), any other piece when :func:`~torchrl_test.envs.furniture.register_furniture` registers it
+(through :func:`~torchrl_test.envs.furniture.on_register`). ``gymnasium.make`` then builds the task.
 
 Examples:
     >>> import gymnasium
@@ -19,19 +22,39 @@ Examples:
 from __future__ import annotations
 
 import copy
+import re
+import warnings
+import zlib
 
 import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from torchrl_test.envs.furniture import FurnitureSpec
+from torchrl_test.envs.furniture import FurnitureSpec, on_register
 from torchrl_test.envs.observations import ACTION_DIM, PROPRIO_DIM, VISION_DIM
 from torchrl_test.envs.task import OneLegAssembly, TaskConfig
 from torchrl_test.skills import NUM_SKILLS, skill_index
 
-__all__ = ["FurnitureGymEnv", "register_gymnasium_envs", "GYM_IDS"]
+__all__ = ["FurnitureGymEnv", "register_gymnasium_envs", "gym_id", "GYM_IDS"]
 
-GYM_IDS = {"square_table": "torchrl_test/OneLeg-SquareTable-v0", "stool": "torchrl_test/OneLeg-Stool-v0"}
+#: The Gymnasium id of every registered piece, by name (kept up to date as pieces register).
+GYM_IDS: dict[str, str] = {}
+#: Pieces every process registers when it imports the package: their ids build the env by name
+#: (any other piece's id holds its spec, so a worker process that never registered it can build it).
+_BUILT_IN = ("square_table", "stool")
+_listening = False
+
+
+def gym_id(furniture: str | FurnitureSpec) -> str:
+    """The Gymnasium id of a piece: ``torchrl_test/OneLeg-<Name>-v0``, its name in CamelCase.
+
+    Examples:
+        >>> gym_id("square_table"), gym_id("my_leg")
+        ('torchrl_test/OneLeg-SquareTable-v0', 'torchrl_test/OneLeg-MyLeg-v0')
+    """
+    name = furniture.name if isinstance(furniture, FurnitureSpec) else furniture
+    camel = "".join(part[:1].upper() + part[1:] for part in re.split(r"[\W_]+", name) if part)
+    return f"torchrl_test/OneLeg-{camel or f'Piece{zlib.crc32(name.encode()):08x}'}-v0"
 
 
 class FurnitureGymEnv(gymnasium.Env):
@@ -102,9 +125,28 @@ class FurnitureGymEnv(gymnasium.Env):
         return self.task.cell.render()
 
 
+def _register_piece(spec: FurnitureSpec) -> None:
+    """Register (or, for a piece registered again with ``overwrite=True``, update) ``spec``'s id."""
+    env_id = gym_id(spec)
+    owner = next((name for name, other in GYM_IDS.items() if other == env_id), None)
+    if owner is not None and owner != spec.name:
+        warnings.warn(f"furniture {spec.name!r} gets no Gymnasium id: {env_id} is furniture {owner!r}'s",
+                      stacklevel=3)
+        return
+    furniture = spec.name if spec.name in _BUILT_IN else spec
+    if env_id in gymnasium.registry:
+        if gymnasium.registry[env_id].kwargs.get("furniture") == furniture:
+            GYM_IDS[spec.name] = env_id
+            return
+        del gymnasium.registry[env_id]
+    gymnasium.register(env_id, entry_point=FurnitureGymEnv, kwargs={"furniture": furniture}, max_episode_steps=None)
+    GYM_IDS[spec.name] = env_id
+
+
 def register_gymnasium_envs() -> None:
-    """Register the built-in furniture with Gymnasium (idempotent)."""
-    for furniture, env_id in GYM_IDS.items():
-        if env_id not in gymnasium.registry:
-            gymnasium.register(env_id, entry_point=FurnitureGymEnv, kwargs={"furniture": furniture},
-                               max_episode_steps=None)
+    """Give every registered piece a Gymnasium id (:func:`gym_id`), now and at each later
+    :func:`~torchrl_test.envs.furniture.register_furniture` (idempotent)."""
+    global _listening
+    if not _listening:
+        _listening = True
+        on_register(_register_piece)

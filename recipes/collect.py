@@ -4,7 +4,8 @@ Runs the heuristic skill policies in the furniture cell, writes every step into 
 TensorDictReplayBuffer over LazyMemmapStorage, and prints the dataset's summary. The dataset is
 the ``dataset`` config (``recipes/config/dataset/square_table.yaml``: the one the reproduction and
 ``recipes.train`` read); the collection's own settings are ``recipes/config/collect.yaml``.
-Rerunning after an interrupt resumes the collection.
+Rerunning after an interrupt resumes the collection. ``furniture_module=my_pieces`` imports a
+module first, so a piece it registers can be collected by name (``dataset.furniture=my_leg``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import time
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.utils import log
+from recipes.utils import load_furniture_modules, log
 from torchrl_test.data import collect_dataset
 from torchrl_test.data.dataset import read_manifest
 from torchrl_test.data.summary import format_summary, summarize
@@ -26,6 +27,7 @@ def collect(cfg: DictConfig):
     ``backend=ray`` collects on TorchRL's RayCollector: a local Ray cluster started for the run,
     or the one at ``ray.address`` (see docs/scaling.rst).
     """
+    load_furniture_modules(cfg)
     ray_init = OmegaConf.select(cfg, "ray.init", default=None)
     d = cfg.dataset
     start = time.perf_counter()

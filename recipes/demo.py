@@ -9,7 +9,9 @@
 3. the commands that collect, train and reproduce from scratch.
 
 The states are the first ``--episodes`` of the reproduction's evaluation states, so the table is
-a slice of Table 1's seed-0 and heuristic cells (``docs/results.rst``).
+a slice of Table 1's seed-0 and heuristic cells (``docs/results.rst``). ``--furniture`` picks
+other registered pieces (``--furniture-module my_pieces`` imports a module that registers yours
+first).
 """
 
 from __future__ import annotations
@@ -25,10 +27,12 @@ from recipes.utils import load_config, log, make_heuristic
 from torchrl_test.envs.observations import PROPRIO
 from torchrl_test.envs.rendering import record_episode
 from torchrl_test.evaluation import (
-    FURNITURE,
-    MAX_STEPS,
     RAW_OBSERVATION_KEY,
+    TABLE_FURNITURE,
+    check_furniture,
+    episode_cap,
     evaluate_policy,
+    import_furniture_modules,
     initial_state_list,
     make_eval_env,
     plot_tactile_episode,
@@ -44,11 +48,11 @@ COMMANDS = """From scratch:
   python -m recipes.from_scratch                      # all of it scaled down (about 10 min; a weak policy)"""
 
 
-def compare(policy, cfg: dict, episodes: int, progress: bool) -> dict:
-    """TEST's and the demonstrator's episodes on the first ``episodes`` evaluation states of each furniture."""
+def compare(policy, cfg: dict, episodes: int, progress: bool, furniture=TABLE_FURNITURE) -> dict:
+    """TEST's and the demonstrator's episodes on the first ``episodes`` evaluation states of each of ``furniture``."""
     e = cfg["eval"]
     out = {}
-    for f in FURNITURE:
+    for f in furniture:
         states = initial_state_list(f, episodes, e["state_seed"])
         for name, actor in (("test", policy), ("heuristic", make_heuristic(cfg["dataset"], f))):
             label = f"{name} {f}" if progress else False
@@ -56,10 +60,10 @@ def compare(policy, cfg: dict, episodes: int, progress: bool) -> dict:
     return out
 
 
-def assembled_steps(episodes: dict) -> str:
-    """One line per furniture: how many episodes each assembled and their median steps."""
+def assembled_steps(episodes: dict, furniture=TABLE_FURNITURE) -> str:
+    """One line per piece of ``furniture``: how many episodes each assembled and their median steps."""
     lines = ["Assembled episodes (median steps):"]
-    for f in FURNITURE:
+    for f in furniture:
         parts = []
         for name, label in (("test", "TEST"), ("heuristic", "the demonstrator")):
             steps = sorted(e["steps"] for e in episodes[(name, f)][0] if e["success"])
@@ -67,6 +71,14 @@ def assembled_steps(episodes: dict) -> str:
             parts.append(f"{label} {len(steps)} of {len(episodes[(name, f)][0])} ({median})")
         lines.append(f"  {f.replace('_', ' ')}: " + ", ".join(parts))
     return "\n".join(lines)
+
+
+def cap_of(furniture) -> int:
+    """The episode cap of ``furniture``'s evaluation env (the step count of a failure)."""
+    env = make_eval_env(furniture)
+    cap = episode_cap(env)
+    env.close()
+    return cap
 
 
 def show_episode(policy, furniture: str, state: dict, root: Path, seed: int) -> tuple[Path, Path, int, bool]:
@@ -88,9 +100,18 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--episodes", type=int, default=10, help="initial states per furniture")
     parser.add_argument("--no-video", action="store_true", help="skip the videos and touch plots")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--furniture", nargs="+", default=list(TABLE_FURNITURE), metavar="NAME",
+                        help="registered pieces to compare on (default: the tables', %(default)s)")
+    parser.add_argument("--furniture-module", action="append", default=None, metavar="MODULE",
+                        help="import MODULE first (it registers pieces with torchrl_test.envs.register_furniture)")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    try:
+        import_furniture_modules(args.furniture_module, field="--furniture-module")
+        furniture = [check_furniture(f) for f in args.furniture]
+    except (ImportError, TypeError, ValueError) as e:
+        parser.error(str(e))
     torch.set_num_threads(1)
     start = time.perf_counter()
     cfg = load_config("reproduce", [])
@@ -98,16 +119,17 @@ def main(argv: list[str] | None = None) -> str:
     policy = load_policy("pretrained:test")
     log(f"TEST: the shipped policy (seed {manifest['seed']}, {manifest['train']['num_batches']} batches on "
         f"{manifest['dataset']['counts']['episodes']} demonstration episodes)")
-    episodes = compare(policy, cfg, args.episodes, not args.quiet)
-    references = {f: float(np.mean([e["return"] for e in episodes[("heuristic", f)][0]])) for f in FURNITURE}
-    rows = table1_rows(episodes, references, FURNITURE)
-    table = markdown_table1(rows, FURNITURE)
+    episodes = compare(policy, cfg, args.episodes, not args.quiet, furniture)
+    references = {f: float(np.mean([e["return"] for e in episodes[("heuristic", f)][0]])) for f in furniture}
+    rows = table1_rows(episodes, references, furniture)
+    table = markdown_table1(rows, furniture)
+    caps = sorted({cap_of(f) for f in furniture})
     print(f"\nTEST and its demonstrator on {args.episodes} states per furniture (state seed "
-          f"{cfg['eval']['state_seed']}; failures counted at {MAX_STEPS} steps)\n\n{table}")
-    print(assembled_steps(episodes))
+          f"{cfg['eval']['state_seed']}; failures counted at {' / '.join(map(str, caps))} steps)\n\n{table}")
+    print(assembled_steps(episodes, furniture))
     if not args.no_video:
         root = Path(args.results_dir)
-        for f in FURNITURE:
+        for f in furniture:
             state = initial_state_list(f, 1, cfg["eval"]["state_seed"])[0]
             video, figure, steps, success = show_episode(policy, f, state, root, cfg["eval"]["env_seed"])
             log(f"{f}: TEST {'assembled' if success else 'did not assemble'} in {steps} steps; wrote {video} "

@@ -8,7 +8,10 @@ states), is printed and written to ``out_dir`` as ``table.md`` and ``table.csv``
 metrics go to ``out_dir/eval/``. An entry that is itself a list of checkpoints (the seeds of one
 method: ``'policies=[[a.pt,b.pt,c.pt]]'``) is evaluated as one policy over their
 :class:`~torchrl_test.modules.ActorEnsemble`. Rerunning skips each evaluation already written for the same
-checkpoint file, states, seed and noise. Configuration: ``recipes/config/evaluate.yaml``.
+checkpoint file, states, seed, noise and step cap. ``furniture`` names any registered piece
+(``furniture_module=my_pieces`` imports a module that registers yours first); each episode runs
+up to ``max_steps`` steps (null: the env's own cap, which follows the piece). Configuration:
+``recipes/config/evaluate.yaml``.
 """
 
 from __future__ import annotations
@@ -23,7 +26,13 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.utils import heuristic_config, log, make_heuristic
+from recipes.utils import (
+    check_max_steps,
+    heuristic_config,
+    load_furniture_modules,
+    log,
+    make_heuristic,
+)
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.evaluation import (
     check_furniture,
@@ -52,7 +61,9 @@ def _label(paths: list[Path]) -> str:
 def evaluate(cfg: DictConfig) -> list[dict]:
     """Evaluate ``cfg.policies`` and the heuristic on ``cfg.furniture``; returns the table's rows."""
     torch.set_num_threads(int(cfg.threads))
+    load_furniture_modules(cfg)
     furniture = [check_furniture(f) for f in cfg.furniture]
+    max_steps = check_max_steps(OmegaConf.select(cfg, "max_steps", default=None))
     entries = [[Path(p)] if isinstance(p, str) else [Path(q) for q in p] for p in cfg.policies]
     if not entries:
         raise ValueError("policies is empty: name at least one policy checkpoint, e.g. policies=[outputs/train/policy.pt]")
@@ -79,6 +90,8 @@ def evaluate(cfg: DictConfig) -> list[dict]:
             file = root / "eval" / f"{key}__{f}.json"
             asked = {"initial_states": states, "env_seed": int(cfg.env_seed), "vision_noise_cm": noise_cm,
                      "source": source[key]}
+            if max_steps is not None:  # null: the env's own cap, as files without the entry were evaluated
+                asked["max_steps"] = max_steps
             asked = json.loads(json.dumps(asked))  # as a file holds it
             recorded = json.loads(file.read_text()) if file.exists() else {}
             if {k: v for k, v in recorded.items() if k in asked} == asked:
@@ -87,7 +100,7 @@ def evaluate(cfg: DictConfig) -> list[dict]:
             start = time.perf_counter()
             episodes[(key, f)] = evaluate_policy(policy, f, states, seed=cfg.env_seed,
                                                  vision_noise=noise_cm / 100.0 if noise_cm else None,
-                                                 progress=f"{labels[key]} {f}" if cfg.progress else False)
+                                                 max_steps=max_steps, progress=f"{labels[key]} {f}" if cfg.progress else False)
             eps = episodes[(key, f)]
             log(f"{labels[key]} on the {f.replace('_', ' ')}: {sum(e['success'] for e in eps):.0f} of {len(eps)} "
                 f"assembled, AS {np.mean([e['steps'] for e in eps]):.1f}, in {time.perf_counter() - start:.0f} s")

@@ -15,6 +15,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from recipes.utils import load_furniture_modules
 from torchrl_test.data import DatasetError, read_manifest
 from torchrl_test.data.interchange import (
     MINARI_FORMATS,
@@ -30,6 +31,7 @@ MARKERS = {"minari": "data/metadata.json", "lerobot": "meta/info.json"}
 
 def check(cfg: Mapping) -> None:
     """Refuse a bad configuration, naming the field, before anything is written."""
+    load_furniture_modules(cfg)
     fmt = cfg.get("format")
     if fmt not in FORMATS:
         raise ValueError(f"format={fmt!r}: choose one of {list(FORMATS)}, e.g. format=minari")

@@ -19,21 +19,31 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig
 
-from recipes.utils import as_dict, checkpoint_path, eval_path, git_commit, log
+from recipes.utils import (
+    as_dict,
+    checkpoint_path,
+    eval_path,
+    git_commit,
+    load_furniture_modules,
+    log,
+)
 from torchrl_test import __version__
 from torchrl_test._atomic import write_atomically, write_json_atomically
 from torchrl_test.data.dataset import read_manifest
-from torchrl_test.evaluation import FURNITURE
+from torchrl_test.evaluation import TABLE_FURNITURE
 from torchrl_test.methods import read_checkpoint
 from torchrl_test.methods.pretrained import PRETRAINED_DIR, file_sha256
 
 
 def evaluation_record(root: Path, method: str, seed: int) -> dict:
-    """Per furniture, the reproduction's evaluation of this seed (episodes, state seed, ASR, AS), where it exists."""
+    """Per furniture of the reproduction (its summary's ``furniture``; without a summary, the
+    tables' :data:`~torchrl_test.evaluation.TABLE_FURNITURE`), its evaluation of this seed
+    (episodes, state seed, ASR, AS), where it exists."""
     summary = root / "summary.json"
-    state_seed = json.loads(summary.read_text())["config"]["eval"]["state_seed"] if summary.exists() else None
+    config = json.loads(summary.read_text())["config"] if summary.exists() else {}
+    state_seed = config["eval"]["state_seed"] if config else None
     out = {}
-    for furniture in FURNITURE:
+    for furniture in config.get("furniture", TABLE_FURNITURE):
         path = eval_path(root, method, furniture, seed)
         if path.exists():
             r = json.loads(path.read_text())
@@ -47,6 +57,7 @@ def evaluation_record(root: Path, method: str, seed: int) -> dict:
 def publish(cfg: Mapping, directory: Path = PRETRAINED_DIR) -> Path:
     """Write the shipped policy ``cfg["name"]`` into ``directory``; returns its manifest's path.
     Every input is checked before anything is written."""
+    load_furniture_modules(cfg)
     name, root = str(cfg["name"]), Path(cfg["results_dir"])
     if not name or not name.replace("_", "").isalnum():
         raise ValueError(f"name must be letters, digits and underscores, got {name!r}")

@@ -24,11 +24,13 @@ from omegaconf import DictConfig
 
 from recipes.utils import (
     as_dict,
+    check_max_steps,
     check_results_dir,
     checkpoint_path,
     ensemble_key,
     evaluate_one,
     git_commit,
+    load_furniture_modules,
     log,
     make_dataset,
     row_labels,
@@ -44,11 +46,16 @@ from torchrl_test.methods import RETURN_QUANTILES, check_config, get_method, tra
 
 
 def check(cfg: Mapping) -> None:
-    """Refuse a configuration that cannot make the tables, before any work."""
+    """Refuse a configuration that cannot make the tables, before any work (``furniture_module``
+    is imported first, so the pieces it registers can be named)."""
+    load_furniture_modules(cfg)
     specs = [get_method(m) for m in cfg["methods"]]
     check_config(training_sections(cfg))  # before the dataset is collected and the first method trained
     for f in cfg["furniture"]:
         check_furniture(f)
+    if not cfg["dataset"].get("synthetic") and cfg["dataset"].get("furniture") is not None:
+        check_furniture(cfg["dataset"]["furniture"])
+    check_max_steps(cfg["eval"].get("max_steps"), "eval.max_steps")
     if not any(not s.learned for s in specs):
         raise ValueError("the methods must include 'heuristic': AR is normalized by its return")
     if not cfg["seeds"]:

@@ -17,6 +17,9 @@ folder and the differing fields) unless ``overwrite=true``, which deletes that r
 Data-parallel: ``torchrun --nproc_per_node=N -m recipes.train ...`` (gloo on CPU, NCCL on GPU;
 ``data.batch_size`` is per rank): each rank samples its own shard of windows, gradients are
 averaged over the ranks, rank 0 writes the logs and the checkpoints (see docs/scaling.rst).
+
+``furniture_module=my_pieces`` imports a module first (on every rank), so the pieces it
+registers can be named in ``eval.furniture``.
 """
 
 from __future__ import annotations
@@ -30,9 +33,9 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from recipes.utils import as_dict, log, make_dataset, training_sections
+from recipes.utils import as_dict, load_furniture_modules, log, make_dataset, training_sections
 from torchrl_test._atomic import write_json_atomically
-from torchrl_test.evaluation import rollout_evaluator
+from torchrl_test.evaluation import check_furniture, rollout_evaluator
 from torchrl_test.methods import train_method
 from torchrl_test.modules import resolve_device
 from torchrl_test.trainers import make_logger
@@ -117,6 +120,9 @@ def plan_run(cfg: Mapping) -> str:
 def train(cfg: Mapping) -> Path:
     """Train ``cfg["method"]`` as ``cfg`` says; returns the policy checkpoint's path. Safe to rerun
     (see :func:`plan_run`)."""
+    load_furniture_modules(cfg)
+    if cfg["eval"]["interval"]:
+        check_furniture(cfg["eval"]["furniture"])
     ctx = init_distributed(cfg["distributed"]["backend"], device=cfg["device"])  # a world of one without torchrun
     run_dir = Path(cfg["run_dir"])
     box = [None, None]

@@ -29,6 +29,7 @@ from torchrl_test.envs.rendering import record_episode
 from torchrl_test.evaluation import (
     RAW_OBSERVATION_KEY,
     evaluate_policy,
+    import_furniture_modules,
     make_eval_env,
     return_steps_correlation,
 )
@@ -50,8 +51,9 @@ from torchrl_test.transforms import suffix_sum
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
-__all__ = ["CONFIG_DIR", "as_dict", "check_results_dir", "checkpoint_path", "ensemble_key", "eval_path", "evaluate_one",
-           "git_commit", "load_config", "load_evaluations", "log", "make_dataset", "make_heuristic", "make_policy",
+__all__ = ["CONFIG_DIR", "as_dict", "check_max_steps", "check_results_dir", "checkpoint_path", "ensemble_key",
+           "eval_path", "evaluate_one", "git_commit", "load_config", "load_evaluations", "load_furniture_modules", "log",
+           "make_dataset", "make_heuristic", "make_policy",
            "heuristic_config", "policy_name", "row_labels", "skill_embeddings", "sweep_targets", "target_kwargs", "training_sections",
            "tsne_figure", "videos",
            "write_json", "write_report"]
@@ -69,6 +71,24 @@ def as_dict(cfg) -> dict:
     config = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
     config.pop("hydra", None)
     return config
+
+
+def load_furniture_modules(cfg: Mapping) -> list:
+    """Import the config's ``furniture_module`` (a module name, a list of them, or null) before any
+    furniture name is read, so the pieces those modules register can be named
+    (``python -m recipes.evaluate furniture_module=my_pieces furniture=[my_leg]``); a module that
+    cannot be imported is an error naming ``furniture_module`` and the module."""
+    modules = cfg.get("furniture_module") if isinstance(cfg, Mapping) else None
+    if modules is not None and not isinstance(modules, str):
+        modules = list(OmegaConf.to_container(modules) if OmegaConf.is_config(modules) else modules)
+    return import_furniture_modules(modules, field="furniture_module")
+
+
+def check_max_steps(value, field: str = "max_steps") -> int | None:
+    """``value`` if it is null (the env's own episode cap) or an integer >= 1, else a ``ValueError`` naming ``field``."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ValueError(f"{field} must be null (the env's own episode cap) or an integer >= 1, got {value!r}")
+    return value
 
 
 def training_sections(cfg: Mapping) -> dict:
@@ -278,7 +298,10 @@ def evaluate_one(cfg: Mapping, root: Path, method: str, furniture: str, seed: in
     for the heuristic, this config) already."""
     path = eval_path(root, method, furniture, seed, noise_cm, target)
     learned = get_method(method).learned
+    max_steps = cfg["eval"].get("max_steps")
     asked = {"initial_states": json.loads(json.dumps(states))}
+    if max_steps is not None:  # null: the env's own cap, as files without the entry were evaluated
+        asked["max_steps"] = int(max_steps)
     if not learned:
         asked["heuristic_config"] = json.loads(json.dumps(heuristic_config(cfg["dataset"]), default=float))
     if path.exists():
@@ -292,7 +315,7 @@ def evaluate_one(cfg: Mapping, root: Path, method: str, furniture: str, seed: in
     name = policy_name(seed, sep=" ")
     label = f"{method} {furniture} {name}" + (f" noise {noise_cm}cm" if noise_cm else "") + (f" {target}" if target else "")
     episodes = evaluate_policy(make_policy(cfg, root, method, seed, furniture, target), furniture, states, seed=env_seed,
-                               vision_noise=noise_cm / 100.0 if noise_cm else None,
+                               vision_noise=noise_cm / 100.0 if noise_cm else None, max_steps=max_steps,
                                progress=label if cfg["progress"] else False)
     seconds = time.perf_counter() - start
     ensemble = {"ensemble": True, "seed": list(seed)} if isinstance(seed, tuple) else {"seed": seed}

@@ -4,6 +4,7 @@
 #   python -m recipes.collect num_workers=2
 #   python -m recipes.collect dataset.furniture=stool dataset.path=datasets/stool dataset.num_segments=200
 #   python -m recipes.collect backend=ray num_workers=8 ray.address=auto   # on a Ray cluster
+#   python -m recipes.collect furniture_module=my_pieces dataset.furniture=my_leg dataset.path=datasets/my_leg
 # Rerunning the same command after an interrupt (even kill -9) resumes the collection; a finished
 # dataset is reopened, or extended when only num_segments (num_episodes) grew; another configuration
 # in an existing directory needs overwrite=true.
@@ -11,6 +12,8 @@ defaults:
   - dataset: square_table
   - _self_
 
+furniture_module: null       # a module (or list) imported first: the pieces it registers (register_furniture) can be
+                             #   collected by name, e.g. furniture_module=my_pieces dataset.furniture=my_leg
 num_workers: 1               # worker processes (episodes are seeded by index: any count gives the same data)
 backend: local               # local (worker processes) | ray (TorchRL RayCollector actors; pip install 'torchrl_test[ray]')
 ray:

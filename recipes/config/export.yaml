@@ -11,6 +11,7 @@ defaults:
 format: null                 # minari | lerobot
 out: null                    # the exported dataset's directory
 overwrite: false
+furniture_module: null       # a module (or list) imported first (the pieces it registers; an export reads none)
 minari:
   dataset_id: null           # null: out's directory name, which must then read <name>-v<version>
   data_format: hdf5          # hdf5 | arrow | parquet (Minari's storage formats)

@@ -13,6 +13,7 @@ seed: 0                       # the first training seed of the reproduction
 results_dir: results/reproduce
 max_megabytes: 10             # a checkpoint larger than this is refused (it ships in the wheel)
 overwrite: false              # replace a shipped policy of that name whose bytes differ
+furniture_module: null        # a module (or list) imported first (the pieces it registers)
 
 hydra:
   run:

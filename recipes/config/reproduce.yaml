@@ -15,6 +15,7 @@ defaults:
 results_dir: results/reproduce
 report_only: false
 num_workers: 1                    # collection workers when the dataset is missing
+furniture_module: null            # a module (or list) imported first: the pieces it registers can be named in furniture
 methods: [bc_gsa, lstm_gmm, filtered_bc, test_wo_stm, test_wo_tepo, test_wo_relabel, test, heuristic]
 furniture: [square_table, stool]  # the stool is never in the training data (zero-shot)
 seeds: [0, 1, 2]                  # training seeds (the heuristic: policy seeds)
@@ -24,6 +25,7 @@ eval:
   episodes: 50                    # fixed initial states per furniture, shared by every method and seed
   state_seed: 1234
   env_seed: 0
+  max_steps: null                 # episode cap (null: the env's own, which follows the piece)
 return_sweep:                     # R_0 at other quantiles of each skill's segment returns than Table 1's
   method: test                    #   (policy.target_quantile), and the return input held at Table 1's R_0
   furniture: square_table

@@ -14,6 +14,7 @@ defaults:
 
 method: test                 # one of torchrl_test.methods.METHODS (learned)
 seed: 0
+furniture_module: null       # a module (or list) imported first: the pieces it registers can be named in eval.furniture
 device: auto                 # auto | cpu | cuda
 run_dir: outputs/train       # policy.pt, checkpoint.pt and logs go here
 progress: true

@@ -1,7 +1,9 @@
 """Evaluation of TEST and its baselines in the cell: rollouts, metrics, harness, reports.
 
 - :mod:`~torchrl_test.evaluation.harness`: the evaluation env (:func:`make_eval_env`), fixed
-  seeded initial states and evaluation runs;
+  seeded initial states and evaluation runs on any registered piece (or spec), the furniture
+  checks (:func:`check_furniture`, :func:`import_furniture_modules`) and the tables' pieces
+  (:data:`TABLE_FURNITURE`);
 - :mod:`~torchrl_test.evaluation.metrics`: ASR, AS, AR, steps per skill, 95% CIs over
   episodes and over training seeds, the return/steps correlation;
 - :mod:`~torchrl_test.evaluation.report`: Table 1 / Table 2 and the return-to-go
@@ -14,11 +16,14 @@ The policies come from :func:`torchrl_test.methods.load_policy` (a learned metho
 """
 
 from torchrl_test.evaluation.harness import (
-    FURNITURE,
     RAW_OBSERVATION_KEY,
+    TABLE_FURNITURE,
     check_furniture,
+    episode_cap,
     evaluate_policy,
     evaluate_skill,
+    furniture_name,
+    import_furniture_modules,
     initial_state_list,
     make_eval_env,
     rollout_evaluator,
@@ -37,15 +42,18 @@ from torchrl_test.evaluation.metrics import (
 )
 
 __all__ = [
-    "FURNITURE",
     "MAX_STEPS",
     "RAW_OBSERVATION_KEY",
+    "TABLE_FURNITURE",
     "aggregate",
     "aggregate_seeds",
     "check_furniture",
+    "episode_cap",
     "episode_metrics",
     "evaluate_policy",
     "evaluate_skill",
+    "furniture_name",
+    "import_furniture_modules",
     "initial_state_list",
     "make_eval_env",
     "mean_ci",

@@ -52,6 +52,8 @@ TSNE_CAPTIONS = {
               "current step's skill label as input, so grouping by skill is partly by construction."),
 }
 _FURNITURE_MARKERS = {"square_table": ("o", "x"), "stool": ("^", "+")}
+#: Markers of the other pieces (the demonstrator's, TEST's), in turn.
+_OTHER_MARKERS = (("s", "1"), ("D", "2"), ("v", "3"), ("P", "4"), ("*", "|"))
 
 
 def _pyplot():
@@ -85,17 +87,20 @@ def skill_steps(episodes: Mapping[tuple[str, str], Sequence[Mapping]], method: s
 
 
 def barplot_skill_steps(episodes: Mapping[tuple[str, str], Sequence[Mapping]], path: str | Path,
-                        furniture: Sequence[str] = ("square_table", "stool"),
+                        furniture: Sequence[str] | None = None,
                         methods: Sequence[str] = ("test", "heuristic")) -> Path:
     """Bar plot of the mean steps per skill of ``methods``, skill by skill, one panel per furniture.
 
     ``episodes[(method, furniture)]`` holds per-episode metric dicts (the ``"episodes"`` of the
-    evaluation files, as :func:`~torchrl_test.evaluation.report.table1_rows` reads them). Each
+    evaluation files, as :func:`~torchrl_test.evaluation.report.table1_rows` reads them);
+    ``furniture`` names the panels' pieces (default: every piece of ``episodes``, in order). Each
     bar is the mean over the episodes, its error bar the 95% confidence interval (Student t,
     :func:`~torchrl_test.evaluation.metrics.mean_ci`); a method without episodes on a furniture
     is left out of its panel.
     """
-    if isinstance(furniture, str):
+    if furniture is None:
+        furniture = list(dict.fromkeys(f for _, f in episodes))
+    elif isinstance(furniture, str):
         furniture = [furniture]
     panels = [(f, [m for m in methods if episodes.get((m, f))]) for f in furniture]
     if not any(present for _, present in panels):
@@ -136,9 +141,11 @@ def plot_token_tsne(points: np.ndarray, skills: np.ndarray, furniture: Sequence[
     furniture = np.asarray(furniture)
     source = np.asarray(source) if source is not None else np.full(len(points), "")
     fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    others = [str(f) for f in np.unique(furniture) if str(f) not in _FURNITURE_MARKERS]
     for own in (False, True):
         for f in np.unique(furniture):
-            heuristic_marker, own_marker = _FURNITURE_MARKERS.get(str(f), ("s", "1"))
+            heuristic_marker, own_marker = _FURNITURE_MARKERS.get(
+                str(f)) or _OTHER_MARKERS[others.index(str(f)) % len(_OTHER_MARKERS)]
             for z, name in enumerate(SKILL_NAMES):
                 sel = (skills == z) & (furniture == f) & ((source == "test") == own)
                 if not sel.any():

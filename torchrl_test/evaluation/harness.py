@@ -12,6 +12,7 @@ Examples:
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -22,40 +23,112 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Compose, RenameTransform, RewardSum, Transform
 from torchrl.envs.utils import step_mdp
 
+from torchrl_test.data.dataset import resolve_furniture
 from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
-from torchrl_test.envs.furniture import get_furniture
-from torchrl_test.evaluation.metrics import MAX_STEPS, episode_metrics, tracked_tip_error
+from torchrl_test.envs import task as task_module
+from torchrl_test.envs.furniture import FurnitureSpec
+from torchrl_test.evaluation.metrics import episode_metrics, tracked_tip_error
 from torchrl_test.skills import Skill
 
-__all__ = ["FURNITURE", "RAW_OBSERVATION_KEY", "check_furniture", "evaluate_policy", "evaluate_skill",
-           "initial_state_list", "make_eval_env", "rollout_evaluator"]
+__all__ = ["RAW_OBSERVATION_KEY", "TABLE_FURNITURE", "check_furniture", "episode_cap", "evaluate_policy",
+           "evaluate_skill", "furniture_name", "import_furniture_modules", "initial_state_list", "make_eval_env",
+           "rollout_evaluator"]
 
-#: Furniture of the tables: in distribution (the training data's) and zero-shot.
-FURNITURE = ("square_table", "stool")
+#: The pieces the paper's tables report (their columns): the training data's, in distribution,
+#: and the zero-shot one. Any registered piece can be evaluated; these are the tables' defaults.
+TABLE_FURNITURE = ("square_table", "stool")
 #: Where an env with a policy's transforms keeps the cell's own observations.
 RAW_OBSERVATION_KEY = "raw_observation"
 
 
-def check_furniture(name: str) -> str:
-    """``name`` if the cell knows that furniture, else a ``ValueError`` listing the known ones."""
-    try:
-        get_furniture(name)
-    except (KeyError, ValueError) as err:
-        raise ValueError(f"unknown furniture {name!r}; the tables use {list(FURNITURE)} ({err})") from None
-    return name
+def check_furniture(furniture: str | FurnitureSpec) -> str | FurnitureSpec:
+    """``furniture`` (a name or a :class:`~torchrl_test.envs.furniture.FurnitureSpec`) as given if
+    the registry knows it, else a ``ValueError`` listing the registered pieces and how to register
+    one (:func:`~torchrl_test.data.dataset.resolve_furniture`).
+
+    Examples:
+        >>> check_furniture("stool")
+        'stool'
+    """
+    resolve_furniture(furniture)
+    return furniture
 
 
-def make_eval_env(furniture: str = "square_table", *, transform: Transform | None = None,
+def furniture_name(furniture: str | FurnitureSpec) -> str:
+    """The name of a piece given by name or by spec (what files and labels call it).
+
+    Examples:
+        >>> from torchrl_test.envs.furniture import get_furniture
+        >>> furniture_name(get_furniture("stool")), furniture_name("square_table")
+        ('stool', 'square_table')
+    """
+    return furniture.name if isinstance(furniture, FurnitureSpec) else furniture
+
+
+def import_furniture_modules(modules: str | Sequence[str] | None, *, field: str = "furniture_module") -> list:
+    """Import each of ``modules`` (importable names; ``None`` or empty: none) so the pieces they
+    register (:func:`~torchrl_test.envs.furniture.register_furniture`) become nameable; returns
+    the modules. A module that cannot be found raises a ``ValueError`` naming ``field`` and the
+    module; one that fails while importing, an ``ImportError`` that says so.
+
+    Examples:
+        >>> import_furniture_modules(None)
+        []
+        >>> try:
+        ...     import_furniture_modules("no_such_pieces")
+        ... except ValueError as e:
+        ...     print(str(e).split(":")[0])
+        furniture_module='no_such_pieces'
+    """
+    if modules is None or modules == "":
+        return []
+    names = [modules] if isinstance(modules, str) else list(modules)
+    imported = []
+    for name in names:
+        if not isinstance(name, str) or not name:
+            raise TypeError(f"{field} must name importable modules, got {name!r} ({type(name).__name__})")
+        try:
+            imported.append(importlib.import_module(name))
+        except ModuleNotFoundError as err:
+            if err.name is not None and (name == err.name or name.startswith(err.name + ".")):
+                raise ValueError(f"{field}={name!r}: no module {err.name!r} can be imported (it must lie on the "
+                                 "Python path: the working directory or PYTHONPATH); name a module that registers "
+                                 "its pieces with torchrl_test.envs.register_furniture") from None
+            raise ImportError(f"{field}={name!r}: importing it failed: {err}") from err
+        except Exception as err:
+            raise ImportError(f"{field}={name!r}: importing it failed: {type(err).__name__}: {err}") from err
+    return imported
+
+
+def episode_cap(env) -> int:
+    """The episode cap (policy steps) of a :class:`~torchrl_test.envs.FurnitureEnv`, transformed or
+    not: its task config's ``max_steps``, or the piece's own cap when that is ``None``.
+
+    Examples:
+        >>> episode_cap(make_eval_env("square_table", max_steps=7))
+        7
+    """
+    base = getattr(env, "base_env", env)
+    task = base.task
+    cap = task.config.max_steps
+    if cap is None:
+        cap = task_module.step_cap(task.spec)
+    return int(cap)
+
+
+def make_eval_env(furniture: str | FurnitureSpec = "square_table", *, transform: Transform | None = None,
                   reward_sum_key: NestedKey = "episode_reward", **kwargs) -> TransformedEnv:
     """A :class:`~torchrl_test.envs.FurnitureEnv` with a :class:`~torchrl.envs.transforms.RewardSum`
-    and, when given, a policy's ``transform`` (a copy: its ``env_transform``).
+    and, when given, a policy's ``transform`` (a copy: its ``env_transform``); ``furniture`` is a
+    registered name or a spec.
 
     The running episode reward lets a policy read ``r_i`` without the privileged state. With a
     ``transform``, the cell's own observations are kept under :data:`RAW_OBSERVATION_KEY` for
     the metrics and for controllers that read them (the heuristic). Keyword arguments go to
     :class:`~torchrl_test.envs.FurnitureEnv` (``initial_states``, ``vision_noise``, ``seed``, ...).
     """
+    check_furniture(furniture)
     base = FurnitureEnv(furniture, **kwargs)
     parts: list[Transform] = [RewardSum(in_keys=["reward"], out_keys=[reward_sum_key])]
     if transform is not None:
@@ -66,7 +139,7 @@ def make_eval_env(furniture: str = "square_table", *, transform: Transform | Non
     return TransformedEnv(base, Compose(*parts))
 
 
-def initial_state_list(furniture: str, num_episodes: int, seed: int = 0) -> list[dict]:
+def initial_state_list(furniture: str | FurnitureSpec, num_episodes: int, seed: int = 0) -> list[dict]:
     """``num_episodes`` initial states of ``furniture`` drawn from ``numpy.random.default_rng(seed)``."""
     check_furniture(furniture)
     if num_episodes < 1:
@@ -78,12 +151,15 @@ def initial_state_list(furniture: str, num_episodes: int, seed: int = 0) -> list
     return states
 
 
-def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states: Sequence[dict], *, seed: int = 0,
-                    vision_noise: float | None = None, max_steps: int = MAX_STEPS, progress: bool | str = True,
-                    on_episode: Callable[[int, object], None] | None = None, keep_keys: Sequence = ()) -> list[dict]:
+def evaluate_policy(policy: TensorDictModuleBase, furniture: str | FurnitureSpec, initial_states: Sequence[dict], *,
+                    seed: int = 0, vision_noise: float | None = None, max_steps: int | None = None,
+                    progress: bool | str = True, on_episode: Callable[[int, object], None] | None = None,
+                    keep_keys: Sequence = ()) -> list[dict]:
     """Roll ``policy`` out from each of ``initial_states`` and return per-episode metrics.
 
-    The env (sensor noise seeded ``seed``) replays the states in order; a policy with ``reseed``
+    ``furniture`` is a registered name or a spec. Each episode runs up to ``max_steps`` policy
+    steps (``None``: the env's own cap, :func:`episode_cap`), the number a failure's ``steps``
+    counts. The env (sensor noise seeded ``seed``) replays the states in order; a policy with ``reseed``
     (the heuristic) is reseeded ``seed + episode`` before each episode. ``on_episode(i, rollout)``
     sees every rollout; ``keep_keys`` entries of each rollout are stored under ``"rollout"``. The
     env applies the policy's ``env_transform`` when it has one (the cell's own observations are
@@ -95,12 +171,13 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
     transform = getattr(policy, "env_transform", None)
     env = make_eval_env(furniture, transform=transform, initial_states=list(initial_states),
                         vision_noise=vision_noise, seed=seed, max_steps=max_steps)
+    max_steps = episode_cap(env)
     episodes = []
     iterator = range(len(initial_states))
     if progress:
         from tqdm.auto import tqdm
 
-        desc = progress if isinstance(progress, str) else f"eval {furniture}"
+        desc = progress if isinstance(progress, str) else f"eval {furniture_name(furniture)}"
         iterator = tqdm(iterator, desc=desc, leave=False, mininterval=2.0)
     success = 0
     for i in iterator:
@@ -127,7 +204,8 @@ def evaluate_policy(policy: TensorDictModuleBase, furniture: str, initial_states
     return episodes
 
 
-def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, initial_states: Sequence[dict], *,
+def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str | FurnitureSpec,
+                   initial_states: Sequence[dict], *,
                    expert: TensorDictModuleBase | None = None, budget: int = 100, seed: int = 0,
                    vision_noise: float | None = None) -> list[dict]:
     """One skill in isolation: ``expert`` drives each episode to the start of ``skill``, then ``policy``.
@@ -135,7 +213,8 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
     The expert (default: the heuristic, with privileged state) acts until it announces ``skill``;
     from that step ``policy`` acts, announcing ``skill``, until the env reports the skill's
     termination ``beta_z`` (``skill_done``), ``budget`` policy steps (default 100: a skill segment of
-    the demonstrator at half its nominal pace), or the episode's end. The
+    the demonstrator at half its nominal pace), or the episode's end (the env's cap,
+    :func:`episode_cap`). The
     policy is called on every step, so a context-window policy has the expert's observations in
     its window; a :class:`~torchrl_test.modules.HierarchicalPolicy` also gets the expert's
     executed actions and skills (``record_executed``) and is set to ``skill`` at the handoff.
@@ -160,6 +239,7 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
     expert = expert if expert is not None else HeuristicPolicy(furniture, observation_key=raw)
     env = make_eval_env(furniture, transform=transform, initial_states=list(initial_states),
                         vision_noise=vision_noise, seed=seed)
+    cap = episode_cap(env)
     into_policy_space = [t for t in env.transform if hasattr(t, "action_from_env")]
     results = []
     for i in range(len(initial_states)):
@@ -171,7 +251,7 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
         td = env.reset()
         handed, completed, steps, safety = False, False, 0, 0
         with torch.no_grad():
-            for _ in range(MAX_STEPS):
+            for _ in range(cap):
                 theirs = None if handed else expert(td.clone())
                 if not handed and int(theirs.get("skill")) == skill:
                     handed = True
@@ -206,8 +286,9 @@ def evaluate_skill(policy: TensorDictModuleBase, skill: int, furniture: str, ini
     return results
 
 
-def rollout_evaluator(policy: TensorDictModuleBase, furniture: str = "square_table", *, num_episodes: int = 5,
-                      state_seed: int = 1234, seed: int = 0, prefix: str = "") -> Callable[[], dict]:
+def rollout_evaluator(policy: TensorDictModuleBase, furniture: str | FurnitureSpec = "square_table", *,
+                      num_episodes: int = 5, state_seed: int = 1234, seed: int = 0,
+                      prefix: str = "") -> Callable[[], dict]:
     """A zero-argument callable for :class:`~torchrl_test.trainers.EvaluationHook`: rollout metrics.
 
     Each call rolls ``policy`` (e.g. a :class:`~torchrl_test.modules.HierarchicalPolicy` over the

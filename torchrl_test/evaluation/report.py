@@ -68,16 +68,18 @@ def _interval(row: Mapping, name: str, fmt: str, suffix: str = "") -> str:
 
 
 def table1_rows(episodes: Mapping[tuple[str, str], Mapping[object, Sequence[Mapping]]], references: Mapping[str, float],
-                furniture: Sequence[str] = ("square_table", "stool"), labels: Mapping[str, str] | None = None) -> list[dict]:
+                furniture: Sequence[str] | None = None, labels: Mapping[str, str] | None = None) -> list[dict]:
     """One row per method (paper order) with AR, ASR, AS per furniture, each with both intervals.
 
     ``episodes[(method, furniture)]`` maps each training seed to its per-episode metrics (a plain
     list counts as one seed); ``references[furniture]`` is the heuristic's mean return on the same
-    initial states; ``labels`` (default: the labels of :data:`~torchrl_test.methods.METHODS`) names
+    initial states; ``furniture`` names the columns' pieces, in order (default: those of
+    ``references``); ``labels`` (default: the labels of :data:`~torchrl_test.methods.METHODS`) names
     the rows' keys, in the rows' order. A row holds, per furniture ``f``, ``episodes_f``,
     ``seeds_f``, ``<metric>_f``, ``<metric>_ci_f``, ``<metric>_seed_ci_f`` and ``steps_<skill>_f``.
     """
     labels = {name: spec.label for name, spec in METHODS.items()} if labels is None else labels
+    furniture = list(references) if furniture is None else [furniture] if isinstance(furniture, str) else furniture
     rows = []
     for method, label in labels.items():
         if not any((method, f) in episodes for f in furniture):
@@ -96,9 +98,21 @@ def table1_rows(episodes: Mapping[tuple[str, str], Mapping[object, Sequence[Mapp
     return rows
 
 
-def markdown_table1(rows: Sequence[Mapping], furniture: Sequence[str] = ("square_table", "stool")) -> str:
-    """Table 1 ("generalization") as Markdown: ``Square Table / Stool`` in every cell, and the
-    number of training seeds of each."""
+def _row_furniture(rows: Sequence[Mapping]) -> list[str]:
+    """The pieces of :func:`table1_rows` rows, in the order their columns first appear."""
+    seen: dict[str, None] = {}
+    for row in rows:
+        for key in row:
+            if key.startswith("episodes_"):
+                seen.setdefault(key[len("episodes_"):])
+    return list(seen)
+
+
+def markdown_table1(rows: Sequence[Mapping], furniture: Sequence[str] | None = None) -> str:
+    """Table 1 ("generalization") as Markdown: one value per piece of ``furniture`` in every cell
+    (``Square Table / Stool`` for the paper's; default: the rows' pieces, in order), and the number
+    of training seeds of each."""
+    furniture = _row_furniture(rows) if furniture is None else [furniture] if isinstance(furniture, str) else furniture
     title = " / ".join(f.replace("_", " ").title() for f in furniture)
     lines = [f"| Method ({title}) | AR (↑) | ASR (↑) | AS (↓) | Seeds |", "|---|---|---|---|---|"]
     for row in rows:

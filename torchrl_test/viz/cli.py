@@ -6,7 +6,8 @@ the episode by its ``"episode"`` entry), a policy checkpoint
 package) or ``heuristic`` (the demonstrator). A policy is rolled out on ``--furniture``'s
 initial state ``--episode`` of the seeded list that ``recipes.evaluate`` uses (:func:`~torchrl_test.evaluation.initial_state_list` with
 ``--state-seed``), seeded as the evaluation seeds that episode; ``--render`` adds the camera's
-frames. The recording goes to ``--out`` (default ``outputs/viz/<source>_episode<K>.rrd``) and an
+frames. ``--furniture`` is any registered piece: ``--furniture-module`` imports a module that
+registers yours first (a dataset of such a piece records its spec and needs no module). The recording goes to ``--out`` (default ``outputs/viz/<source>_episode<K>.rrd``) and an
 existing file is kept unless ``--overwrite``. Every argument is checked before anything is
 rolled out or written; a bad one exits with status 2 and a message naming it.
 
@@ -33,8 +34,9 @@ from pathlib import Path
 from torchrl_test.data.dataset import DatasetError, read_manifest
 from torchrl_test.data.heuristics import HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
+from torchrl_test.envs.furniture import furniture_names
 from torchrl_test.envs.rendering import render_frame
-from torchrl_test.evaluation import FURNITURE, MAX_STEPS, check_furniture, initial_state_list
+from torchrl_test.evaluation import check_furniture, import_furniture_modules, initial_state_list
 from torchrl_test.methods import load_policy, read_checkpoint
 from torchrl_test.methods.pretrained import PRETRAINED_PREFIX
 from torchrl_test.viz.recording import write_recording
@@ -48,8 +50,8 @@ HEURISTIC = "heuristic"
 _POLICY_OPTIONS = {"furniture": "--furniture", "state_seed": "--state-seed", "seed": "--seed",
                    "vision_noise_cm": "--vision-noise-cm", "max_steps": "--max-steps", "render": "--render",
                    "width": "--width", "height": "--height"}
-_POLICY_DEFAULTS = {"furniture": FURNITURE[0], "state_seed": 1234, "seed": 0, "vision_noise_cm": 0.0,
-                    "max_steps": MAX_STEPS, "render": False, "width": 320, "height": 240}
+_POLICY_DEFAULTS = {"furniture": "square_table", "state_seed": 1234, "seed": 0, "vision_noise_cm": 0.0,
+                    "max_steps": None, "render": False, "width": 320, "height": 240}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,14 +67,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--verify", action="store_true", help="dataset: recompute its checksums first (reads it all)")
+    parser.add_argument("--furniture-module", action="append", default=None, metavar="MODULE",
+                        help="import MODULE first (it registers pieces with torchrl_test.envs.register_furniture); "
+                             "repeat for several")
     policy = parser.add_argument_group("policy rollouts (a checkpoint or the heuristic)")
-    policy.add_argument("--furniture", default=None, help=f"furniture to assemble (default {FURNITURE[0]}; "
-                                                          f"the tables use {', '.join(FURNITURE)})")
+    policy.add_argument("--furniture", default=None,
+                        help=f"registered furniture to assemble (default {_POLICY_DEFAULTS['furniture']}; "
+                             f"registered now: {', '.join(furniture_names())}; --furniture-module adds yours)")
     policy.add_argument("--state-seed", type=int, default=None,
                         help="seed of the initial-state list (default 1234, recipes.evaluate's)")
     policy.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default 0, recipes.evaluate's)")
     policy.add_argument("--vision-noise-cm", type=float, default=None, help="pose-estimate noise, cm (default 0)")
-    policy.add_argument("--max-steps", type=int, default=None, help=f"step budget (default {MAX_STEPS})")
+    policy.add_argument("--max-steps", type=int, default=None, help="step budget (default: the env's episode cap)")
     policy.add_argument("--render", action="store_true", default=None,
                         help="log the camera's frames (needs MUJOCO_GL=egl or osmesa)")
     policy.add_argument("--width", type=int, default=None, help="frame width in pixels (default 320)")
@@ -125,7 +131,7 @@ def _check_options(parser: argparse.ArgumentParser, args: argparse.Namespace, ki
     except ValueError as e:
         parser.error(f"argument --furniture: {e}")
     for name in ("max_steps", "width", "height"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"argument {_POLICY_OPTIONS[name]}: must be >= 1, got {getattr(args, name)}")
     if args.vision_noise_cm < 0:
         parser.error(f"argument --vision-noise-cm: must be >= 0, got {args.vision_noise_cm}")
@@ -161,6 +167,10 @@ def main(argv: list[str] | None = None) -> Path:
     """Command line: write the recording of one episode and print where it went; returns its path."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        import_furniture_modules(args.furniture_module, field="--furniture-module")
+    except (ImportError, TypeError, ValueError) as e:
+        parser.error(f"argument {e}")
     kind = _source_kind(parser, args.source)
     _check_options(parser, args, kind)
     out = _output(parser, args, kind)

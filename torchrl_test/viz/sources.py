@@ -27,15 +27,16 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_test.data.dataset import load_dataset, read_manifest
+from torchrl_test.data.dataset import dataset_furniture, load_dataset, read_manifest
 from torchrl_test.data.episodes import segment_ids
-from torchrl_test.envs.furniture import get_furniture
+from torchrl_test.envs.furniture import FurnitureSpec, furniture_names, get_furniture
 from torchrl_test.envs.rendering import render_frame
 from torchrl_test.evaluation import (
-    MAX_STEPS,
     RAW_OBSERVATION_KEY,
     check_furniture,
+    episode_cap,
     episode_metrics,
+    furniture_name,
     make_eval_env,
 )
 
@@ -45,11 +46,11 @@ __all__ = ["RecordedEpisode", "dataset_episode", "policy_episode", "rollout_epis
 @dataclass
 class RecordedEpisode:
     """One episode to record: ``episode`` (``[T]``, the dataset's keys), the ``furniture`` whose
-    parts are drawn (``None``: an unregistered one), the simulated clock (``T + 1`` values) and the
+    parts are drawn (a name or a spec; ``None``: unknown), the simulated clock (``T + 1`` values) and the
     camera's frames (``T + 1``, RGB ``[H, W, 3]``) when known, and the episode's metrics."""
 
     episode: TensorDictBase
-    furniture: str | None
+    furniture: str | FurnitureSpec | None
     sim_time: list[float] | None = None
     frames: list[np.ndarray] | None = None
     metrics: dict = field(default_factory=dict)
@@ -63,12 +64,15 @@ def _episode_ids_text(ids: torch.Tensor) -> str:
     return f"the {ids.numel()} episodes {shown}{', ...' if ids.numel() > 10 else ''}"
 
 
-def _registered(name: str) -> str | None:
+def _dataset_piece(manifest: dict) -> str | FurnitureSpec | None:
+    """The piece a dataset holds: a registered one by name, another by the spec its manifest
+    records, ``None`` when neither is known."""
     try:
-        get_furniture(name)
-    except (KeyError, ValueError):
+        spec = dataset_furniture(manifest)
+    except (KeyError, TypeError, ValueError):
         return None
-    return name
+    registered = spec.name in furniture_names() and get_furniture(spec.name) == spec
+    return spec.name if registered else spec
 
 
 def dataset_episode(path: str | Path, episode: int = 0, *, verify: bool = False) -> RecordedEpisode:
@@ -101,7 +105,7 @@ def dataset_episode(path: str | Path, episode: int = 0, *, verify: bool = False)
         raise IndexError(f"episode {episode} is not in the dataset: it holds {_episode_ids_text(ids)}")
     td = data[rows].exclude("index")
     td = td[torch.argsort(td.get("timestep"))].clone()
-    return RecordedEpisode(td, _registered(manifest["furniture"]), metrics=episode_metrics(td, max_steps=td.shape[0]))
+    return RecordedEpisode(td, _dataset_piece(manifest), metrics=episode_metrics(td, max_steps=td.shape[0]))
 
 
 def rollout_episode(rollout: TensorDictBase, env_transform=None) -> TensorDictBase:
@@ -122,11 +126,12 @@ def rollout_episode(rollout: TensorDictBase, env_transform=None) -> TensorDictBa
     return out
 
 
-def policy_episode(policy: TensorDictModuleBase, furniture: str, initial_states: Sequence[dict], episode: int = 0, *,
-                   seed: int = 0, vision_noise: float | None = None, max_steps: int = MAX_STEPS,
-                   render: bool = False, width: int = 320, height: int = 240,
+def policy_episode(policy: TensorDictModuleBase, furniture: str | FurnitureSpec, initial_states: Sequence[dict],
+                   episode: int = 0, *, seed: int = 0, vision_noise: float | None = None,
+                   max_steps: int | None = None, render: bool = False, width: int = 320, height: int = 240,
                    progress: bool | str = True) -> RecordedEpisode:
-    """Roll ``policy`` out from ``initial_states[episode]`` of ``furniture`` and return the episode.
+    """Roll ``policy`` out from ``initial_states[episode]`` of ``furniture`` (a registered name or a
+    spec) for up to ``max_steps`` steps (``None``: the env's own cap) and return the episode.
 
     The env and the policy are seeded as :func:`~torchrl_test.evaluation.evaluate_policy` seeds
     the episode of that index (sensor noise ``seed``; a policy with ``reseed``, the heuristic,
@@ -138,11 +143,12 @@ def policy_episode(policy: TensorDictModuleBase, furniture: str, initial_states:
     check_furniture(furniture)
     if not 0 <= episode < len(initial_states):
         raise IndexError(f"episode {episode} is out of range: {len(initial_states)} initial states")
-    if max_steps < 1:
+    if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     transform = getattr(policy, "env_transform", None)
     env = make_eval_env(furniture, transform=transform, initial_states=[initial_states[episode]],
                         vision_noise=vision_noise, seed=seed, max_steps=max_steps)
+    max_steps = episode_cap(env)
     if hasattr(policy, "reseed"):
         policy.reseed(seed + episode)
     if hasattr(policy, "reset"):
@@ -152,7 +158,7 @@ def policy_episode(policy: TensorDictModuleBase, furniture: str, initial_states:
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=max_steps, desc=progress if isinstance(progress, str) else f"rollout {furniture}",
+        bar = tqdm(total=max_steps, desc=progress if isinstance(progress, str) else f"rollout {furniture_name(furniture)}",
                    unit="step", leave=False)
 
     def observe(env, td=None) -> None:

@@ -16,7 +16,12 @@ What makes it conservative, as a careful real-robot script is:
   returns;
 - a hover above the leg and above the hole before every descent, and a descent along the hole
   axis in short strokes;
-- a full release, back-rotation and regrasp for every half turn of the thread.
+- a full release, back-rotation and regrasp for every half turn of the thread, the regrasp
+  coming down to the leg's grasp point, so threads of many turns are regrasped at one height
+  (``regrasp_at_grasp_point=False``: down to where the tool released, the demonstrator of the
+  reproduction's v26 dataset; its grasp creeps about a millimetre up the bar per regrasp, and a
+  kicked come-down moves it by millimetres, until the pads are past the bar's end and the adjust
+  repeats to the episode's end).
 
 What makes it imperfect (and the data diverse): Gaussian noise on the first target of every
 waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, as FurnitureBench's
@@ -54,7 +59,8 @@ scaled by ``perturb_in_hole_scale``: a millimetre-sized kick can jam the leg). T
 is what the data records as ``"action"`` unless ``perturb_label="planned"``: then it records the
 planned one, DART's label, and the kicked one as ``"executed_action"``.
 It fails the way such a script does: by running out of the episode's step budget
-(``TaskConfig.max_steps``) after retries, or by a slip or a drop that the safety monitor reports.
+(``TaskConfig.max_steps``, the piece's :func:`~torchrl_test.envs.task.step_cap`) after retries,
+or by a slip or a drop that the safety monitor reports.
 
 Examples:
     >>> from torchrl_test.envs import FurnitureEnv
@@ -144,6 +150,7 @@ class HeuristicConfig:
     hover: float = 0.06
     adjust_twist: float = 0.85
     adjust_twist_spread: float = 0.1
+    regrasp_at_grasp_point: bool = True
 
     def __post_init__(self):
         if self.perturb_label not in PERTURB_LABELS:
@@ -335,6 +342,13 @@ class SkillFSM:
                 plan.append(_Waypoint(pos.copy(), quat.copy(), grip, 0.004))
             return plan
         # ADJUST: release, back off along the tool, turn the wrist back, come down (screw regrasps).
+        # The come-down aims at the leg's grasp point as the leg stands now, not at where the tool
+        # released: the move ends within the cell's 2 mm reach tolerance, short of its target
+        # (the tool lags its mocap), and screw closes where it ends, so a regrasp aimed at the
+        # release lands a millimetre higher on the bar each time, and a kicked come-down
+        # (perturb_prob) a few millimetres off; after a few regrasps the pads are past the bar's
+        # end (tool_around_bar) and the adjust repeats for good.
+        down = grasp_candidates(spec, obs["leg_pose"])[0] if c.regrasp_at_grasp_point else tcp_pos.copy()
         tool_axis = quat_rotate(tcp_quat, [0, 0, 1.0])
         back = tcp_pos - tool_axis * 0.008
         target_twist = self.cell_config.wrist_limit * (c.adjust_twist + c.adjust_twist_spread * self.rng.random())
@@ -345,7 +359,7 @@ class SkillFSM:
         turns = [quat_mul(axis_angle_quat([0, 0, turn * k / pieces]), tcp_quat) for k in range(1, pieces + 1)]
         ready = turns[-1]
         return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
-                _Waypoint(tcp_pos.copy(), ready, -1.0)]
+                _Waypoint(down, ready, -1.0)]
 
     def _direction_normal_to(self, axis) -> np.ndarray:
         """A random unit vector normal to ``axis``."""

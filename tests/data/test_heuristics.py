@@ -20,7 +20,7 @@ from torchrl_test.data.heuristics import (
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.cell import CellConfig
 from torchrl_test.envs.geometry import axis_angle_quat
-from torchrl_test.envs.task import TaskConfig
+from torchrl_test.envs.task import TaskConfig, step_cap
 from torchrl_test.skills import Skill
 
 # The FSM's chain: pick -> reach -> insert -> screw -> (adjust -> screw)*, plus recoveries.
@@ -36,7 +36,7 @@ def test_heuristic_assembles_most_episodes_of_a_fixed_seed_set(furniture):
     success = [bool(e["next", "success"][-1]) for e in episodes]
     assert sum(success) >= 5, success
     for rows in episodes:
-        assert len(rows) <= TaskConfig().max_steps and rows["skill"][0] == Skill.PICK
+        assert len(rows) <= step_cap(furniture) and rows["skill"][0] == Skill.PICK
         skills = rows["skill"]
         changes = torch.nonzero(skills[1:] != skills[:-1]).squeeze(-1)
         for i in changes.tolist():
@@ -79,7 +79,7 @@ def test_grasp_tilt_holds_the_bar_at_a_slant_in_the_pads_and_still_assembles():
         env = FurnitureEnv("square_table", seed=4)
         policy = HeuristicPolicy("square_table", seed=4, config=HeuristicConfig(**heuristic))
         td, angles = env.reset(), []
-        for _ in range(TaskConfig().max_steps):
+        for _ in range(env.task.config.max_steps):
             td = env.step(policy(td))
             cell = env.task.cell
             if int(td["skill"]) in (Skill.REACH, Skill.INSERT):

@@ -26,7 +26,8 @@ from torchrl_test.data.dataset import furniture_id
 from torchrl_test.data.heuristics import PLANNED_ACTION_KEY, HeuristicConfig, HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
 from torchrl_test.envs.cell import CellConfig
-from torchrl_test.envs.task import TaskConfig
+from torchrl_test.envs.furniture import FurnitureSpec
+from torchrl_test.envs.task import TaskConfig, step_cap
 from torchrl_test.skills import ALPHA, R_PENALTY, goal_reward, segment_return_to_go
 
 __all__ = ["episode_seed", "segment_ids", "label_episode", "task_config", "EpisodeRunner"]
@@ -140,17 +141,21 @@ def _from_fields(cls, overrides: dict, where: str):
 
 
 def task_config(task: TaskConfig | dict | None = None, *, max_steps: int | None = None,
-                vision_noise: float | None = None) -> TaskConfig:
+                vision_noise: float | None = None, furniture: str | FurnitureSpec | None = None) -> TaskConfig:
     """A :class:`~torchrl_test.envs.task.TaskConfig` from a config or a dict of field overrides.
 
     A dict names TaskConfig fields (``"cell"``: a dict of
     :class:`~torchrl_test.envs.cell.CellConfig` fields); lists become tuples, as a Hydra config or
     a JSON manifest hands them over. An unknown field raises a ``ValueError`` naming it.
-    ``max_steps`` and ``vision_noise`` override last.
+    ``max_steps`` and ``vision_noise`` override last. A ``max_steps`` left ``None`` (the
+    default: the piece's cap, resolved when the task is built) becomes ``furniture``'s
+    :func:`~torchrl_test.envs.task.step_cap` where ``furniture`` is given.
 
     Examples:
         >>> task_config({"top_y": [-0.16, -0.06]}, max_steps=40).top_y
         (-0.16, -0.06)
+        >>> task_config().max_steps, task_config(furniture="stool").max_steps
+        (None, 300)
     """
     if task is None or isinstance(task, dict):
         overrides = dict(task or {})
@@ -166,6 +171,8 @@ def task_config(task: TaskConfig | dict | None = None, *, max_steps: int | None 
         task.max_steps = int(max_steps)
     if vision_noise is not None:
         task.cell.vision_noise = vision_noise
+    if task.max_steps is None and furniture is not None:
+        task.max_steps = step_cap(furniture)
     return task
 
 
@@ -176,7 +183,8 @@ class EpisodeRunner:
         furniture: furniture name.
         seed: collection seed; episode ``k`` uses :func:`episode_seed` ``(seed, k)``.
         heuristic: :class:`~torchrl_test.data.heuristics.HeuristicConfig` (or a dict of its fields).
-        max_steps: episode cap (defaults to the task's, ``TaskConfig.max_steps``).
+        max_steps: episode cap (default: the task's ``TaskConfig.max_steps``; ``None`` there, the
+            piece's :func:`~torchrl_test.envs.task.step_cap`).
         vision_noise: camera noise override (metres).
         task: :class:`~torchrl_test.envs.task.TaskConfig` overrides (see :func:`task_config`).
 

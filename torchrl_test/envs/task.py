@@ -21,6 +21,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 
 from torchrl_test.envs.cell import AssemblyCell, CellConfig
-from torchrl_test.envs.furniture import GRIPPER_MAX_OPENING, FurnitureSpec
+from torchrl_test.envs.furniture import GRIPPER_MAX_OPENING, FurnitureSpec, get_furniture
 from torchrl_test.envs.geometry import (
     align_axis,
     angle_between,
@@ -45,16 +46,92 @@ from torchrl_test.envs.observations import ACTION_DIM, PROPRIO, VISION
 from torchrl_test.envs.scene import grasp_candidates, hole_pose_world, leg_geometry
 from torchrl_test.skills import ALPHA, NUM_SKILLS, R_PENALTY, SKILL_NAMES, Skill, goal_reward
 
-__all__ = ["OneLegAssembly", "TaskConfig"]
+__all__ = ["OneLegAssembly", "TaskConfig", "step_cap", "STEP_CAP_BASE", "STEP_CAP_TURNS", "STEP_CAP_PER_TURN"]
 
 log = logging.getLogger(__name__)
 
 
+#: The longest assembled episode of the demonstrator at its nominal pace on the built-in pieces
+#: (the stool's; their threads take up to :data:`STEP_CAP_TURNS` turns): :func:`step_cap`.
+STEP_CAP_BASE = 202
+#: The most turns of thread :data:`STEP_CAP_BASE` covers: the stool's 1.1 (the square table's 1.0).
+STEP_CAP_TURNS = 1.1
+#: Policy steps the longest nominal-pace episode takes per turn of thread beyond
+#: :data:`STEP_CAP_TURNS` (measured: :func:`step_cap`).
+STEP_CAP_PER_TURN = 102
+
+
+def step_cap(furniture: str | FurnitureSpec) -> int:
+    """The episode cap of a piece, in policy steps: 300 for both built-in pieces, growing with
+    the turns of its thread.
+
+    It is the smallest multiple of 50 at least 1.25 times the longest episode the demonstrator
+    assembles at its nominal pace: ``STEP_CAP_BASE + STEP_CAP_PER_TURN * max(0, turns -
+    STEP_CAP_TURNS)`` steps, 202 plus 102 per turn beyond 1.1. The built-in pieces' cap
+    (300) is chosen this way from their longest episode (202 steps, the stool's): the nominal
+    pace is the slowest the demonstrator is meant to be, and the cap leaves it a quarter of
+    margin. The work of an episode grows with the thread: the wrist's range turns the leg about
+    half a turn per grasp, so every half turn is a screw (12 steps of the nominal 15 degrees and
+    the close) and a regrasp (an adjust: back off, 12 turning steps, come down), about 89 steps a
+    turn with the collection's pauses, partial moves and kicks (18 of screw and 27 of adjust per
+    half turn); the approach (pick, reach, insert: about 72 steps) does not change with it. So a
+    thread of more turns adds its turns' steps to the built-in pieces' longest episode, at the
+    rate of the measured pieces' longest episodes.
+
+    Measured: the demonstrator (:mod:`torchrl_test.data.heuristics`, regrasping at the leg's
+    grasp point) with the reproduction's collection settings (``recipes/config/dataset/
+    square_table.yaml``'s ``heuristic``) at ``pace_range=(1, 1)``, on 40 training states
+    per piece (a collection's episodes 0-39 of seed 0), with a cap of 1,000 steps; pieces of 2,
+    3, 4 and 5 turns are the square table with a pitch of 4 mm (travel 8-20 mm, the stub and the
+    top made as long and thick as the travel needs). Every episode assembles; steps of the
+    assembled episodes, median / longest (cap):
+
+    ====================  ======  ==================  ======
+    piece                 turns   steps               cap
+    ====================  ======  ==================  ======
+    square table          1.0     151 / 184           300
+    stool                 1.1     158.5 / 199 (202)   300
+    4 mm pitch            2       230 / 270           400
+    4 mm pitch            3       314.5 / 362         500
+    4 mm pitch            4       400 / 497           650
+    4 mm pitch            5       499.5 / 556         750
+    ====================  ======  ==================  ======
+
+    The stool's 202 is its longest with the v26 dataset's demonstrator (its regrasp down to
+    where the tool released, ``HeuristicConfig.regrasp_at_grasp_point=False``; 199 with the
+    regrasp at the leg's grasp point), the measurement behind the cap of 300. 102 steps a turn
+    is the least that takes the line through (1.1 turns, 202 steps) over the longest episode of
+    every measured piece (the 4-turn piece's 497 sets it; 76-91 steps a turn cover the others),
+    so every measured piece's longest episode is at most its cap / 1.25. A thread of
+    :data:`~torchrl_test.envs.furniture.MAX_THREAD_TURNS` (6) gets 900 steps; one of at most
+    1.1 turns gets 300. The turns set the work, not the travel or the leg: on 10 of those states,
+    pieces of an 8 mm pitch (2 and 3 turns, 16 and 24 mm of travel) take 238.5 / 261 and 319.5 /
+    347 steps, and round legs (``leg_profile="round"``, 1 and 3 turns) 154 / 173 and 322 / 342,
+    as the square legs of 4 mm pitch and as many turns do.
+
+    Examples:
+        >>> step_cap("square_table"), step_cap("stool")
+        (300, 300)
+        >>> from torchrl_test.envs.furniture import get_furniture
+        >>> step_cap(get_furniture("square_table").replace(name="three_turn", thread_pitch=0.004,
+        ...                                                thread_travel=0.012))
+        500
+    """
+    spec = get_furniture(furniture)
+    longest = STEP_CAP_BASE + STEP_CAP_PER_TURN * max(0.0, spec.thread_turns - STEP_CAP_TURNS)
+    return 50 * math.ceil(round(1.25 * longest / 50, 9))
+
+
 @dataclass
 class TaskConfig:
-    """Episode, action, reward and initial-state settings (SI units, radians)."""
+    """Episode, action, reward and initial-state settings (SI units, radians).
 
-    max_steps: int = 300
+    ``max_steps`` is the episode's cap in policy steps; ``None`` (default) gives each piece its
+    own, :func:`step_cap` (300 for both built-in pieces), resolved when the task is built from
+    the spec: :attr:`OneLegAssembly.config` always holds an integer.
+    """
+
+    max_steps: int | None = None
     max_translation: float = 0.06
     max_rotation: float = math.pi / 2
     r_penalty: float = R_PENALTY
@@ -71,10 +148,11 @@ class TaskConfig:
     cell: CellConfig = field(default_factory=CellConfig)
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first out-of-range field: ``max_steps`` >= 1, the
-        action scales > 0, the initial-state ranges ``(low, high)`` with ``low <= high``, the
+        """Raise ``ValueError`` naming the first out-of-range field: ``max_steps`` None or an
+        integer >= 1, the action scales > 0, the initial-state ranges ``(low, high)`` with ``low <= high``, the
         tolerances >= 0; then the cell's fields (:meth:`CellConfig.validate`)."""
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, (int, np.integer)) or self.max_steps < 1:
+        if self.max_steps is not None and (isinstance(self.max_steps, bool) or not isinstance(
+                self.max_steps, (int, np.integer)) or self.max_steps < 1):
             raise ValueError(f"TaskConfig.max_steps must be an integer >= 1, got {self.max_steps!r}")
         for name in ("max_translation", "max_rotation"):
             value = getattr(self, name)
@@ -107,14 +185,18 @@ class OneLegAssembly:
     Args:
         furniture: registered name or spec.
         embodiment: ``"floating"`` or ``"jaco"``.
-        config: a :class:`TaskConfig`.
+        config: a :class:`TaskConfig`; its ``max_steps=None`` becomes the piece's :func:`step_cap`
+            in :attr:`config` (a copy: the caller's config is left as it is).
         pixels: also render ``pixels`` observations of ``pixels_size`` (height, width).
     """
 
     def __init__(self, furniture: str | FurnitureSpec = "square_table", embodiment: str = "floating",
                  config: TaskConfig | None = None, *, pixels: bool = False, pixels_size=(84, 84)):
-        self.config = config or TaskConfig()
-        self.config.validate()  # before the scene is built
+        config = config or TaskConfig()
+        config.validate()  # before the scene is built
+        if config.max_steps is None:  # the piece's own cap, in a copy (one config may serve many pieces)
+            config = dataclasses.replace(config, max_steps=step_cap(furniture))
+        self.config = config
         self.cell = AssemblyCell(furniture, embodiment, self.config.cell)
         self.spec = self.cell.spec
         self._leg_geometry = leg_geometry(self.spec)

@@ -56,7 +56,8 @@ class FurnitureEnv(EnvBase):
         embodiment: ``"floating"`` (default, fastest) or ``"jaco"``.
         vision_noise: standard deviation of the camera's position estimate, metres.
         pixels: add ``("observation", "pixels")`` RGB frames of ``pixels_size``.
-        max_steps: policy steps per episode.
+        max_steps: policy steps per episode (default: ``task_config``'s ``max_steps``, whose
+            default ``None`` is the piece's :func:`~torchrl_test.envs.task.step_cap`).
         task_config: full :class:`~torchrl_test.envs.task.TaskConfig` (``vision_noise`` and
             ``max_steps`` override it).
         seed: seed of the initial-state and sensor-noise generator.

@@ -3,7 +3,8 @@
 Per episode (:func:`episode_metrics`, from an ``env.rollout`` of one episode):
 
 - ``success``: the leg is assembled at the last step (ASR is its mean);
-- ``steps``: policy steps, a failed episode counted at the step cap (``TaskConfig.max_steps``, 300; AS is its mean);
+- ``steps``: policy steps, a failed episode counted at the step cap (``max_steps``: the piece's
+  :func:`~torchrl_test.envs.task.step_cap`, 300 for the built-in pieces; AS is its mean);
 - ``return``: the sum of the cell's rewards;
 - ``steps_<skill>``: policy steps announced with each skill.
 
@@ -44,13 +45,15 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 
 from torchrl_test.envs.observations import PROPRIO, VISION
-from torchrl_test.envs.task import TaskConfig
+from torchrl_test.envs.task import step_cap
 from torchrl_test.skills import SKILL_NAMES
 
 __all__ = ["MAX_STEPS", "aggregate", "aggregate_seeds", "episode_metrics", "mean_ci", "normalized_return",
            "return_steps_correlation", "seed_ci", "t_quantile", "tracked_tip_error"]
 
-MAX_STEPS = TaskConfig().max_steps
+#: The built-in pieces' step cap, 300 (:func:`~torchrl_test.envs.task.step_cap` of the square table and
+#: of the stool alike): the default of :func:`episode_metrics`; a piece of a longer thread passes its own.
+MAX_STEPS = step_cap("square_table")
 
 
 def episode_metrics(rollout: TensorDictBase, *, max_steps: int = MAX_STEPS, skill_key: NestedKey = "skill",

@@ -43,11 +43,13 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import InteractionType, TensorDictModuleBase
+from tensordict.nn.probabilistic import interaction_type
 from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
-from torchrl_test.modules.skill_transformer import SkillTransformer
+from torchrl_test.modules.ensemble import ActorEnsemble
+from torchrl_test.modules.skill_transformer import SkillTransformer, _mode_network
 from torchrl_test.skills import NUM_SKILLS, Skill
 
 __all__ = ["HierarchicalPolicy", "SKILL_CHAIN", "SKILL_SOURCES", "TESTInferenceWrapper", "target_returns"]
@@ -186,6 +188,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         for z, nxt in SKILL_CHAIN.items():
             chain[int(z)] = int(nxt)
         self.register_buffer("_chain", chain, persistent=False)
+        self._mode_network = _mode_network(actor)
         self.reset()
 
     # -- state ---------------------------------------------------------------------------
@@ -253,6 +256,11 @@ class HierarchicalPolicy(TensorDictModuleBase):
         window.set(self.mask_key, torch.zeros(batch, h, dtype=torch.bool))
         window.set(self.action_key, torch.zeros(batch, h, self._action_dim(td, window)))
         self._window = window
+        # the window's tensors by role (observations by key), rolled and written in place
+        self._leaves = {key: window.get(key) for key in self.observation_keys}
+        self._leaves.update({role: window.get(key) for role, key in (
+            ("return_to_go", self.return_to_go_key), ("skill", self.skill_key), ("timestep", self.timestep_key),
+            ("mask", self.mask_key), ("action", self.action_key))})
         self._skill = torch.full((batch,), self.initial_skill, dtype=torch.long)
         self._rtg = self._targets[self._skill].clone()
         self._reward_sum = torch.zeros(batch)
@@ -279,6 +287,14 @@ class HierarchicalPolicy(TensorDictModuleBase):
     # -- acting --------------------------------------------------------------------------
     def _act(self, window: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
+            if self._mode_network is not None:
+                network, sample_key, loc_key, default = self._mode_network
+                if (interaction_type() or default) is InteractionType.DETERMINISTIC:
+                    # the Gaussian's deterministic sample is its loc: no distribution to build
+                    out = network(window.copy())
+                    return out.set(sample_key, out.get(loc_key))
+            if isinstance(self.actor, ActorEnsemble):  # it reads out the window's last step alone
+                return self.actor(window.copy(), last_step=True)
             return self.actor(window.copy())
 
     def _stm_logits(self, out: TensorDictBase) -> torch.Tensor:
@@ -288,46 +304,54 @@ class HierarchicalPolicy(TensorDictModuleBase):
         return logits
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        unbatched = tensordict.batch_dims == 0
-        td = tensordict.unsqueeze(0) if unbatched else tensordict
-        if td.batch_dims != 1:
+        if tensordict.batch_dims > 1:
             raise ValueError(f"HierarchicalPolicy expects an unbatched or [B] input, got {tuple(tensordict.batch_size)}")
-        batch = td.shape[0]
-        timestep = self._read(td, self.step_count_key).reshape(batch).long()
-        skill_done = td.get(self.skill_done_key, None) if self.skill_done_key is not None else None
-        skill_done = (torch.zeros(batch, dtype=torch.bool) if skill_done is None
-                      else skill_done.reshape(batch).bool())
-        reward_sum = self._read(td, self.reward_sum_key).reshape(batch).float()
+        unbatched = tensordict.batch_dims == 0
+        batch = 1 if unbatched else tensordict.batch_size[0]
+        timestep = self._read(tensordict, self.step_count_key).reshape(batch).long()
+        skill_done = tensordict.get(self.skill_done_key, None) if self.skill_done_key is not None else None
+        skill_done = None if skill_done is None else skill_done.reshape(batch).bool()
+        reward_sum = self._read(tensordict, self.reward_sum_key).reshape(batch).float()
         for key in self.frame_keys:  # the env applies this policy's transforms
-            self._read(td, key)
+            self._read(tensordict, key)
         if self._window is None or self._window.shape[0] != batch:
-            self._init_window(td, batch)
+            self._init_window(tensordict.unsqueeze(0) if unbatched else tensordict, batch)
         fresh = timestep == 0
-        window = self._window
+        any_fresh = bool(fresh.any())
         # R_i = R_{i-1} - r_i, r_i the reward of the step that led here; R_0 of the skill at a start.
         reward = reward_sum - self._reward_sum
-        skill = torch.where(fresh, torch.full_like(self._skill, self.initial_skill), self._skill)
+        skill = self._skill
+        if any_fresh:
+            skill = torch.where(fresh, torch.full_like(skill, self.initial_skill), skill)
         rtg = self._rtg - reward if not self.hold_return else self._targets[skill]
-        rtg = torch.where(fresh, self._targets[skill], rtg)
-        self._reward_sum = torch.where(fresh, torch.zeros_like(reward_sum), reward_sum)
+        if any_fresh:
+            rtg = torch.where(fresh, self._targets[skill], rtg)
+            self._reward_sum = torch.where(fresh, torch.zeros_like(reward_sum), reward_sum)
+        else:
+            self._reward_sum = reward_sum.clone()  # not a view of the env's entry
         # Slide the window by one step (fresh rows: cleared), write step i at the end.
-        window = window.apply(lambda x: torch.roll(x, -1, dims=1))
-        window.set(self.mask_key, window.get(self.mask_key) & ~fresh[:, None])
+        leaves = self._leaves
+        for leaf in leaves.values():
+            leaf.copy_(leaf.roll(-1, 1))
+        if any_fresh:
+            leaves["mask"] &= ~fresh[:, None]
         for key in self.observation_keys:
-            window.get(key)[:, -1] = self._read(td, key)
-        window.get(self.return_to_go_key)[:, -1, 0] = rtg
-        window.get(self.action_key)[:, -1] = 0.0  # a_i is not known yet (the z_i token never sees it)
-        window.get(self.timestep_key)[:, -1] = timestep
-        window.get(self.mask_key)[:, -1] = True
-        token = skill if self.condition_on_skill else torch.full_like(skill, self.initial_skill)
-        window.get(self.skill_key)[:, -1] = token
+            leaves[key][:, -1] = self._read(tensordict, key)
+        leaves["return_to_go"][:, -1, 0] = rtg
+        leaves["action"][:, -1] = 0.0  # a_i is not known yet (the z_i token never sees it)
+        leaves["timestep"][:, -1] = timestep
+        leaves["mask"][:, -1] = True
+        leaves["skill"][:, -1] = skill if self.condition_on_skill else self.initial_skill
+        window = self._window
         out = self._act(window)
-        switch = skill_done & ~fresh
+        switch = None
+        if skill_done is not None:
+            switch = skill_done & ~fresh if any_fresh else skill_done
         if self.stm_switching:  # the STM alone decides: its most likely skill, when another one
             predicted = self._stm_logits(out)[:, -1].argmax(-1)
             stm_switch = (predicted != skill) & ~fresh
-            switch = switch | stm_switch
-        if switch.any():
+            switch = stm_switch if switch is None else switch | stm_switch
+        if switch is not None and bool(switch.any()):
             if self.skill_source == "stm":
                 logits = self._stm_logits(out)
                 # The skill that just terminated is not re-entered: its termination holds where it
@@ -340,22 +364,20 @@ class HierarchicalPolicy(TensorDictModuleBase):
                 proposed = self._chain[skill]
             skill = torch.where(switch, proposed, skill)
             rtg = torch.where(switch, self._targets[skill], rtg)  # a new segment: its skill's R_0
-            window.get(self.return_to_go_key)[:, -1, 0] = rtg
+            leaves["return_to_go"][:, -1, 0] = rtg
             if self.condition_on_skill:
-                window.get(self.skill_key)[:, -1] = skill
+                leaves["skill"][:, -1] = skill
             again = self._act(window)
             out = out.clone()
             out.get(self.action_key)[switch] = again.get(self.action_key)[switch]
-        action = out.get(self.action_key)[:, -1]
-        window.get(self.action_key)[:, -1] = action
-        self._window, self._skill, self._rtg = window, skill, rtg
-        result = TensorDict({self.action_key: action, self.skill_key: skill.clone(),
-                             self.return_to_go_key: rtg.unsqueeze(-1).clone()}, batch_size=[batch])
+        action = out.get(self.action_key)[:, -1].clone()
+        leaves["action"][:, -1] = action
+        self._skill, self._rtg = skill, rtg
+        outputs = {self.action_key: action, self.skill_key: skill.clone(), self.return_to_go_key: rtg.unsqueeze(-1).clone()}
         for key in self.record_keys:
-            result.set(key, out.get(key)[:, -1].clone())
-        if unbatched:
-            result = result.squeeze(0)
-        tensordict.update(result)
+            outputs[key] = out.get(key)[:, -1].clone()
+        for key, value in outputs.items():
+            tensordict.set(key, value.squeeze(0) if unbatched else value)
         return tensordict
 
 

@@ -25,11 +25,13 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterable, Mapping, Sequence
+from typing import NamedTuple
 
 import torch
 from tensordict import NestedKey, TensorDictBase, is_tensor_collection
 from tensordict.nn import (
     InteractionType,
+    ProbabilisticTensorDictSequential,
     TensorDictModuleBase,
     TensorDictSequential,
 )
@@ -97,12 +99,49 @@ def observation_shapes(example: TensorDictBase, modalities: Sequence[str] | None
     return shapes
 
 
+class WindowInputs(NamedTuple):
+    """The checked inputs of :class:`SkillTransformer` (:meth:`SkillTransformer.read_window`), as
+    ``N`` flat windows of ``H`` steps."""
+
+    lead: torch.Size  #: the input's batch size (``[..., H]``)
+    return_to_go: torch.Tensor  #: ``[N, H, 1]``
+    observations: dict  #: modality -> ``[N, H, *feature]`` (the dropped modalities left out)
+    skill: torch.Tensor  #: ``[N, H]`` int64
+    action: torch.Tensor  #: ``[N, H, A]``
+    timestep: torch.Tensor  #: ``[N, H]`` int64, clamped to the timestep table
+    valid: torch.Tensor | None  #: ``[N, H * tokens_per_step]`` token validity, None without padding
+
+
 def _checking_inputs(module: nn.Module, *tensors: torch.Tensor) -> bool:
     """Whether ``module`` runs its data-dependent input checks now: ``module.check_inputs`` and
     neither traced by ``torch.compile`` (they would break the graph) nor under ``torch.vmap``."""
     if not getattr(module, "check_inputs", True) or torch.compiler.is_compiling():
         return False
     return not any(torch._C._functorch.is_batchedtensor(t) for t in tensors)
+
+
+def _outside(skill: torch.Tensor, num_skills: int) -> bool:
+    """Whether a (non-empty) tensor of skills holds one outside ``[0, num_skills)``."""
+    low, high = torch.aminmax(skill)
+    return int(low) < 0 or int(high) >= num_skills
+
+
+def _mode_network(actor: TensorDictModuleBase):
+    """``(network, sample_key, loc_key, default_interaction)`` when ``actor`` is a probabilistic actor
+    over one deterministic network and a plain :class:`~torchrl.modules.IndependentNormal`, whose
+    deterministic sample is its ``loc`` entry (as :meth:`TESTModel.make_actor
+    <torchrl_test.modules.TESTModel.make_actor>` builds it); else None."""
+    if not isinstance(actor, ProbabilisticTensorDictSequential) or len(actor.module) != 2:
+        return None
+    network, last = actor.module
+    plain = (last.distribution_class is IndependentNormal and not last.distribution_kwargs
+             and not last.return_log_prob and not getattr(last, "safe", False) and last.num_samples is None
+             and getattr(last, "_generator", None) is None and getattr(last, "_generator_key", None) is None
+             and not actor.return_composite and not actor._forward_hooks and not last._forward_hooks
+             and list(last.dist_keys) == ["loc", "scale"] and len(last.out_keys) == 1)
+    if not plain:
+        return None
+    return network, last.out_keys[0], last.in_keys[0], last.default_interaction_type
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -298,8 +337,9 @@ class SkillTransformer(TensorDictModuleBase):
             raise ValueError(f"unknown token {token!r}: expected 'observation' or one of {self.token_names}")
         return self.token_names.index(name)
 
-    def forward(self, tensordict: TensorDictBase, *, token: str = "skill") -> TensorDictBase:
-        position = self.skill_token if token == "skill" else self.token_position(token)  # the token read out
+    def read_window(self, tensordict: TensorDictBase) -> WindowInputs:
+        """The inputs of a ``[..., H]`` window, checked (keys, shapes, skill range) and flattened
+        to ``[N, H]`` windows (:class:`WindowInputs`); a dropped modality need not be present."""
         lead = tensordict.batch_size
         if len(lead) == 0:
             raise ValueError(f"{type(self).__name__} needs a TensorDict with a time dimension, got batch_size []")
@@ -307,51 +347,31 @@ class SkillTransformer(TensorDictModuleBase):
         if horizon > self.context_length:
             raise ValueError(f"context of {horizon} steps exceeds context_length={self.context_length}")
         flat = torch.Size([lead[:-1].numel(), horizon])
-        dim = self.embed_dim
 
         rtg = self._get(tensordict, self.return_to_go_key)
         if rtg.shape == lead:
             rtg = rtg.unsqueeze(-1)
         self._check(rtg, self.return_to_go_key, lead, (1,))
-        tokens = [self.rtg_tokenizer(rtg.reshape(*flat, 1))]
-        drop_windows = None
-        if self.training and self.modality_dropout > 0:
-            drop_windows = torch.rand(len(self.modalities), flat[0], 1, 1, device=tokens[0].device)
-            drop_windows = drop_windows < self.modality_dropout
-        for i, name in enumerate(self.modalities):
+        observations = {}
+        for name in self.modalities:
             if name in self._dropped:
-                tokens.append(self.missing_tokens[name].expand(*flat, dim))
                 continue
             key = self.modality_keys[name]
             x = self._get(tensordict, key, hint=f" (modality {name!r}; drop it with drop_modalities=[{name!r}])")
             self._check(x, key, lead, self.feature_shapes[name])
-            token = self.tokenizers[name](x.reshape(*flat, *self.feature_shapes[name]))
-            if drop_windows is not None:
-                token = torch.where(drop_windows[i], self.missing_tokens[name], token)
-            tokens.append(token)
+            observations[name] = x.reshape(*flat, *self.feature_shapes[name])
 
         skill = self._get(tensordict, self.skill_key)
         self._check(skill, self.skill_key, lead, ())
-        if _checking_inputs(self, skill) and bool(((skill < 0) | (skill >= self.num_skills)).any()):
+        if _checking_inputs(self, skill) and skill.numel() and _outside(skill, self.num_skills):
             raise ValueError(f"{type(self).__name__}: entry {self.skill_key!r} holds skills outside [0, {self.num_skills})")
-        tokens.append(self.skill_tokenizer(skill.reshape(flat).long()))
         action = self._get(tensordict, self.action_key)
         self._check(action, self.action_key, lead, (self.action_dim,))
-        action_tokens = self.action_tokenizer(action.reshape(*flat, self.action_dim))
-        if self.training and self.action_dropout > 0:
-            dropped = torch.rand(*flat, 1, device=action_tokens.device) < self.action_dropout
-            action_tokens = torch.where(dropped, self.missing_action, action_tokens)
-        tokens.append(action_tokens)
 
         timestep = self._get(tensordict, self.timestep_key)
         if timestep.shape != lead and timestep.shape == (*lead, 1):
             timestep = timestep.squeeze(-1)
         self._check(timestep, self.timestep_key, lead, ())
-        timestep = timestep.reshape(flat).long().clamp(0, self.max_timestep - 1)
-
-        per_step = torch.stack(tokens, dim=-2)  # [B, H, T, D]: stack, then reshape (never concat)
-        per_step = per_step + self.timestep_embedding(timestep).unsqueeze(-2) + self.token_type
-        sequence = per_step.reshape(flat[0], horizon * self.tokens_per_step, dim)
 
         mask = tensordict.get(self.mask_key, None)
         if mask is None and self.mask_key == "mask":  # TorchRL's SliceSampler(pad_output=True) writes this one
@@ -361,10 +381,45 @@ class SkillTransformer(TensorDictModuleBase):
             if mask.shape == (*lead, 1):
                 mask = mask.squeeze(-1)
             self._check(mask, self.mask_key, lead, ())
-            valid = mask.reshape(flat).bool().repeat_interleave(self.tokens_per_step, dim=-1)
-        rows = torch.arange(horizon, device=sequence.device) * self.tokens_per_step + position
-        hidden = self.backbone(sequence, valid, rows)  # only these tokens are read out
-        tensordict.set(self.out_key, hidden.reshape(*lead, dim))
+            # A window without padding needs no mask (plain causal attention). Traced by
+            # torch.compile or under vmap that test would break the graph: the mask is always built.
+            if (torch.compiler.is_compiling() or torch._C._functorch.is_batchedtensor(mask)
+                    or not bool(mask.all())):
+                valid = mask.reshape(flat).bool().repeat_interleave(self.tokens_per_step, dim=-1)
+        return WindowInputs(lead, rtg.reshape(*flat, 1), observations, skill.reshape(flat).long(),
+                            action.reshape(*flat, self.action_dim),
+                            timestep.reshape(flat).long().clamp(0, self.max_timestep - 1), valid)
+
+    def forward(self, tensordict: TensorDictBase, *, token: str = "skill") -> TensorDictBase:
+        position = self.skill_token if token == "skill" else self.token_position(token)  # the token read out
+        inputs = self.read_window(tensordict)
+        flat, dim = inputs.skill.shape, self.embed_dim
+        tokens = [self.rtg_tokenizer(inputs.return_to_go)]
+        drop_windows = None
+        if self.training and self.modality_dropout > 0:
+            drop_windows = torch.rand(len(self.modalities), flat[0], 1, 1, device=tokens[0].device)
+            drop_windows = drop_windows < self.modality_dropout
+        for i, name in enumerate(self.modalities):
+            if name in self._dropped:
+                tokens.append(self.missing_tokens[name].expand(*flat, dim))
+                continue
+            token = self.tokenizers[name](inputs.observations[name])
+            if drop_windows is not None:
+                token = torch.where(drop_windows[i], self.missing_tokens[name], token)
+            tokens.append(token)
+        tokens.append(self.skill_tokenizer(inputs.skill))
+        action_tokens = self.action_tokenizer(inputs.action)
+        if self.training and self.action_dropout > 0:
+            dropped = torch.rand(*flat, 1, device=action_tokens.device) < self.action_dropout
+            action_tokens = torch.where(dropped, self.missing_action, action_tokens)
+        tokens.append(action_tokens)
+
+        per_step = torch.stack(tokens, dim=-2)  # [B, H, T, D]: stack, then reshape (never concat)
+        per_step = per_step + self.timestep_embedding(inputs.timestep).unsqueeze(-2) + self.token_type
+        sequence = per_step.reshape(flat[0], flat[1] * self.tokens_per_step, dim)
+        rows = torch.arange(flat[1], device=sequence.device) * self.tokens_per_step + position
+        hidden = self.backbone(sequence, inputs.valid, rows)  # only these tokens are read out
+        tensordict.set(self.out_key, hidden.reshape(*inputs.lead, dim))
         return tensordict
 
 

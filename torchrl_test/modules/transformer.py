@@ -85,8 +85,8 @@ class CausalSelfAttention(nn.Module):
             dropout_p=self.dropout if self.training else 0.0,
             is_causal=attn_mask is None,
         )
-        out = out.transpose(1, 2).reshape(batch, q.shape[2], dim)
-        return self.resid_dropout(self.proj(out))
+        out = self.proj(out.transpose(1, 2).reshape(batch, q.shape[2], dim))
+        return self.resid_dropout(out) if self.training else out
 
 
 class TransformerBlock(nn.Module):
@@ -115,7 +115,10 @@ class TransformerBlock(nn.Module):
     ) -> torch.Tensor:
         residual = x if rows is None else x[:, rows]
         x = residual + self.attn(self.ln_1(x), attn_mask, rows)
-        return x + self.mlp(self.ln_2(x))
+        if self.training:
+            return x + self.mlp(self.ln_2(x))
+        up, act, down = self.mlp[0], self.mlp[1], self.mlp[2]  # the MLP without its (idle) dropout
+        return x + down(act(up(self.ln_2(x))))
 
 
 class CausalTransformer(nn.Module):
@@ -176,7 +179,9 @@ class CausalTransformer(nn.Module):
         length = x.shape[1]
         if length > self.max_tokens:
             raise ValueError(f"sequence of {length} tokens exceeds max_tokens={self.max_tokens}")
-        x = self.drop(x + self.position.weight[:length])
+        x = x + self.position.weight[:length]
+        if self.training:
+            x = self.drop(x)
         attn_mask = None
         # Eager: no mask at all for a window without padding (the fast path). Traced by
         # torch.compile or under vmap the test would break the graph: always build the mask.

@@ -12,7 +12,7 @@
 """
 
 from torchrl_test.modules.baselines import GSAPolicyNet, LSTMGMMNet
-from torchrl_test.modules.ensemble import ActorEnsemble
+from torchrl_test.modules.ensemble import ActorEnsemble, StackedTEST
 from torchrl_test.modules.heads import EnsembleGaussianHead, SkillTransitionHead
 from torchrl_test.modules.hierarchical import (
     SKILL_CHAIN,
@@ -37,6 +37,7 @@ from torchrl_test.modules.transformer import (
 
 __all__ = [
     "ActorEnsemble",
+    "StackedTEST",
     "GSAPolicyNet",
     "HierarchicalPolicy",
     "TESTInferenceWrapper",

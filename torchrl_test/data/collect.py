@@ -215,7 +215,7 @@ def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec = "squar
     if isinstance(heuristic, dict):
         heuristic = HeuristicConfig(**heuristic)
     heuristic = heuristic or HeuristicConfig()
-    task = task_config(task, max_steps=max_steps, vision_noise=vision_noise)
+    task = task_config(task, max_steps=max_steps, vision_noise=vision_noise, furniture=spec)
     # The spec itself, not its name: a worker process need not know the registry of this one.
     runner_kwargs = dict(furniture=spec, seed=seed, heuristic=dataclasses.asdict(heuristic),
                          max_steps=task.max_steps, task=dataclasses.asdict(task))

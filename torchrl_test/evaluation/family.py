@@ -125,11 +125,12 @@ def markdown_family_summary(summary: Mapping[str, Mapping], labels: Mapping[str,
     labels = labels or {}
     lines = ["| Policy | Pieces | Episodes | ASR over pieces | ASR pooled | AS over pieces | AR over pieces | "
              "Worst piece ASR | Worst pieces |", "|---|---|---|---|---|---|---|---|---|"]
+    def cell(s, name, spec):
+        return f"{s[name][0]:{spec}} ± {s[name][1]:{spec}}" if name in s else "–"
+
     for policy, s in summary.items():
-        def cell(name, spec):
-            return f"{s[name][0]:{spec}} ± {s[name][1]:{spec}}" if name in s else "–"
-        lines.append(f"| {labels.get(policy, policy)} | {s['pieces']} | {s['episodes']} | {cell('ASR_pieces', '.2f')} | "
-                     f"{cell('ASR', '.2f')} | {cell('AS_pieces', '.1f')} | {cell('AR_pieces', '.2f')} | "
+        lines.append(f"| {labels.get(policy, policy)} | {s['pieces']} | {s['episodes']} | {cell(s, 'ASR_pieces', '.2f')} | "
+                     f"{cell(s, 'ASR', '.2f')} | {cell(s, 'AS_pieces', '.1f')} | {cell(s, 'AR_pieces', '.2f')} | "
                      f"{s['min_ASR']:.2f} | {', '.join(s['worst'])} |")
     return "\n".join(lines) + ("\n\nMeans ± half-widths of 95% Student-t intervals: over pieces (each piece's mean "
                                "counts once) and pooled over episodes. AR is normalized per piece by the "

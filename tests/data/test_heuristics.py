@@ -411,17 +411,16 @@ def test_adjust_ends_with_open_fingers_around_the_bar_and_screw_closes_them(furn
     assert (rows["action"][rows["skill"] == Skill.SCREW][:, 6] > 0).all()
 
 
-@pytest.mark.parametrize("at_grasp_point", [True, False])
-def test_the_regrasp_comes_down_to_the_legs_grasp_point_wherever_the_tool_released(at_grasp_point):
+def test_the_regrasp_comes_down_to_the_legs_grasp_point_wherever_the_tool_released():
     # Released 4 mm up the bar and 1 mm beside it (a regrasp that landed short, a kick): the
     # adjust's come-down aims at the grasp point of the leg as it stands, so the grasps do not
-    # creep along the bar; with regrasp_at_grasp_point=False, back to the release (v26's data).
+    # creep along the bar.
     from torchrl_test.envs.furniture import get_furniture
     from torchrl_test.envs.geometry import quat_rotate
     from torchrl_test.envs.scene import grasp_candidates, leg_geometry
 
     spec = get_furniture("stool")
-    fsm = SkillFSM(spec, HeuristicConfig(regrasp_at_grasp_point=at_grasp_point))
+    fsm = SkillFSM(spec, HeuristicConfig())
     fsm.skill = Skill.ADJUST
     leg = np.concatenate([[0.02, -0.07, 0.01], axis_angle_quat([0.0, 0.0, 0.3])])
     grasp, candidates = grasp_candidates(spec, leg)
@@ -430,5 +429,6 @@ def test_the_regrasp_comes_down_to_the_legs_grasp_point_wherever_the_tool_releas
     obs = {"tcp_pos": released, "tcp_quat": candidates[3], "leg_pose": leg, "top_pose": np.array([0, -0.07, 0, 1, 0, 0, 0.0]),
            "gripper_width": 0.06, "thread_depth": 0.002, "skill_done": False, "safety": 0, "closing": False}
     down = fsm._plan(obs)[-1]
-    np.testing.assert_allclose(down.pos, grasp if at_grasp_point else released, atol=1e-12)
+    np.testing.assert_allclose(down.pos, grasp, atol=1e-12)
+    assert np.linalg.norm(down.pos - released) > 0.003
     assert down.grip < 0

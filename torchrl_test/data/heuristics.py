@@ -17,11 +17,7 @@ What makes it conservative, as a careful real-robot script is:
 - a hover above the leg and above the hole before every descent, and a descent along the hole
   axis in short strokes;
 - a full release, back-rotation and regrasp for every half turn of the thread, the regrasp
-  coming down to the leg's grasp point, so threads of many turns are regrasped at one height
-  (``regrasp_at_grasp_point=False``: down to where the tool released, the demonstrator of the
-  reproduction's v26 dataset; its grasp creeps about a millimetre up the bar per regrasp, and a
-  kicked come-down moves it by millimetres, until the pads are past the bar's end and the adjust
-  repeats to the episode's end).
+  coming down to the leg's grasp point, so threads of many turns are regrasped at one height.
 
 What makes it imperfect (and the data diverse): Gaussian noise on the first target of every
 waypoint (3 mm / 3 degrees, and 50% of the time 5 mm more before an insertion, as FurnitureBench's
@@ -150,7 +146,6 @@ class HeuristicConfig:
     hover: float = 0.06
     adjust_twist: float = 0.85
     adjust_twist_spread: float = 0.1
-    regrasp_at_grasp_point: bool = True
 
     def __post_init__(self):
         if self.perturb_label not in PERTURB_LABELS:
@@ -348,7 +343,7 @@ class SkillFSM:
         # release lands a millimetre higher on the bar each time, and a kicked come-down
         # (perturb_prob) a few millimetres off; after a few regrasps the pads are past the bar's
         # end (tool_around_bar) and the adjust repeats for good.
-        down = grasp_candidates(spec, obs["leg_pose"])[0] if c.regrasp_at_grasp_point else tcp_pos.copy()
+        down = grasp_candidates(spec, obs["leg_pose"])[0]
         tool_axis = quat_rotate(tcp_quat, [0, 0, 1.0])
         back = tcp_pos - tool_axis * 0.008
         target_twist = self.cell_config.wrist_limit * (c.adjust_twist + c.adjust_twist_spread * self.rng.random())

@@ -351,7 +351,9 @@ class SkillFSM:
         # Turn in pieces of the segment's open-gripper turn (under half a turn each, so no
         # waypoint is reached the short way round).
         pieces = max(2, math.ceil(abs(turn) / self._turn_limit(c.max_turn_open)))
-        turns = [quat_mul(axis_angle_quat([0, 0, turn * k / pieces]), tcp_quat) for k in range(1, pieces + 1)]
+        # About the hole's axis (the held leg's, so the open tool stays coaxial with the bar; about
+        # the vertical, a tool over a tilted hole would come down tilted the other way round).
+        turns = [quat_mul(axis_angle_quat(axis * (turn * k / pieces)), tcp_quat) for k in range(1, pieces + 1)]
         ready = turns[-1]
         return [_Waypoint(back, tcp_quat, -1.0), *[_Waypoint(back, q, -1.0) for q in turns],
                 _Waypoint(down, ready, -1.0)]

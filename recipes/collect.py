@@ -5,7 +5,9 @@ TensorDictReplayBuffer over LazyMemmapStorage, and prints the dataset's summary.
 the ``dataset`` config (``recipes/config/dataset/square_table.yaml``: the one the reproduction and
 ``recipes.train`` read); the collection's own settings are ``recipes/config/collect.yaml``.
 Rerunning after an interrupt resumes the collection. ``furniture_module=my_pieces`` imports a
-module first, so a piece it registers can be collected by name (``dataset.furniture=my_leg``).
+module first, so a piece it registers can be collected by name (``dataset.furniture=my_leg``);
+``dataset=family`` collects over a generated family of development pieces
+(``recipes/config/dataset/family.yaml``).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import time
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.utils import load_furniture_modules, log
+from recipes.utils import dataset_pieces, load_furniture_modules, log
 from torchrl_test.data import collect_dataset
 from torchrl_test.data.dataset import read_manifest
 from torchrl_test.data.summary import format_summary, summarize
@@ -33,7 +35,8 @@ def collect(cfg: DictConfig):
     start = time.perf_counter()
     rb = collect_dataset(
         d.path,
-        furniture=d.furniture,
+        furniture=dataset_pieces(OmegaConf.to_container(d)),
+        episodes_per_piece=int(d.get("episodes_per_piece") or 1),
         num_segments=d.num_segments,
         num_episodes=d.num_episodes,
         seed=d.seed,

@@ -25,6 +25,7 @@ from torchrl_test.data import collect_dataset, load_dataset, read_manifest
 from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
 from torchrl_test.data.samplers import every_window
 from torchrl_test.data.synthetic import synthetic_trajectories
+from torchrl_test.envs.family import DEVELOPMENT_SEEDS, FurnitureRanges, furniture_family
 from torchrl_test.envs.rendering import record_episode
 from torchrl_test.evaluation import (
     RAW_OBSERVATION_KEY,
@@ -51,7 +52,7 @@ from torchrl_test.transforms import suffix_sum
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
-__all__ = ["CONFIG_DIR", "as_dict", "check_max_steps", "check_results_dir", "checkpoint_path", "ensemble_key",
+__all__ = ["CONFIG_DIR", "as_dict", "dataset_pieces", "check_max_steps", "check_results_dir", "checkpoint_path", "ensemble_key",
            "eval_path", "evaluate_one", "git_commit", "load_config", "load_evaluations", "load_furniture_modules", "log",
            "make_dataset", "make_heuristic", "make_policy",
            "heuristic_config", "policy_name", "row_labels", "skill_embeddings", "sweep_targets", "target_kwargs", "training_sections",
@@ -113,6 +114,23 @@ def git_commit() -> str:
         return "unknown"
 
 
+def dataset_pieces(dataset: Mapping):
+    """The piece a ``dataset/*.yaml`` config collects (its ``furniture``), or the list of its
+    generated family's pieces (``family: {first_seed, pieces}`` over ``ranges``, development
+    seeds only)."""
+    family = dataset.get("family")
+    if not family:
+        return dataset.get("furniture") or "square_table"
+    first, count = int(family["first_seed"]), int(family["pieces"])
+    if count < 1:
+        raise ValueError(f"dataset.family.pieces must be >= 1, got {count}")
+    if first not in DEVELOPMENT_SEEDS or first + count - 1 not in DEVELOPMENT_SEEDS:
+        raise ValueError(f"dataset.family seeds {first}-{first + count - 1} leave the development range "
+                         f"{DEVELOPMENT_SEEDS.start}-{DEVELOPMENT_SEEDS.stop - 1}: the report pieces never go into data")
+    ranges = FurnitureRanges(**{k: tuple(v) if isinstance(v, list) else v for k, v in dict(dataset.get("ranges") or {}).items()})
+    return furniture_family(range(first, first + count), ranges)
+
+
 def make_dataset(dataset: Mapping, *, num_workers: int = 1, progress: bool = True,
                  collect: bool = True) -> tuple[TensorDictBase, int | None]:
     """The flat ``[N]`` steps of the dataset ``dataset`` (a ``dataset/*.yaml`` config) in memory
@@ -146,7 +164,8 @@ def make_dataset(dataset: Mapping, *, num_workers: int = 1, progress: bool = Tru
             log(f"dataset {path} is unfinished: resuming its collection")
     else:
         log(f"collecting the dataset into {path}")
-    rb = collect_dataset(path, furniture=dataset.get("furniture", "square_table"), seed=int(dataset["seed"]),
+    rb = collect_dataset(path, furniture=dataset_pieces(dataset), seed=int(dataset["seed"]),
+                         episodes_per_piece=int(dataset.get("episodes_per_piece") or 1),
                          num_workers=num_workers, progress=progress, heuristic=dict(dataset.get("heuristic") or {}),
                          task=dict(dataset.get("task") or {}), max_steps=dataset.get("max_steps"),
                          vision_noise=dataset.get("vision_noise"), **target)

@@ -272,3 +272,45 @@ def test_kill_9_mid_collection_then_resume_equals_an_uninterrupted_run(tmp_path,
 def test_two_worker_processes_give_the_same_dataset(small_dataset, small_config, tmp_path):
     collect_dataset(tmp_path / "two", **small_config, num_workers=2)
     assert read_manifest(tmp_path / "two")["checksums"] == read_manifest(small_dataset)["checksums"]
+
+
+def test_a_family_is_collected_in_blocks_of_pieces_each_to_its_cap(tmp_path):
+    from torchrl_test.data.dataset import dataset_furniture, furniture_id
+    from torchrl_test.envs.family import furniture_family
+    from torchrl_test.envs.task import step_cap
+
+    pieces = furniture_family([5, 9])  # 0.86 and 0.81 turns: short episodes
+    rb = collect_dataset(tmp_path / "fam", furniture=pieces, num_episodes=3, episodes_per_piece=2, progress=False,
+                         max_steps=None)
+    td = rb[:]
+    ids = [furniture_id(p) for p in pieces]
+    assert [int(td["furniture"][td["episode"] == e].unique().item()) for e in range(3)] == [ids[0], ids[0], ids[1]]
+    manifest = read_manifest(tmp_path / "fam")
+    assert manifest["furniture"] == ["family_5", "family_9"] and manifest["config"]["episodes_per_piece"] == 2
+    assert dataset_furniture(manifest) == pieces and manifest["config"]["task"]["max_steps"] is None
+    steps = [int((td["episode"] == e).sum()) for e in range(3)]
+    assert all(n <= step_cap(pieces[e // 2]) for e, n in enumerate(steps))
+    # the same pieces in two workers: the same bytes; another family under that path: refused
+    two = collect_dataset(tmp_path / "fam2", furniture=pieces, num_episodes=3, episodes_per_piece=2, progress=False,
+                          num_workers=2)
+    assert read_manifest(tmp_path / "fam2")["checksums"] == manifest["checksums"] and len(two) == len(rb)
+    with pytest.raises(FileExistsError, match="furniture"):
+        collect_dataset(tmp_path / "fam", furniture=pieces[::-1], num_episodes=3, episodes_per_piece=2, progress=False)
+    with pytest.raises(ValueError, match="twice"):
+        collect_dataset(tmp_path / "fam3", furniture=[pieces[0], pieces[0]], num_episodes=1, progress=False)
+    with pytest.raises(ValueError, match="empty"):
+        collect_dataset(tmp_path / "fam3", furniture=[], num_episodes=1, progress=False)
+    with pytest.raises(ValueError, match="episodes_per_piece"):
+        collect_dataset(tmp_path / "fam3", furniture=pieces, num_episodes=1, episodes_per_piece=0, progress=False)
+    assert not (tmp_path / "fam3").exists()
+
+
+def test_a_family_dataset_config_stays_in_the_development_seeds():
+    from recipes.utils import dataset_pieces, load_config
+
+    dataset = load_config("collect", ["dataset=family"])["dataset"]
+    pieces = dataset_pieces(dataset)
+    assert [p.name for p in pieces[:2]] == ["family_0", "family_1"] and len(pieces) == 100
+    assert dataset["heuristic"] == load_config("collect")["dataset"]["heuristic"]  # the square table's settings
+    with pytest.raises(ValueError, match="development range"):
+        dataset_pieces({**dataset, "family": {"first_seed": 9990, "pieces": 20}})

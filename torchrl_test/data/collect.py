@@ -42,6 +42,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -137,8 +138,9 @@ class _EpisodeStream:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec = "square_table", num_segments: int | None = None,
-                    num_episodes: int | None = None, seed: int = 0, num_workers: int = 1,
+def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec | Sequence[str | FurnitureSpec] = "square_table",
+                    num_segments: int | None = None, num_episodes: int | None = None, seed: int = 0,
+                    num_workers: int = 1, episodes_per_piece: int = 10,
                     heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
                     vision_noise: float | None = None, task: TaskConfig | dict | None = None,
                     flush_every: int = 8, overwrite: bool = False,
@@ -159,7 +161,12 @@ def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec = "squar
     Args:
         path: dataset directory (created).
         furniture: a registered furniture name or a
-            :class:`~torchrl_test.envs.furniture.FurnitureSpec` (registered or not).
+            :class:`~torchrl_test.envs.furniture.FurnitureSpec` (registered or not), or a list of
+            them (e.g. a generated family, :func:`~torchrl_test.envs.family.furniture_family`):
+            blocks of ``episodes_per_piece`` consecutive episodes go to each piece in turn,
+            cycling (:meth:`~torchrl_test.data.episodes.EpisodeRunner.piece_index`), each to its
+            own step cap; the ``"furniture"`` entry of every row says which.
+        episodes_per_piece: consecutive episodes on one piece of a list (ignored for one piece).
         num_segments: stop once this many skill segments are stored (default: the paper's 2,000).
         num_episodes: stop after this many episodes instead.
         seed: collection seed.
@@ -192,13 +199,20 @@ def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec = "squar
         >>> len(rb) == len(rb2)
         True
     """
-    spec = resolve_furniture(furniture)
+    pieces = ([resolve_furniture(f, field="furniture[]") for f in furniture]
+              if isinstance(furniture, (list, tuple)) else None)
+    if pieces is not None and not pieces:
+        raise ValueError("collect_dataset: furniture is an empty list; name at least one piece")
+    if pieces is not None and len({p.name for p in pieces}) < len(pieces):
+        raise ValueError(f"collect_dataset: furniture names a piece twice: {[p.name for p in pieces]}")
+    spec = resolve_furniture(furniture) if pieces is None else None
     if num_segments is not None and num_episodes is not None:
         raise ValueError("give one of num_segments and num_episodes, not both")
     if num_segments is None and num_episodes is None:
         num_segments = 2000
     for name, value in (("num_segments", num_segments), ("num_episodes", num_episodes), ("seed", seed),
-                        ("num_workers", num_workers), ("flush_every", flush_every)):
+                        ("num_workers", num_workers), ("flush_every", flush_every),
+                        ("episodes_per_piece", episodes_per_piece)):
         if value is None and name in ("num_segments", "num_episodes"):
             continue
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -215,17 +229,22 @@ def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec = "squar
     if isinstance(heuristic, dict):
         heuristic = HeuristicConfig(**heuristic)
     heuristic = heuristic or HeuristicConfig()
+    # One piece: its cap is recorded; several: each episode runs to its own piece's cap.
     task = task_config(task, max_steps=max_steps, vision_noise=vision_noise, furniture=spec)
-    # The spec itself, not its name: a worker process need not know the registry of this one.
-    runner_kwargs = dict(furniture=spec, seed=seed, heuristic=dataclasses.asdict(heuristic),
-                         max_steps=task.max_steps, task=dataclasses.asdict(task))
-    config = dict(furniture=spec.name, seed=int(seed), num_segments=num_segments, num_episodes=num_episodes,
+    # The specs themselves, not their names: a worker process need not know the registry of this one.
+    runner_kwargs = dict(furniture=pieces if pieces is not None else spec, seed=seed,
+                         heuristic=dataclasses.asdict(heuristic), max_steps=task.max_steps, task=dataclasses.asdict(task))
+    config = dict(furniture=[p.name for p in pieces] if pieces is not None else spec.name, seed=int(seed),
+                  num_segments=num_segments, num_episodes=num_episodes,
                   heuristic=dataclasses.asdict(heuristic), task=dataclasses.asdict(task))
+    if pieces is not None:
+        runner_kwargs["episodes_per_piece"] = config["episodes_per_piece"] = int(episodes_per_piece)
     # Upper bound of the rows: every episode has at least one segment and at most max_steps steps.
-    capacity = int(target) * episode_cap(task.max_steps, spec)
+    capacity = int(target) * episode_cap(task.max_steps, pieces if pieces is not None else spec)
     # A manifest without a later option is read with its default.
     defaults = dict(heuristic=dataclasses.asdict(HeuristicConfig()), task=dataclasses.asdict(TaskConfig()))
-    writer = DatasetWriter(path, furniture=spec, config=config, capacity=capacity, overwrite=overwrite,
+    writer = DatasetWriter(path, furniture=pieces if pieces is not None else spec, config=config, capacity=capacity,
+                           overwrite=overwrite,
                            defaults=defaults)
     if writer.complete:
         return writer.open()
@@ -249,7 +268,7 @@ def collect_dataset(path: str | Path, *, furniture: str | FurnitureSpec = "squar
         from tqdm.auto import tqdm
 
         bar = tqdm(total=int(target), initial=min(int(target), counts["segments" if num_segments else "episodes"]),
-                   unit="seg" if num_segments else "ep", desc=f"collect {spec.name}", dynamic_ncols=True)
+                   unit="seg" if num_segments else "ep", desc=f"collect {spec.name if spec else f'{len(pieces)} pieces'}", dynamic_ncols=True)
     batch, pending = [], {"episodes": 0, "segments": 0}
     try:
         while not done(_counts_plus(counts, pending)):

@@ -191,16 +191,19 @@ def _spec_identity(spec_dict: Mapping) -> dict:
     return {k: v for k, v in spec_dict.items() if k in compared}
 
 
-def dataset_furniture(manifest: Mapping) -> FurnitureSpec:
+def dataset_furniture(manifest: Mapping) -> FurnitureSpec | list[FurnitureSpec]:
     """The piece a dataset holds, from its manifest (:func:`read_manifest`): a built-in by its name,
     any other piece as its recorded spec (so it need not be registered to be read), else the
-    registered spec of that name.
+    registered spec of that name; the list of its pieces for a dataset of several.
 
     Examples:
         >>> dataset_furniture({"furniture": "square_table"}).name
         'square_table'
     """
     name, recorded = manifest["furniture"], manifest.get("furniture_spec")
+    if isinstance(name, list):
+        return [dataset_furniture({"furniture": n, "furniture_spec": r})
+                for n, r in zip(name, recorded or [None] * len(name), strict=True)]
     if recorded is not None and name not in FURNITURE_IDS:
         return spec_from_dict(recorded)
     return resolve_furniture(name)
@@ -518,7 +521,8 @@ class DatasetWriter:
         path: dataset directory.
         furniture: the piece: a name, recorded as ``"furniture"``, or a
             :class:`~torchrl_test.envs.furniture.FurnitureSpec`, recorded as its name and its
-            fields (``"furniture_spec"``, :func:`spec_to_dict`; :func:`dataset_furniture` reads it back).
+            fields (``"furniture_spec"``, :func:`spec_to_dict`; :func:`dataset_furniture` reads it back);
+            or a list of specs, recorded as the lists of their names and fields.
         config: the collection's configuration (JSON-serializable); it identifies the dataset.
         capacity: maximum number of rows the collection may write.
         overwrite: replace an existing dataset.
@@ -548,9 +552,13 @@ class DatasetWriter:
             self.furniture, self.furniture_spec = furniture.name, spec_to_dict(furniture)
         elif isinstance(furniture, str):
             self.furniture, self.furniture_spec = furniture, None
+        elif isinstance(furniture, (list, tuple)) and furniture and all(isinstance(f, FurnitureSpec) for f in furniture):
+            self.furniture, self.furniture_spec = [f.name for f in furniture], [spec_to_dict(f) for f in furniture]
         else:
-            raise TypeError(f"DatasetWriter: furniture must be a name or a FurnitureSpec, got {type(furniture).__name__}")
+            raise TypeError(f"DatasetWriter: furniture must be a name, a FurnitureSpec or a list of FurnitureSpec, "
+                            f"got {furniture!r}")
         furniture = self.furniture
+        names = furniture if isinstance(furniture, list) else [furniture]
         self.capacity = int(capacity)
         self.complete = False
         self.rb: TensorDictReplayBuffer | None = None
@@ -561,7 +569,7 @@ class DatasetWriter:
             shutil.rmtree(self.path / DATA_DIR, ignore_errors=True)
             self.manifest = {
                 "format": FORMAT, "schema_version": SCHEMA_VERSION, "status": "collecting",
-                "furniture": furniture, "furniture_ids": {furniture: furniture_id(furniture)},
+                "furniture": furniture, "furniture_ids": {name: furniture_id(name) for name in names},
                 **({"furniture_spec": self.furniture_spec} if self.furniture_spec is not None else {}),
                 "config": self.config, "seeds": {"seed": self.config.get("seed"),
                                                  "episode_seed": "SeedSequence([seed, episode])"},
@@ -636,6 +644,10 @@ class DatasetWriter:
         """Whether the stored piece is this one: a built-in by its name, any other by its recorded
         spec as well (when both record one; the description aside)."""
         recorded = manifest.get("furniture_spec")
+        if isinstance(self.furniture, list):
+            return (isinstance(recorded, list) and len(recorded) == len(self.furniture_spec)
+                    and all(_spec_identity(a) == _spec_identity(b) for a, b in zip(recorded, self.furniture_spec,
+                                                                                     strict=True)))
         if self.furniture in FURNITURE_IDS or recorded is None or self.furniture_spec is None:
             return True
         return _spec_identity(recorded) == _spec_identity(self.furniture_spec)

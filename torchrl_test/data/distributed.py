@@ -29,7 +29,7 @@ import importlib.util
 import math
 import warnings
 from collections import OrderedDict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase, pad
@@ -73,10 +73,10 @@ def require_ray(what: str = "backend='ray'"):
     return ray
 
 
-def episode_cap(max_steps: int | None, furniture: str | FurnitureSpec) -> int:
+def episode_cap(max_steps: int | None, furniture: str | FurnitureSpec | Sequence[str | FurnitureSpec]) -> int:
     """The episode cap of a collection: ``max_steps``, else the task's default
     (``TaskConfig.max_steps``), else (that default being ``None``) the piece's own cap
-    (:func:`torchrl_test.envs.task.step_cap`).
+    (:func:`torchrl_test.envs.task.step_cap`; of several pieces, the longest).
 
     Examples:
         >>> episode_cap(40, "square_table")
@@ -84,7 +84,8 @@ def episode_cap(max_steps: int | None, furniture: str | FurnitureSpec) -> int:
     """
     cap = max_steps if max_steps is not None else TaskConfig().max_steps
     if cap is None:
-        cap = task_module.step_cap(resolve_furniture(furniture))
+        pieces = furniture if isinstance(furniture, (list, tuple)) else [furniture]
+        cap = max(task_module.step_cap(resolve_furniture(p)) for p in pieces)
     return int(cap)
 
 

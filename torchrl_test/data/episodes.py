@@ -15,8 +15,10 @@ and recomputes the paper's reward and reward-to-go with that goal.
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -180,38 +182,76 @@ class EpisodeRunner:
     """An env and its heuristic policy that roll out episodes by index, reproducibly.
 
     Args:
-        furniture: furniture name.
+        furniture: a furniture name or :class:`~torchrl_test.envs.furniture.FurnitureSpec`, or a
+            sequence of them: then episode ``k`` is collected on piece
+            :meth:`piece_index` ``(k)`` (blocks of ``episodes_per_piece`` consecutive episodes,
+            cycling through the pieces), each on its own env, step cap and policy.
         seed: collection seed; episode ``k`` uses :func:`episode_seed` ``(seed, k)``.
         heuristic: :class:`~torchrl_test.data.heuristics.HeuristicConfig` (or a dict of its fields).
         max_steps: episode cap (default: the task's ``TaskConfig.max_steps``; ``None`` there, the
             piece's :func:`~torchrl_test.envs.task.step_cap`).
         vision_noise: camera noise override (metres).
         task: :class:`~torchrl_test.envs.task.TaskConfig` overrides (see :func:`task_config`).
+        episodes_per_piece: consecutive episodes on one piece of a sequence.
 
     Examples:
         >>> runner = EpisodeRunner("square_table", seed=0)
         >>> rows = runner(0)
         >>> rows["episode"].unique().tolist(), rows["segment"][0].item()
         ([0], 0)
+        >>> EpisodeRunner(["square_table", "stool"], episodes_per_piece=2).piece_index(5)
+        0
     """
 
-    def __init__(self, furniture: str = "square_table", *, seed: int = 0,
-                 heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
-                 vision_noise: float | None = None, task: TaskConfig | dict | None = None):
+    #: Pieces whose env stays built in one runner (a worker's episodes come in blocks of a piece).
+    CACHED_PIECES = 2
+
+    def __init__(self, furniture: str | FurnitureSpec | Sequence[str | FurnitureSpec] = "square_table", *,
+                 seed: int = 0, heuristic: HeuristicConfig | dict | None = None, max_steps: int | None = None,
+                 vision_noise: float | None = None, task: TaskConfig | dict | None = None,
+                 episodes_per_piece: int = 1):
         if isinstance(heuristic, dict):
             heuristic = HeuristicConfig(**heuristic)
-        self.furniture, self.seed = furniture, int(seed)
-        self.env = FurnitureEnv(furniture, task_config=task_config(task, max_steps=max_steps, vision_noise=vision_noise))
-        self.policy = HeuristicPolicy(furniture, seed=0, config=heuristic, task_config=self.env.task.config)
-        self.max_steps = self.env.task.config.max_steps
+        if isinstance(episodes_per_piece, bool) or not isinstance(episodes_per_piece, int) or episodes_per_piece < 1:
+            raise ValueError(f"episodes_per_piece must be an integer >= 1, got {episodes_per_piece!r}")
+        self.pieces = list(furniture) if isinstance(furniture, (list, tuple)) else [furniture]
+        if not self.pieces:
+            raise ValueError("furniture is an empty sequence: name at least one piece")
+        self.furniture, self.seed, self.episodes_per_piece = furniture, int(seed), episodes_per_piece
+        self._heuristic = heuristic
+        self._configs = [task_config(task, max_steps=max_steps, vision_noise=vision_noise, furniture=p)
+                         for p in self.pieces]
+        self._built: collections.OrderedDict[int, tuple[FurnitureEnv, HeuristicPolicy]] = collections.OrderedDict()
+        self.env, self.policy = self._piece(0)
+        #: The longest cap of the pieces (a batch of padded episodes holds this many steps each).
+        self.max_steps = max(c.max_steps for c in self._configs)
         self.task_config: TaskConfig = self.env.task.config
 
+    def piece_index(self, episode: int) -> int:
+        """The index in :attr:`pieces` of the piece episode ``episode`` is collected on."""
+        return (int(episode) // self.episodes_per_piece) % len(self.pieces)
+
+    def _piece(self, index: int) -> tuple[FurnitureEnv, HeuristicPolicy]:
+        if index in self._built:
+            self._built.move_to_end(index)
+            return self._built[index]
+        env = FurnitureEnv(self.pieces[index], task_config=self._configs[index])
+        policy = HeuristicPolicy(self.pieces[index], seed=0, config=self._heuristic, task_config=env.task.config)
+        self._built[index] = env, policy
+        while len(self._built) > self.CACHED_PIECES:
+            _, (old, _) = self._built.popitem(last=False)
+            if old is not self.env:
+                old.close()
+        return env, policy
+
     def __call__(self, episode: int, segment_offset: int = 0) -> TensorDict:
+        index = self.piece_index(episode)
+        env, policy = self._piece(index)
         s = episode_seed(self.seed, episode)
-        self.env.set_seed(s)
-        self.policy.reseed(s + 1)
+        env.set_seed(s)
+        policy.reseed(s + 1)
         with torch.no_grad():
-            rollout = self.env.rollout(self.max_steps, self.policy, break_when_any_done=True)
-        c = self.task_config
-        return label_episode(rollout, episode=episode, segment_offset=segment_offset, furniture=self.furniture,
+            rollout = env.rollout(env.task.config.max_steps, policy, break_when_any_done=True)
+        c = env.task.config
+        return label_episode(rollout, episode=episode, segment_offset=segment_offset, furniture=self.pieces[index],
                              r_penalty=c.r_penalty, alpha=c.alpha)

@@ -80,6 +80,12 @@ def summarize(path: str | Path, *, verify: bool = True) -> dict:
     }
 
 
+def _pieces(furniture) -> str:
+    if isinstance(furniture, str):
+        return furniture
+    return f"{len(furniture)} pieces: {furniture[0]}" + (f" ... {furniture[-1]}" if len(furniture) > 1 else "")
+
+
 def format_summary(summary: dict) -> str:
     """A readable multi-line text of :func:`summarize`'s figures.
 
@@ -92,7 +98,8 @@ def format_summary(summary: dict) -> str:
         episodes 2, steps 10 (5.0 per episode), success 0.50
     """
     lines = [
-        f"dataset {summary['path']} ({summary['furniture']}, seed {summary['seed']}, sha256 {summary['checksum'][:12]})",
+        f"dataset {summary['path']} ({_pieces(summary['furniture'])}, seed {summary['seed']}, "
+        f"sha256 {summary['checksum'][:12]})",
         f"episodes {summary['episodes']}, steps {summary['steps']} ({summary['mean_steps_per_episode']:.1f} per "
         f"episode), success {summary['success_rate']:.2f}",
         f"segments {summary['segments']} ({summary['segments_terminated']} ended by beta_z = 1), "

@@ -12,6 +12,6 @@ family:
   first_seed: 0                # envs.family.DEVELOPMENT_SEEDS
   pieces: 100
 ranges: {}                     # envs.family.FurnitureRanges overrides
-episodes_per_piece: 20         # consecutive episodes on one piece, cycling through them
+episodes_per_piece: 10         # consecutive episodes on one piece, cycling through them
 num_segments: null
-num_episodes: 2000             # 20 episodes on each of the 100 pieces
+num_episodes: 1000             # 10 episodes on each of the 100 pieces

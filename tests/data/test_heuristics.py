@@ -18,8 +18,8 @@ from torchrl_test.data.heuristics import (
     SkillFSM,
 )
 from torchrl_test.envs import FurnitureEnv
-from torchrl_test.envs.cell import CellConfig
-from torchrl_test.envs.geometry import axis_angle_quat
+from torchrl_test.envs.cell import TOOL_DOWN, CellConfig
+from torchrl_test.envs.geometry import axis_angle_quat, quat_mul
 from torchrl_test.envs.task import TaskConfig, step_cap
 from torchrl_test.skills import Skill
 
@@ -432,3 +432,23 @@ def test_the_regrasp_comes_down_to_the_legs_grasp_point_wherever_the_tool_releas
     np.testing.assert_allclose(down.pos, grasp, atol=1e-12)
     assert np.linalg.norm(down.pos - released) > 0.003
     assert down.grip < 0
+
+
+def test_a_screw_with_the_wrist_out_of_room_holds_instead_of_planning_nothing():
+    # Closed on the bar with the wrist already at its limit (an adjust that ended short of
+    # turning back): screw has no turn to make, so it holds, and its end switches to adjust.
+    from torchrl_test.envs.furniture import get_furniture
+    from torchrl_test.envs.scene import grasp_candidates
+
+    spec = get_furniture("square_table")
+    fsm = SkillFSM(spec, HeuristicConfig())
+    fsm.skill = Skill.SCREW
+    leg = np.concatenate([[0.0, -0.07, 0.02], [1.0, 0.0, 0.0, 0.0]])
+    grasp, candidates = grasp_candidates(spec, leg)
+    limit = fsm.cell_config.wrist_limit
+    quat = quat_mul(axis_angle_quat([0.0, 0.0, -limit]), TOOL_DOWN)  # twisted to the limit the screw turns towards
+    obs = {"tcp_pos": grasp, "tcp_quat": quat, "leg_pose": leg, "top_pose": np.array([0, -0.07, 0, 1, 0, 0, 0.0]),
+           "gripper_width": 0.03, "thread_depth": 0.002, "skill_done": False, "safety": 0, "closing": True}
+    plan = fsm._plan(obs)
+    assert len(plan) == 1 and plan[0].grip > 0
+    np.testing.assert_allclose(plan[0].pos, grasp)

@@ -335,6 +335,8 @@ class SkillFSM:
                 quat = quat_mul(rot, quat)
                 turned += step
                 plan.append(_Waypoint(pos.copy(), quat.copy(), grip, 0.004))
+            if not plan:  # closed with the wrist out of room: hold, and screw's end switches to adjust
+                plan.append(_Waypoint(tcp_pos.copy(), tcp_quat.copy(), grip, 0.004))
             return plan
         # ADJUST: release, back off along the tool, turn the wrist back, come down (screw regrasps).
         # The come-down aims at the leg's grasp point as the leg stands now, not at where the tool

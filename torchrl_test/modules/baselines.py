@@ -158,10 +158,16 @@ class GSAPolicyNet(TensorDictModuleBase):
         self.centers.copy_(torch.as_tensor(km.cluster_centers_, dtype=torch.float32))
         self.fitted.fill_(True)
 
-    def abstract_state(self, td: TensorDictBase) -> torch.Tensor:
-        """Index of the nearest k-means centre of each step (int64, shape ``td.batch_size``)."""
+    def validate(self, td: TensorDictBase | None = None) -> None:
+        """Refuse a network whose abstraction is not fitted (the data-dependent check of
+        :meth:`abstract_state`, which a forward traced by ``torch.compile`` skips)."""
         if not bool(self.fitted):
             raise RuntimeError("GSAPolicyNet: call fit_abstraction(steps) before using the network")
+
+    def abstract_state(self, td: TensorDictBase) -> torch.Tensor:
+        """Index of the nearest k-means centre of each step (int64, shape ``td.batch_size``)."""
+        if not torch.compiler.is_compiling():  # a compiled call is checked beforehand (validate)
+            self.validate(td)
         c = (self._cluster_features(td) - self.cluster_mean) / self.cluster_std
         dist = ((c.unsqueeze(-2) - self.centers) ** 2).sum(-1)
         return dist.argmin(-1)

@@ -337,6 +337,18 @@ class SkillTransformer(TensorDictModuleBase):
             raise ValueError(f"unknown token {token!r}: expected 'observation' or one of {self.token_names}")
         return self.token_names.index(name)
 
+    def _check_skills(self, skill: torch.Tensor) -> None:
+        if skill.numel() and _outside(skill, self.num_skills):
+            raise ValueError(f"{type(self).__name__}: entry {self.skill_key!r} holds skills outside [0, {self.num_skills})")
+
+    def validate(self, tensordict: TensorDictBase) -> None:
+        """The data-dependent input check of :meth:`forward` (every skill within ``[0, num_skills)``),
+        which a forward traced by ``torch.compile`` skips: run it eagerly before a compiled call
+        (:meth:`~torchrl_test.objectives.common.SequenceLossBase.validate` does)."""
+        skill = tensordict.get(self.skill_key, None)
+        if skill is not None:
+            self._check_skills(skill)
+
     def read_window(self, tensordict: TensorDictBase) -> WindowInputs:
         """The inputs of a ``[..., H]`` window, checked (keys, shapes, skill range) and flattened
         to ``[N, H]`` windows (:class:`WindowInputs`); a dropped modality need not be present."""
@@ -363,8 +375,8 @@ class SkillTransformer(TensorDictModuleBase):
 
         skill = self._get(tensordict, self.skill_key)
         self._check(skill, self.skill_key, lead, ())
-        if _checking_inputs(self, skill) and skill.numel() and _outside(skill, self.num_skills):
-            raise ValueError(f"{type(self).__name__}: entry {self.skill_key!r} holds skills outside [0, {self.num_skills})")
+        if _checking_inputs(self, skill):
+            self._check_skills(skill)
         action = self._get(tensordict, self.action_key)
         self._check(action, self.action_key, lead, (self.action_dim,))
 

@@ -121,7 +121,8 @@ class SequenceLossBase(LossModule):
     :meth:`select_out_keys` works as for any TorchRL loss (it sets :attr:`out_keys`;
     :meth:`reset_out_keys` restores them). ``check_inputs`` (default True) runs the
     data-dependent target checks in eager mode; they are skipped under ``torch.compile`` and
-    :func:`torch.vmap` (see :func:`checking_inputs`).
+    :func:`torch.vmap` (see :func:`checking_inputs`): :meth:`validate` runs them, and those of the
+    network's modules, outside a compiled call (as the compiled training step does).
 
     Examples:
         >>> from torchrl_test.objectives import STMLoss
@@ -143,6 +144,7 @@ class SequenceLossBase(LossModule):
         self.check_inputs = True
 
     def _register_network(self, network: TensorDictModuleBase, name: str, functional: bool) -> None:
+        self.__dict__.setdefault("_network_names", []).append(name)
         self._functional = bool(functional)
         if self._functional:
             self.convert_to_functional(network, name, create_target_params=False)
@@ -161,6 +163,27 @@ class SequenceLossBase(LossModule):
         if params is None:
             return contextlib.nullcontext()
         return params.to_module(getattr(self, name), preserve_module_state=False)
+
+    def validate(self, tensordict: TensorDictBase) -> None:
+        """Run eagerly the data-dependent checks that a compiled forward skips (a ``.any()`` or
+        ``.item()`` would break its graph): those of every module of the network that has a
+        ``validate(tensordict)`` method (e.g. :meth:`SkillTransformer.validate
+        <torchrl_test.modules.SkillTransformer.validate>`), and the loss's own targets. Raises
+        the errors the eager forward raises."""
+        for name in self.__dict__.get("_network_names", ()):
+            with self._network(name):  # a functional loss's parameters and buffers in place
+                for module in getattr(self, name).modules():
+                    if callable(getattr(module, "validate", None)):
+                        module.validate(tensordict)
+
+    def _num_skills(self) -> int | None:
+        """The network's skill vocabulary size (an integer ``num_skills`` of one of its modules), or None."""
+        for name in self.__dict__.get("_network_names", ()):
+            for module in getattr(self, name).modules():
+                value = getattr(module, "num_skills", None)
+                if isinstance(value, int) and not isinstance(value, bool):
+                    return value
+        return None
 
     def _check_reduction(self, reduction: str | None) -> str:
         reduction = "mean" if reduction is None else reduction

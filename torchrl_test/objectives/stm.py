@@ -21,7 +21,16 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 
 from torchrl_test.objectives.common import SequenceLossBase, checking_inputs
 
-__all__ = ["STMLoss", "skill_transition_terms"]
+__all__ = ["STMLoss", "check_skill_targets", "skill_transition_terms"]
+
+
+def check_skill_targets(target: torch.Tensor, num_skills: int | None) -> None:
+    """Raise a ``ValueError`` for skill targets outside ``[0, num_skills)`` (``None``: below 0)."""
+    target = target.long()
+    outside = target < 0 if num_skills is None else (target < 0) | (target >= num_skills)
+    if bool(outside.any()):
+        bound = "[0, inf)" if num_skills is None else f"[0, {num_skills})"
+        raise ValueError(f"skill targets must lie in {bound}, got {target.unique().tolist()}")
 
 
 def skill_transition_terms(logits: torch.Tensor, target: torch.Tensor, label_smoothing: float = 0.0, *,
@@ -37,8 +46,8 @@ def skill_transition_terms(logits: torch.Tensor, target: torch.Tensor, label_smo
         )
     num_skills = logits.shape[-1]
     target = target.long()
-    if check and bool(((target < 0) | (target >= num_skills)).any()):
-        raise ValueError(f"skill targets must lie in [0, {num_skills}), got {target.unique().tolist()}")
+    if check:
+        check_skill_targets(target, num_skills)
     nll = F.cross_entropy(
         logits.reshape(-1, num_skills), target.reshape(-1), reduction="none", label_smoothing=label_smoothing
     ).reshape(target.shape)
@@ -121,6 +130,12 @@ class STMLoss(SequenceLossBase):
 
     def _default_out_keys(self):
         return ["loss_stm", "skill_accuracy", "skill_entropy"]
+
+    def validate(self, tensordict: TensorDictBase) -> None:
+        super().validate(tensordict)
+        target = self._target(tensordict, self.tensor_keys.skill_target)
+        check_skill_targets(self._padded_to_zero(target, self._mask(tensordict, tensordict.batch_size)),
+                            self._num_skills())
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

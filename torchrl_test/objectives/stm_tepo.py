@@ -21,7 +21,7 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 
 from torchrl_test.objectives.common import checking_inputs
-from torchrl_test.objectives.stm import skill_transition_terms
+from torchrl_test.objectives.stm import check_skill_targets, skill_transition_terms
 from torchrl_test.objectives.tepo import TEPOLoss
 
 __all__ = ["TESTLoss", "MODES"]
@@ -104,6 +104,8 @@ class TESTLoss(TEPOLoss):
         self.stm_coef = float(stm_coef)
         self.label_smoothing = float(label_smoothing)
         self.register_buffer("phase", torch.zeros((), dtype=torch.long))
+        self._phase = 0  # the buffer's value as a Python int: no .item() in a compiled forward
+        self.register_load_state_dict_post_hook(_sync_phase)
 
     @property
     def in_keys(self):
@@ -114,6 +116,12 @@ class TESTLoss(TEPOLoss):
         if self.mode == "alternating":
             keys.append("phase")
         return keys
+
+    def validate(self, tensordict: TensorDictBase) -> None:
+        super().validate(tensordict)
+        target = self._target(tensordict, self.tensor_keys.skill_target)
+        check_skill_targets(self._padded_to_zero(target, self._mask(tensordict, tensordict.batch_size)),
+                            self._num_skills())
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -133,11 +141,17 @@ class TESTLoss(TEPOLoss):
         out["skill_accuracy"] = self._masked_mean(correct, mask)
         out["skill_entropy"] = self._masked_mean(entropy, mask)
         if self.mode == "alternating":
-            phase = int(self.phase)
+            phase = self._phase
             for key in list(out):
                 if key.startswith("loss_") and (key == "loss_stm") != (phase == 0):
                     out[key] = out[key].detach()
             out["phase"] = self.phase.clone()
             if torch.is_grad_enabled():
                 self.phase.fill_(1 - phase)
+                self._phase = 1 - phase
         return TensorDict(out, batch_size=[])
+
+
+def _sync_phase(module: TESTLoss, incompatible_keys) -> None:
+    """Keep the Python mirror of the ``phase`` buffer in step after ``load_state_dict``."""
+    module._phase = int(module.phase)

@@ -24,6 +24,8 @@ optim:
   clip_norm: 1.0
 train:
   num_batches: 6000
+  compile: auto                # torch.compile the losses: auto (when the run pays back the compile on its device,
+                               #   torchrl_test.trainers.offline.resolve_compile: this run stays eager) | true | false
 policy:
   target_quantile: 0.9         # R_0 of each skill: this quantile of the returns of the dataset's segments of
                                #   that skill (the reward-to-go restarts at R_0 at every skill switch)

@@ -41,6 +41,7 @@ from torchrl_test.modules import HierarchicalPolicy
 from torchrl_test.skills import NUM_SKILLS
 from torchrl_test.trainers import load_checkpoint, make_offline_trainer, truncate_logs
 from torchrl_test.trainers.distributed import DistributedContext
+from torchrl_test.trainers.offline import COMPILE_CHOICES, resolve_compile
 from torchrl_test.transforms import STRATEGIES, HindsightRelabel
 
 __all__ = ["CONFIG_SECTIONS", "RETURN_QUANTILES", "check_config", "return_quantiles", "rtg_scale_of",
@@ -152,6 +153,9 @@ def _sections(config: Mapping) -> dict:
     num_batches = out["train"]["num_batches"]
     if isinstance(num_batches, bool) or not isinstance(num_batches, int) or num_batches < 1:
         raise ValueError(f"train.num_batches must be a positive integer, got {num_batches!r}")
+    compile_setting = out["train"].get("compile", "auto")
+    if not (isinstance(compile_setting, bool) or compile_setting == "auto"):
+        raise ValueError(f"train.compile must be one of {list(COMPILE_CHOICES)}, got {compile_setting!r}")
     return out
 
 
@@ -187,7 +191,10 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
     ``data`` (``context_length``, ``batch_size``, ``relabel``, ``relabel_ratio``), ``preprocess``
     (:func:`~torchrl_test.methods.data_transform`), ``loss`` (the loss's keyword arguments, e.g.
     ``beta``), ``optim`` (``lr``, ``weight_decay``, ``betas``, ``warmup_steps``, ``min_lr_ratio``,
-    ``clip_norm``), ``train.num_batches``, ``policy.target_quantile`` (``R_0``: this quantile of
+    ``clip_norm``), ``train.num_batches``, ``train.compile`` (``auto``, the default, ``true`` or ``false``: the
+    losses computed by ``torch.compile``, see
+    :func:`~torchrl_test.trainers.offline.resolve_compile`; a compiled run's weights equal an
+    eager run's to float tolerance, not bit for bit), ``policy.target_quantile`` (``R_0``: this quantile of
     the dataset's episode returns) and ``models.<method>`` (the network's keyword arguments).
     Same ``seed``, same batches and weights, and the same bytes in ``path``.
 
@@ -242,13 +249,15 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
         evaluation = _evaluation(spec, net, example, build, record, context_length, seed, target_return, evaluate)
     resumable = {k: cfg[k] for k in ("data", "preprocess", "loss", "optim")} | {"model": build, "method": spec.name}
     optim = {k: (tuple(v) if k == "betas" else v) for k, v in cfg["optim"].items()}
+    compiled = resolve_compile(cfg["train"].get("compile", "auto"), num_batches=cfg["train"]["num_batches"],
+                               device=next(loss.parameters()).device, ddp=ctx.enabled)
     trainer = make_offline_trainer(
         loss, buffer, num_batches=cfg["train"]["num_batches"], frames_per_batch=int(data["batch_size"]) * context_length,
         optim_steps_per_batch=2 if getattr(loss, "mode", "joint") == "alternating" else 1, logger=logger,
         log_interval=log_interval if logger is not None else max(1, cfg["train"]["num_batches"]),
         progress_bar=progress, seed=seed, device=device, checkpoint_path=checkpoint_path,
         checkpoint_interval=checkpoint_interval, config=resumable, evaluate=evaluation, eval_interval=eval_interval,
-        eval_module=net, ddp=ctx.enabled, **optim)
+        eval_module=net, ddp=ctx.enabled, compile=compiled, **optim)
     if resume:
         load_checkpoint(trainer, checkpoint_path, resumable)
         if ctx.is_main:  # rows a killed run logged past the checkpoint: logged again below
@@ -263,6 +272,8 @@ def train_method(method: str | MethodSpec, steps: TensorDictBase | ReplayBuffer,
     train = {"num_batches": int(cfg["train"]["num_batches"]), "batch_size": int(data["batch_size"]),
              "relabel": data["relabel"] if spec.relabel else None, "target_quantile": float(quantile),
              "world_size": ctx.world_size, "final": final}
+    if compiled:  # an eager run's record (and bytes) stay as they were
+        train["compiled"] = True
     return write_policy_checkpoint(path, spec.name, net.to("cpu"), example, preprocessing=record, build=build,
                                    context_length=context_length, seed=seed,
                                    target_return=target_return, return_quantiles=quantiles,

@@ -37,15 +37,19 @@ from torchrl_test.trainers.distributed import (
 from torchrl_test.trainers.logs import BatchProgress, LearningRateLog, flush_logs
 
 __all__ = [
+    "AUTO_COMPILE_MIN_BATCHES",
     "CHECKPOINT_FORMAT",
+    "COMPILE_CHOICES",
     "CheckpointError",
     "CheckpointHook",
     "EvaluationHook",
     "OfflineBatches",
     "WarmupCosine",
+    "compile_loss",
     "load_checkpoint",
     "make_offline_trainer",
     "make_optimizer",
+    "resolve_compile",
     "save_checkpoint",
 ]
 
@@ -379,11 +383,68 @@ class EvaluationHook:
         trainer.register_module(name, self)
 
 
+#: ``compile="auto"`` compiles the loss on a device type listed here for runs of at least this
+#: many batches, the compile time then being paid back (:func:`resolve_compile`); on another
+#: device type it stays eager. See docs/scaling.rst for the measurements behind the numbers.
+AUTO_COMPILE_MIN_BATCHES: dict[str, int] = {}
+#: The values of ``train.compile``.
+COMPILE_CHOICES = ("auto", True, False)
+
+
+def resolve_compile(setting: bool | str, *, num_batches: int, device: str | torch.device | None = None,
+                    ddp: bool = False) -> bool:
+    """Whether a training run compiles its loss: ``True`` / ``False`` as given, ``"auto"`` when
+    the run is long enough on its device type to pay back the compile
+    (:data:`AUTO_COMPILE_MIN_BATCHES`) and is not data-parallel.
+
+    Examples:
+        >>> resolve_compile("auto", num_batches=6000, device="cpu"), resolve_compile(True, num_batches=10)
+        (False, True)
+    """
+    if isinstance(setting, str) and setting == "auto":
+        minimum = AUTO_COMPILE_MIN_BATCHES.get(torch.device(device or "cpu").type)
+        return not ddp and minimum is not None and num_batches >= minimum
+    if not isinstance(setting, bool):
+        raise ValueError(f"train.compile must be one of {list(COMPILE_CHOICES)}, got {setting!r}")
+    if setting and ddp:
+        raise ValueError("train.compile=true is not supported under data-parallel training (torchrun): "
+                         "set train.compile=false or auto")
+    return setting
+
+
+def compile_loss(loss_module: nn.Module) -> Callable[[TensorDictBase], TensorDictBase]:
+    """``torch.compile`` of ``loss_module``'s forward for training steps: fixed shapes (one graph
+    per batch shape), dropout drawn by the eager random generator (inductor's
+    ``fallback_random``, which is also faster on CPU than its own generator). The module itself
+    stays eager: checkpoints hold its state as without compiling. Its data-dependent input
+    checks do not run inside the graph; call ``loss_module.validate(batch)`` before each call
+    (:class:`~torchrl_test.objectives.common.SequenceLossBase.validate`), as the trainer does."""
+    return torch.compile(loss_module, dynamic=False, options={"fallback_random": True})
+
+
 class _DetachedStepper(DefaultOptimizationStepper):
-    """TorchRL's default step (sum of ``loss_*``, backward, clip, step), returning detached values."""
+    """TorchRL's default step (sum of ``loss_*``, backward, clip, step), returning detached values.
+
+    With ``compiled`` (:func:`compile_loss` of the trainer's loss), the losses come from the
+    compiled forward, after the loss's eager :meth:`validate` checks of the batch."""
+
+    def __init__(self, compiled: Callable[[TensorDictBase], TensorDictBase] | None = None) -> None:
+        super().__init__()
+        self.compiled = compiled
 
     def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        return super().step(trainer, sub_batch).detach()
+        if self.compiled is None:
+            return super().step(trainer, sub_batch).detach()
+        validate = getattr(trainer.loss_module, "validate", None)
+        if validate is not None:
+            validate(sub_batch)
+        losses_td = self.compiled(sub_batch)
+        sum(item for key, item in losses_td.items() if key.startswith("loss")).backward()
+        gn = self._compute_and_clip_grad_norm(trainer.optimizer, trainer.clip_grad_norm, trainer.clip_norm)
+        losses_td["grad_norm"] = torch.tensor(gn)
+        trainer.optimizer.step()
+        trainer.optimizer.zero_grad()
+        return losses_td.detach()
 
 
 def make_offline_trainer(
@@ -412,6 +473,7 @@ def make_offline_trainer(
     eval_interval: int = 0,
     eval_module: nn.Module | None = None,
     ddp: bool | None = None,
+    compile: bool = False,
 ) -> Trainer:
     """A :class:`torchrl.trainers.Trainer` that trains ``loss_module`` on ``num_batches`` buffer batches.
 
@@ -430,6 +492,10 @@ def make_offline_trainer(
     (:class:`~torchrl_test.trainers.distributed.DataParallelStepper`), and only rank 0 logs (its
     local batch's losses), evaluates, shows progress and writes checkpoints. ``num_batches``
     counts optimiser steps; a step consumes ``world_size`` local batches.
+
+    ``compile=True`` computes the losses with :func:`compile_loss` (the batch checked eagerly
+    first); the first steps then pay the compile (:func:`resolve_compile` decides ``"auto"``). A
+    compiled run gives the eager run's losses to float tolerance, not its bits.
 
     Examples:
         >>> import torch
@@ -457,7 +523,9 @@ def make_offline_trainer(
         ddp = ctx.enabled
     if ddp and not ctx.enabled:
         raise RuntimeError("ddp=True needs an initialised multi-rank process group (launch with torchrun)")
-    stepper = _DetachedStepper()
+    if compile and ddp:
+        raise ValueError("compile=True is not supported with data-parallel training")
+    stepper = _DetachedStepper(compile_loss(loss_module) if compile else None)
     if ddp:
         seed = seed + ctx.rank
         broadcast_module(loss_module)

@@ -8,6 +8,13 @@
 - ``decision_latency_ms``: median time of one deterministic action from a single context of 10
   steps (CPU, no grad) through the TorchRL actor (goal: <= 2 ms), with the default number of
   threads and with one (``decision_latency_1thread_ms``);
+- ``compiled_samples_per_s``: the same Trainer step with the losses computed by ``torch.compile``
+  (``make_offline_trainer(compile=True)``, the batch validated eagerly first), after its compile;
+  ``compiled_over_eager`` is its ratio to ``trainer_samples_per_s`` (the goal: >= 2),
+  ``compile_s`` the compile's wall time on an empty inductor cache (the first steps' time beyond
+  their steady cost), ``break_even_batches`` the run length from which compiling saves time
+  (none when it is not faster), and ``compiled_loss_rel_error`` how far the compiled losses are
+  from the eager ones on the same batch and weights;
 - ``peak_rss_mib``: peak resident memory of the process after training;
 - ``load_average``: the machine's 1-minute load when the run ended (timings on a shared machine
   are only comparable at similar load).
@@ -18,7 +25,11 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import tempfile
 import time
+
+# a cold compile is measured (inductor caches compiled graphs on disk across processes)
+os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", tempfile.mkdtemp(prefix="bench_train_inductor_"))
 
 import torch
 import torch.nn.functional as F
@@ -31,6 +42,7 @@ from torchrl_test.data.synthetic import synthetic_trajectories
 from torchrl_test.modules import TESTModel
 from torchrl_test.objectives import TESTLoss
 from torchrl_test.trainers import WarmupCosine, make_offline_trainer, make_optimizer
+from torchrl_test.trainers.offline import compile_loss
 
 # The recipes' defaults (recipes/config/training.yaml: TEST's network, the windows of a batch).
 _TRAINING = load_config("training")
@@ -53,12 +65,24 @@ def _model(example):
     return TESTModel.from_example(example, context_length=CONTEXT, seed=0, **MODEL)
 
 
-def trainer_run(batch, steps: int, functional: bool):
-    loss = TESTLoss(_model(batch).make_actor(ensemble=True), functional=functional)
+def trainer_run(batch, steps: int, functional: bool, loss=None, compile: bool = False):
+    loss = loss if loss is not None else TESTLoss(_model(batch).make_actor(ensemble=True), functional=functional)
     trainer = make_offline_trainer(
-        loss, _SameBatch(batch), num_batches=steps, warmup_steps=200, progress_bar=False, seed=0
+        loss, _SameBatch(batch), num_batches=steps, warmup_steps=200, progress_bar=False, seed=0, compile=compile
     )
     return trainer.train
+
+
+def compiled_loss_error(loss, batch) -> float:
+    """Largest relative difference of the compiled losses from the eager ones (same batch, weights, seed)."""
+    compiled = compile_loss(loss)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        eager = loss(batch)
+        torch.manual_seed(0)
+        out = compiled(batch)
+    return max(float(((out[k] - eager[k]).abs() / eager[k].abs().clamp_min(1e-6)).detach()) for k in eager.keys()
+               if k.startswith("loss_"))
 
 
 def plain_run(batch, steps: int):
@@ -103,7 +127,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10, help="training steps per timing")
     parser.add_argument("--repeat", type=int, default=5, help="timings per variant (interleaved)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled variant")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     windows = window_replay_buffer(synthetic_trajectories(64, seed=0), CONTEXT, BATCH)
     windows.set_rng(torch.Generator().manual_seed(0))
@@ -114,6 +142,13 @@ def main() -> None:
         "trainer": lambda: trainer_run(batch, args.steps, functional=True),
         "trainer_nonfunctional": lambda: trainer_run(batch, args.steps, functional=False),
     }
+    compiled = {}
+    if not args.no_compile:  # one loss, compiled once: each timing is a new Trainer over it
+        loss = TESTLoss(_model(batch).make_actor(ensemble=True))
+        start = time.perf_counter()
+        trainer_run(batch, args.steps, True, loss=loss, compile=True)()
+        compiled["first_s"] = time.perf_counter() - start
+        variants["compiled"] = lambda: trainer_run(batch, args.steps, True, loss=loss, compile=True)
     timings = {name: [] for name in variants}
     for _ in range(args.repeat):  # interleave the variants so machine load hits all alike
         for name, build in variants.items():
@@ -121,6 +156,15 @@ def main() -> None:
             timings[name].append(time_call(fn, repeat=1, warmup=0)["median_s"] / args.steps)
     per_step = {name: statistics.median(t) for name, t in timings.items()}
     best = {name: min(t) for name, t in timings.items()}  # least disturbed by other load
+    if compiled:
+        eager, fast = per_step["trainer"], per_step["compiled"]
+        compiled.update(
+            compiled_samples_per_s=BATCH / fast,
+            compiled_over_eager=eager / fast,
+            compile_s=max(0.0, compiled["first_s"] - args.steps * fast),
+            compiled_loss_rel_error=compiled_loss_error(loss, batch),
+        )
+        compiled["break_even_batches"] = (round(compiled["compile_s"] / (eager - fast)) if eager > fast else None)
     latency = decision_latency(batch, repeat=200)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a single small forward pass: one thread avoids synchronisation
@@ -139,6 +183,7 @@ def main() -> None:
         slowdown=per_step["trainer"] / per_step["plain"],
         slowdown_nonfunctional=per_step["trainer_nonfunctional"] / per_step["plain"],
         slowdown_best=best["trainer"] / best["plain"],
+        **{k: v for k, v in compiled.items() if k != "first_s"},
         step_ms={name: 1e3 * t for name, t in per_step.items()},
         step_ms_all={name: [round(1e3 * x, 1) for x in t] for name, t in timings.items()},
         decision_latency_ms=latency["median_ms"],

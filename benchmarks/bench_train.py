@@ -14,7 +14,8 @@
   ``compile_s`` the compile's wall time on an empty inductor cache (the first steps' time beyond
   their steady cost), ``break_even_batches`` the run length from which compiling saves time
   (none when it is not faster), and ``compiled_loss_rel_error`` how far the compiled losses are
-  from the eager ones on the same batch and weights;
+  from the eager ones on the same batch and weights (the compile takes minutes: ``--no-compile``
+  skips this variant);
 - ``peak_rss_mib``: peak resident memory of the process after training;
 - ``load_average``: the machine's 1-minute load when the run ended (timings on a shared machine
   are only comparable at similar load).
@@ -23,13 +24,18 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
+import shutil
 import statistics
 import tempfile
 import time
 
-# a cold compile is measured (inductor caches compiled graphs on disk across processes)
-os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", tempfile.mkdtemp(prefix="bench_train_inductor_"))
+# a cold compile is measured (inductor caches compiled graphs on disk across processes): an empty
+# cache of this process's own, removed at exit
+if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench_train_inductor_")
+    atexit.register(shutil.rmtree, os.environ["TORCHINDUCTOR_CACHE_DIR"], ignore_errors=True)
 
 import torch
 import torch.nn.functional as F

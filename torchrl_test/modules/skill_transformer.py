@@ -138,6 +138,7 @@ def _mode_network(actor: TensorDictModuleBase):
              and not last.return_log_prob and not getattr(last, "safe", False) and last.num_samples is None
              and getattr(last, "_generator", None) is None and getattr(last, "_generator_key", None) is None
              and not actor.return_composite and not actor._forward_hooks and not last._forward_hooks
+             and not actor._forward_pre_hooks and not last._forward_pre_hooks
              and list(last.dist_keys) == ["loc", "scale"] and len(last.out_keys) == 1)
     if not plain:
         return None

@@ -239,8 +239,9 @@ def make_policy(cfg: Mapping, root: Path, method: str, seed: int | tuple[int, ..
 
 #: The sections of a results folder's summary that define its experiment (besides ``dataset``).
 _EXPERIMENT = ("dataset", *CONFIG_SECTIONS)
-#: Fields that leave the experiment as it is.
-_FREE = {"dataset.path"}
+#: Fields that leave the experiment as it is (``train.compile``: how the loss runs, the same loss to
+#: float tolerance; each checkpoint records whether it was compiled).
+_FREE = {"dataset.path", "train.compile"}
 
 
 def _flat(tree: Mapping, prefix: str = "") -> dict:

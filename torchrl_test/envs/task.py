@@ -97,9 +97,9 @@ def step_cap(furniture: str | FurnitureSpec) -> int:
     4 mm pitch            5       499.5 / 556         750
     ====================  ======  ==================  ======
 
-    The stool's 202 steps were measured with the demonstrator the reproduction's dataset was
-    collected with (its regrasp came down to where the tool released; the regrasp at the leg's
-    grasp point takes 199 there): the measurement behind the cap of 300. 102 steps a turn
+    :data:`STEP_CAP_BASE` keeps the 202 steps that set the built-in pieces' cap of 300 (the
+    stool's longest on those states; today's demonstrator, regrasping at the leg's grasp point,
+    takes 199 there, within the same cap). 102 steps a turn
     is the least that takes the line through (1.1 turns, 202 steps) over the longest episode of
     every measured piece (the 4-turn piece's 497 sets it; 76-91 steps a turn cover the others),
     so every measured piece's longest episode is at most its cap / 1.25. A thread of

@@ -52,7 +52,7 @@ from torchrl_test.transforms import suffix_sum
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
-__all__ = ["CONFIG_DIR", "as_dict", "dataset_pieces", "check_max_steps", "check_results_dir", "checkpoint_path", "ensemble_key",
+__all__ = ["CONFIG_DIR", "as_dict", "dataset_pieces", "furniture_ranges", "check_max_steps", "check_results_dir", "checkpoint_path", "ensemble_key",
            "eval_path", "evaluate_one", "git_commit", "load_config", "load_evaluations", "load_furniture_modules", "log",
            "make_dataset", "make_heuristic", "make_policy",
            "heuristic_config", "policy_name", "row_labels", "skill_embeddings", "sweep_targets", "target_kwargs", "training_sections",
@@ -127,8 +127,13 @@ def dataset_pieces(dataset: Mapping):
     if first not in DEVELOPMENT_SEEDS or first + count - 1 not in DEVELOPMENT_SEEDS:
         raise ValueError(f"dataset.family seeds {first}-{first + count - 1} leave the development range "
                          f"{DEVELOPMENT_SEEDS.start}-{DEVELOPMENT_SEEDS.stop - 1}: the report pieces never go into data")
-    ranges = FurnitureRanges(**{k: tuple(v) if isinstance(v, list) else v for k, v in dict(dataset.get("ranges") or {}).items()})
-    return furniture_family(range(first, first + count), ranges)
+    return furniture_family(range(first, first + count), furniture_ranges(dataset.get("ranges")))
+
+
+def furniture_ranges(overrides) -> FurnitureRanges:
+    """:class:`~torchrl_test.envs.family.FurnitureRanges` with a config's ``ranges`` overrides
+    (lists, as Hydra hands them over, become the ranges' tuples)."""
+    return FurnitureRanges(**{k: tuple(v) if isinstance(v, list) else v for k, v in dict(overrides or {}).items()})
 
 
 def make_dataset(dataset: Mapping, *, num_workers: int = 1, progress: bool = True,

@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.utils import log
+from recipes.utils import furniture_ranges, log
 from torchrl_test._atomic import write_json_atomically
 from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
-from torchrl_test.envs.family import FurnitureRanges, furniture_family, register_family
+from torchrl_test.envs.family import furniture_family, register_family
 from torchrl_test.envs.task import step_cap
 from torchrl_test.evaluation import evaluate_policy, initial_state_list, make_eval_env
 from torchrl_test.evaluation.family import (
@@ -60,8 +60,7 @@ def zero_shot(cfg: DictConfig) -> dict:
     torch.set_num_threads(int(cfg.threads))
     if int(cfg.pieces) < 1 or int(cfg.episodes) < 1:
         raise ValueError(f"pieces and episodes must be >= 1, got pieces={cfg.pieces}, episodes={cfg.episodes}")
-    ranges = FurnitureRanges(**{k: tuple(v) if isinstance(v, list) else v
-                                for k, v in OmegaConf.to_container(cfg.ranges).items()})
+    ranges = furniture_ranges(OmegaConf.to_container(cfg.ranges))
     family = furniture_family(range(int(cfg.first_seed), int(cfg.first_seed) + int(cfg.pieces)), ranges)
     names = register_family(family)
     dataset = OmegaConf.to_container(cfg.dataset)

@@ -42,6 +42,12 @@ def describe_piece(spec) -> dict:
             "cap": step_cap(spec)}
 
 
+def _reference_return(episodes, reference: str | None, piece: str) -> float | None:
+    """The ``reference`` policy's mean return on ``piece`` (AR's normalizer), None without one."""
+    eps = episodes.get((reference, piece)) if reference is not None else None
+    return float(np.mean([e["return"] for e in eps])) if eps else None
+
+
 def piece_rows(episodes: Mapping[tuple[str, str], Sequence[Mapping]], pieces: Mapping[str, Mapping],
                policies: Sequence[str], reference: str | None = None) -> list[dict]:
     """One row per piece: its description (``pieces[name]``) and, per policy ``p``, ``ASR_p``,
@@ -50,9 +56,7 @@ def piece_rows(episodes: Mapping[tuple[str, str], Sequence[Mapping]], pieces: Ma
     rows = []
     for name, description in pieces.items():
         row = {"piece": name, **description}
-        ref = None
-        if reference is not None and (reference, name) in episodes:
-            ref = float(np.mean([e["return"] for e in episodes[(reference, name)]]))
+        ref = _reference_return(episodes, reference, name)
         for policy in policies:
             eps = episodes.get((policy, name))
             if not eps:
@@ -82,8 +86,7 @@ def family_summary(episodes: Mapping[tuple[str, str], Sequence[Mapping]], pieces
         pooled = []
         for p in names:
             eps = list(episodes[(policy, p)])
-            ref = (float(np.mean([e["return"] for e in episodes[(reference, p)]]))
-                   if reference is not None and episodes.get((reference, p)) else None)
+            ref = _reference_return(episodes, reference, p)
             if ref is not None:
                 eps = [{**e, "AR": normalized_return(e["return"], ref)} for e in eps]
             per_piece[p] = aggregate(eps)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -145,13 +146,20 @@ def goal_slice(x: torch.Tensor, field: str) -> torch.Tensor:
 
 
 def quat_angle(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
-    """Rotation angle (radians, in [0, pi]) between unit quaternions, sign-invariant."""
+    """Rotation angle (radians, in [0, pi]) between unit quaternions, sign-invariant (tensors or
+    NumPy arrays)."""
+    if not torch.is_tensor(q1):
+        return 2.0 * np.arccos(np.minimum(np.abs((q1 * q2).sum(-1)), 1.0))
     dot = (q1 * q2).sum(-1).abs().clamp(max=1.0)
     return 2.0 * torch.arccos(dot)
 
 
+def _norm(x):
+    return x.norm(dim=-1) if torch.is_tensor(x) else np.linalg.norm(x, axis=-1)
+
+
 def _pos(s, g, field):
-    return POSITION_SCALE * (goal_slice(s, field) - goal_slice(g, field)).norm(dim=-1)
+    return POSITION_SCALE * _norm(goal_slice(s, field) - goal_slice(g, field))
 
 
 def _ang(s, g, field):
@@ -159,7 +167,7 @@ def _ang(s, g, field):
 
 
 def _depth(s, g):
-    return DEPTH_SCALE * (goal_slice(s, "thread_depth") - goal_slice(g, "thread_depth")).abs()[..., 0]
+    return DEPTH_SCALE * abs(goal_slice(s, "thread_depth") - goal_slice(g, "thread_depth"))[..., 0]
 
 
 # Which body each skill moves towards its goal: the "relevant body" of the skill.
@@ -182,14 +190,19 @@ def goal_distance(achieved: torch.Tensor, goal: torch.Tensor, skill) -> torch.Te
             of each row.
 
     Returns:
-        A tensor of shape ``[...]``.
+        A tensor of shape ``[...]``. NumPy arrays ``achieved`` and ``goal`` with an integer
+        ``skill`` give a NumPy array (the cell's per-step reward, without a tensor's dispatch
+        cost per operation: the same formula, within float64 rounding of the tensor's).
     """
     if achieved.shape[-1] != GOAL_DIM or goal.shape[-1] != GOAL_DIM:
         raise ValueError(
             f"goal_distance expects vectors of size {GOAL_DIM} in the last dimension, got "
             f"achieved {tuple(achieved.shape)} and goal {tuple(goal.shape)}"
         )
-    achieved, goal = torch.broadcast_tensors(achieved, goal)
+    if isinstance(achieved, np.ndarray) and isinstance(goal, np.ndarray) and not torch.is_tensor(skill):
+        achieved, goal = np.broadcast_arrays(achieved, goal)
+        return _PER_SKILL[Skill(int(skill))](achieved, goal)
+    achieved, goal = torch.broadcast_tensors(torch.as_tensor(achieved), torch.as_tensor(goal))
     if not torch.is_tensor(skill):
         return _PER_SKILL[Skill(int(skill))](achieved, goal)
     skill = skill.to(torch.long).expand(achieved.shape[:-1])
@@ -231,6 +244,8 @@ def goal_reward(
     d = (distance_fn or goal_distance)(achieved, goal, skill)
     if reached is None:
         reached = d <= tolerance
+    if not torch.is_tensor(d):
+        return -r_penalty - d + alpha * np.asarray(reached, dtype=d.dtype).reshape(d.shape)
     return -r_penalty - d + alpha * reached.to(d.dtype).reshape(d.shape)
 
 

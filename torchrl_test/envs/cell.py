@@ -33,6 +33,7 @@ from torchrl_test.envs.geometry import (
     quat_mul,
     quat_rotate,
     rotvec_of,
+    vector_norm,
 )
 from torchrl_test.envs.jaco import JacoDriver
 from torchrl_test.envs.safety import SafetyMonitor, SafetyRule
@@ -45,6 +46,8 @@ _BADQPOS, _BADQVEL, _BADQACC = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoc
                                 int(mujoco.mjtWarning.mjWARN_BADQACC))
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                         mujoco.mjtWarning.mjWARN_BADQACC)
+# As plain ints: comparing an array with a bound enum converts every element to an object.
+_EQUALITY_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 # How far the slide may lead or lag its hinge on the helix (its normal error is about 20 um).
 _HELIX_SLACK = 2e-4
 
@@ -168,8 +171,8 @@ class AssemblyCell:
         self.leg_qadr = int(m.jnt_qposadr[joint("leg_free")])
         self.finger_qadr = [int(m.jnt_qposadr[joint(j)]) for j in n.finger_joints]
         self.finger_act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in n.finger_actuators]
-        self._finger_dofs = np.array([m.jnt_dofadr[joint(j)] for j in n.finger_joints])
-        self._is_leg_geom = m.geom_bodyid == self.leg_body
+        self._finger_dofs = [int(m.jnt_dofadr[joint(j)]) for j in n.finger_joints]
+        self._is_leg_geom = (m.geom_bodyid == self.leg_body).tolist()
         self.tactile = TactilePads(m, n.tactile_sensors, n.pads, n.tactile_geoms)
         self.camera = PoseCamera(
             m, CAMERA_POS, {"leg": (n.leg, n.leg_tags), "top": (n.top, n.top_tag)},
@@ -230,11 +233,16 @@ class AssemblyCell:
 
     def leg_contacts(self) -> tuple[bool, bool]:
         """Whether each pad touches the leg."""
-        g1, g2 = self.data.contact.geom1, self.data.contact.geom2
-        leg1, leg2 = self._is_leg_geom[g1], self._is_leg_geom[g2]
         left, right = self.tactile.pad_geoms
-        return (bool(((g1 == left) & leg2).any() or ((g2 == left) & leg1).any()),
-                bool(((g1 == right) & leg2).any() or ((g2 == right) & leg1).any()))
+        is_leg = self._is_leg_geom
+        touch_left = touch_right = False
+        # A few dozen contacts at most: a loop over them beats a dozen array operations.
+        for g1, g2 in self.data.contact.geom.tolist():
+            if is_leg[g2]:
+                touch_left, touch_right = touch_left or g1 == left, touch_right or g1 == right
+            if is_leg[g1]:
+                touch_left, touch_right = touch_left or g2 == left, touch_right or g2 == right
+        return touch_left, touch_right
 
     @property
     def grasped(self) -> bool:
@@ -327,7 +335,7 @@ class AssemblyCell:
         """
         m, d = self.model, self.data
         nefc = d.nefc
-        rows = (d.efc_type[:nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id[:nefc] == self._helix_eq)
+        rows = (d.efc_type[:nefc] == _EQUALITY_CONSTRAINT) & (d.efc_id[:nefc] == self._helix_eq)
         load = float(np.abs(d.efc_force[:nefc][rows]).sum())
         m.dof_frictionloss[self._hinge_dof] = self._hinge_friction + self.config.thread_friction * self.spec.thread_radius * load
         on_helix = d.qpos[self.hinge_qadr] * self.spec.thread_pitch / (2 * math.pi)
@@ -369,8 +377,9 @@ class AssemblyCell:
         pos, quat = self.clip_target(np.asarray(pos, float), np.asarray(quat, float))
         self._set_grip(grip)
         start_pos, start_quat = self.driver.command_pose()
-        distance = float(np.linalg.norm(pos - start_pos))
-        angle = float(np.linalg.norm(rotvec_of(quat_mul(quat, quat_conj(start_quat)))))
+        delta = pos - start_pos
+        rotvec = rotvec_of(quat_mul(quat, quat_conj(start_quat)))
+        distance, angle = vector_norm(delta), vector_norm(rotvec)
         speed = min(cfg.max_speed, self.driver.max_speed)
         angular_speed = min(cfg.max_angular_speed, self.driver.max_angular_speed)
         duration = max(distance / speed, angle / angular_speed)
@@ -378,19 +387,19 @@ class AssemblyCell:
         if max_ticks is None:
             max_ticks = n_motion + 60
         self.safety.start_move(grip, self)
-        rotvec = rotvec_of(quat_mul(quat, quat_conj(start_quat)))
-        data, warnings = self.data, self.data.warning
+        data, warnings = self.data, self.data.warning.number  # a view: read each tick, no copy
+        command, tick_physics = self.driver.command, self._physics_tick
         settled = 0
         for tick in range(1, max_ticks + 1):
             frac = min(1.0, tick / n_motion)
             if frac < 1.0:
-                self.driver.command(start_pos + frac * (pos - start_pos), quat_mul(axis_angle_quat(frac * rotvec), start_quat))
+                command(start_pos + frac * delta, quat_mul(axis_angle_quat(frac * rotvec), start_quat))
             else:
-                self.driver.command(pos, quat)
-            self._physics_tick()
-            if (warnings[_BADQPOS].number or warnings[_BADQVEL].number or warnings[_BADQACC].number
+                command(pos, quat)
+            tick_physics()
+            if (warnings[_BADQPOS] or warnings[_BADQVEL] or warnings[_BADQACC]
                     or not math.isfinite(data.qpos.sum())):
-                unstable = [w.name for w in _DIVERGENCE_WARNINGS if warnings[w].number]
+                unstable = [w.name for w in _DIVERGENCE_WARNINGS if data.warning[w].number]
                 return MoveOutcome("diverged", tick, message=f"physics diverged ({', '.join(unstable) or 'NaN state'})")
             self.camera.update(data, data.time)
             if data.time + 1e-9 >= self._next_tactile:
@@ -412,7 +421,8 @@ class AssemblyCell:
         return MoveOutcome("timeout", max_ticks)
 
     def _fingers_still(self) -> bool:
-        return bool(np.abs(self.data.qvel[self._finger_dofs]).max() < 0.005)
+        qvel = self.data.qvel
+        return all(abs(qvel[dof]) < 0.005 for dof in self._finger_dofs)
 
     def render(self, width: int = 320, height: int = 240, camera: str | None = None) -> np.ndarray:
         """An RGB frame from the fixed camera (or ``camera``)."""

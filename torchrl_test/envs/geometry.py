@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 __all__ = ["align_axis", "shortest_rotation", "quat_mul", "quat_conj", "quat_rotate", "axis_angle_quat", "rotvec_of", "quat_to_mat", "yaw_of_tool",
-           "angle_between", "normalize"]
+           "angle_between", "normalize", "vector_norm"]
 
 
 def normalize(v: np.ndarray) -> np.ndarray:
@@ -31,13 +31,20 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def vector_norm(v: np.ndarray) -> float:
+    """``np.linalg.norm(v)`` of a 1-D vector, computed as it does (``sqrt(v @ v)``, the same bits) without its overhead."""
+    return math.sqrt(float(v @ v))
+
+
 def axis_angle_quat(rotvec: np.ndarray) -> np.ndarray:
     """Quaternion of the rotation vector ``rotvec`` (axis times angle, radians)."""
-    angle = float(np.linalg.norm(rotvec))
+    rotvec = np.asarray(rotvec, dtype=float)
+    angle = vector_norm(rotvec)
     if angle < 1e-12:
         return np.array([1.0, 0.0, 0.0, 0.0])
-    axis = np.asarray(rotvec) / angle
-    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
+    x, y, z = (rotvec / angle).tolist()
+    s = math.sin(angle / 2)
+    return np.array([math.cos(angle / 2), s * x, s * y, s * z])
 
 
 def rotvec_of(q: np.ndarray) -> np.ndarray:
@@ -45,7 +52,7 @@ def rotvec_of(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, float)
     if q[0] < 0:
         q = -q
-    s = np.linalg.norm(q[1:])
+    s = vector_norm(q[1:])
     if s < 1e-12:
         return np.zeros(3)
     return 2.0 * math.atan2(s, q[0]) * q[1:] / s
@@ -58,7 +65,8 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
 
 
 def angle_between(u: np.ndarray, v: np.ndarray) -> float:
-    c = float(np.dot(u, v) / (np.linalg.norm(u) * np.linalg.norm(v)))
+    u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
+    c = float(np.dot(u, v) / (vector_norm(u) * vector_norm(v)))
     return math.acos(max(-1.0, min(1.0, c)))
 
 
@@ -72,7 +80,7 @@ def shortest_rotation(axis: np.ndarray, target: np.ndarray) -> np.ndarray | None
     """Rotation vector of the shortest rotation that carries unit vector ``axis`` onto ``target``
     (None when they are parallel or opposite: no single shortest one)."""
     cross = np.cross(axis, target)
-    norm = float(np.linalg.norm(cross))
+    norm = vector_norm(cross)
     if norm < 1e-9:
         return None
     return cross / norm * angle_between(axis, target)

@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
-import torch
 
 from torchrl_test.envs.cell import AssemblyCell, CellConfig
 from torchrl_test.envs.furniture import GRIPPER_MAX_OPENING, FurnitureSpec, get_furniture
@@ -244,7 +243,7 @@ class OneLegAssembly:
         return np.clip(np.concatenate([delta, rot, [grip]]), -1.0, 1.0)
 
     def step(self, action: np.ndarray, skill: int) -> dict:
-        """Run one policy step; returns reward, goal, skill_done, success, terminated, truncated, safety."""
+        """Run one policy step; returns reward, goal, achieved, skill_done, success, terminated, truncated, safety."""
         if not (isinstance(skill, (int, np.integer)) and 0 <= int(skill) < NUM_SKILLS):
             raise ValueError(f"unknown skill index {skill!r}; skills are {dict(enumerate(SKILL_NAMES))}")
         pos, quat, grip = self.decode_action(action)
@@ -257,11 +256,13 @@ class OneLegAssembly:
         self.assembled = self.is_success()
         skill_done = self.skill_done(self.skill)
         dropped = self.leg_dropped()
-        goal = self.goal(self.skill)
-        reward = self.reward(self.skill, skill_done, goal)
+        achieved = self.achieved()
+        goal = self.goal(self.skill, achieved)
+        reward = self.reward(self.skill, skill_done, goal, achieved)
         return {
             "reward": reward,
             "goal": goal,
+            "achieved": achieved,
             "skill_done": skill_done,
             "success": self.assembled,
             "terminated": self.assembled or dropped,
@@ -299,12 +300,13 @@ class OneLegAssembly:
         leg_pos, leg_quat = _to_frame(top_pos, top_quat, leg[:3], leg[3:])
         return np.concatenate([ee_pos, ee_quat, leg_pos, leg_quat, [cell.thread_depth], [cell.gripper_width]])
 
-    def goal(self, skill: int) -> np.ndarray:
-        """The task's goal for ``skill`` from the current true state, in goal layout (top frame)."""
+    def goal(self, skill: int, achieved: np.ndarray | None = None) -> np.ndarray:
+        """The task's goal for ``skill`` from the current true state, in goal layout (top frame);
+        ``achieved`` is the current :meth:`achieved` state when the caller has it already."""
         cell, spec = self.cell, self.spec
         skill = Skill(int(skill))
         top_pos, top_quat = self.top_frame()
-        g = self.achieved()
+        g = self.achieved() if achieved is None else achieved.copy()
         hole_pos, axis = cell.hole_pose[0], cell.hole_axis
         leg = cell.body_pose(cell.leg_body)
 
@@ -398,13 +400,15 @@ class OneLegAssembly:
         pos = self.cell.data.xpos[self.cell.leg_body]
         return bool(pos[2] < -0.02 or np.abs(pos[:2]).max() > 0.4)
 
-    def reward(self, skill: int, skill_done: bool, goal: np.ndarray | None = None) -> float:
-        """The paper's reward of the current state for ``skill`` (its goal computed unless given)."""
-        g = torch.as_tensor(self.goal(skill) if goal is None else goal)
-        s = torch.as_tensor(self.achieved())
+    def reward(self, skill: int, skill_done: bool, goal: np.ndarray | None = None,
+               achieved: np.ndarray | None = None) -> float:
+        """The paper's reward of the current state for ``skill`` (its goal and achieved state
+        computed unless given)."""
+        s = self.achieved() if achieved is None else achieved
+        g = self.goal(skill, s) if goal is None else goal
         c = self.config
         return float(goal_reward(s, g, int(skill), r_penalty=c.r_penalty, alpha=c.alpha,
-                                 reached=torch.tensor(skill_done)))
+                                 reached=np.asarray(bool(skill_done))))
 
     # -- observations ------------------------------------------------------------------
     def observation(self) -> dict[str, np.ndarray]:
@@ -448,14 +452,15 @@ class OneLegAssembly:
             obs["pixels"] = np.ascontiguousarray(cell.render(width=w, height=h).transpose(2, 0, 1))
         return obs
 
-    def state(self) -> dict[str, np.ndarray]:
-        """Privileged truth: 6D poses of the parts (world), thread depth, the achieved state."""
+    def state(self, achieved: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Privileged truth: 6D poses of the parts (world), thread depth, the achieved state
+        (``achieved``, when the caller has it already)."""
         cell = self.cell
         return {
             "leg_pose": cell.body_pose(cell.leg_body).astype(np.float32),
             "top_pose": cell.body_pose(cell.top_body).astype(np.float32),
             "thread_depth": np.array([cell.thread_depth], dtype=np.float32),
-            "achieved": self.achieved().astype(np.float32),
+            "achieved": (self.achieved() if achieved is None else achieved).astype(np.float32),
         }
 
     @property

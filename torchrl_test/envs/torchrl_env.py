@@ -125,18 +125,18 @@ class FurnitureEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def _observe(self, goal: np.ndarray, **flags) -> TensorDict:
+    def _observe(self, goal: np.ndarray, achieved: np.ndarray | None = None, **flags) -> TensorDict:
         task = self.task
         obs = {k: torch.from_numpy(v) for k, v in task.observation().items()}
-        state = {k: torch.from_numpy(v) for k, v in task.state().items()}
+        state = {k: torch.from_numpy(v) for k, v in task.state(achieved).items()}
         out = {
             "observation": obs,
             "state": state,
             "goal": torch.from_numpy(goal.astype(np.float32)),
-            "timestep": torch.tensor(task.steps),
+            "timestep": torch.from_numpy(np.array(task.steps, dtype=np.int64)),
         }
         for key, value in flags.items():
-            out[key] = torch.tensor([value], dtype=torch.int64 if key == "safety" else torch.bool)
+            out[key] = torch.from_numpy(np.array([value], dtype=np.int64 if key == "safety" else np.bool_))
         return TensorDict(out, batch_size=[], device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -158,19 +158,20 @@ class FurnitureEnv(EnvBase):
             raise ValueError(f"'action' must have shape ({ACTION_DIM},), got {tuple(action.shape)}")
         if action.dtype.is_complex or action.dtype == torch.bool:
             raise TypeError(f"'action' must hold {ACTION_DIM} real numbers in [-1, 1], got a {action.dtype} tensor")
-        if not torch.isfinite(action).all():
-            raise ValueError(f"'action' contains NaN or inf: {action.tolist()}")
+        values = action.detach().cpu().numpy()
+        if not np.isfinite(values).all():
+            raise ValueError(f"'action' contains NaN or inf: {values.tolist()}")
         skill = tensordict.get("skill", None)
         if skill is None:
             raise KeyError(f"FurnitureEnv.step: the input tensordict has no 'skill' key (one of {SKILL_NAMES})")
         skill = skill_index(skill, "skill")
-        result = self.task.step(action.detach().cpu().numpy(), skill)
+        result = self.task.step(values, skill)
         out = self._observe(
-            result["goal"], skill_done=result["skill_done"], success=result["success"], diverged=result["diverged"],
+            result["goal"], result["achieved"], skill_done=result["skill_done"], success=result["success"], diverged=result["diverged"],
             safety=result["safety"], terminated=result["terminated"], truncated=result["truncated"],
             done=result["terminated"] or result["truncated"],
         )
-        out["reward"] = torch.tensor([result["reward"]], dtype=torch.float32)
+        out["reward"] = torch.from_numpy(np.array([result["reward"]], dtype=np.float32))
         return out
 
     # -- conveniences --------------------------------------------------------------------

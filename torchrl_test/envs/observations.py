@@ -73,6 +73,7 @@ class ObservationLayout:
             self._slices[f.name] = slice(start, start + f.size)
             start += f.size
         self.dim = start
+        self._names = frozenset(names)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -95,16 +96,17 @@ class ObservationLayout:
 
     def pack(self, parts: Mapping[str, np.ndarray], dtype=np.float32) -> np.ndarray:
         """The flat vector of named ``parts`` (every field, each of its size), in storage order."""
-        missing, extra = set(self.names) - set(parts), set(parts) - set(self.names)
-        if missing or extra:
+        if parts.keys() != self._names:
+            missing, extra = self._names - parts.keys(), parts.keys() - self._names
             raise KeyError(f"{self.modality}: missing fields {sorted(missing)}, unknown fields {sorted(extra)}")
-        out = []
+        out = np.empty(self.dim, dtype=dtype)
         for f in self.fields:
-            value = np.atleast_1d(np.asarray(parts[f.name], dtype=np.float64))
-            if value.shape != (f.size,):
-                raise ValueError(f"{self.modality}.{f.name} must have {f.size} entries, got shape {value.shape}")
-            out.append(value)
-        return np.concatenate(out).astype(dtype)
+            value = parts[f.name]
+            # Checked before the assignment, which would broadcast one number over a field.
+            if np.shape(value) not in ((f.size,), () if f.size == 1 else None):
+                raise ValueError(f"{self.modality}.{f.name} must have {f.size} entries, got shape {np.shape(value)}")
+            out[self._slices[f.name]] = value
+        return out
 
     def __repr__(self) -> str:
         return f"ObservationLayout({self.modality!r}, {', '.join(f'{f.name}[{f.size}]' for f in self.fields)})"

@@ -42,6 +42,8 @@ class TactilePads:
         self._sensor_adr = []
         self.pad_geoms = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in pad_geom_names]
         self.pad_bodies = [int(model.geom_bodyid[g]) for g in self.pad_geoms]
+        self._is_pad = np.zeros(model.ngeom, dtype=bool)
+        self._is_pad[self.pad_geoms] = True
         for name in sensor_names:
             sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
             if sid < 0:
@@ -85,35 +87,34 @@ class TactilePads:
 
     def _splat_shear(self, data, out, normal):
         contacts = data.contact
-        geom1, geom2 = contacts.geom1, contacts.geom2
-        left, right = self.pad_geoms
-        index = np.flatnonzero((geom1 == left) | (geom1 == right) | (geom2 == left) | (geom2 == right))
+        geom = contacts.geom  # [ncon, 2]
+        on_pad = self._is_pad[geom]
+        index = np.flatnonzero(on_pad[:, 0] | on_pad[:, 1])
         if not index.size:
             return
         forces = np.empty((index.size, 3))
-        for k, i in enumerate(index):
-            mujoco.mj_contactForce(self.model, data, int(i), self._force)
+        for k, i in enumerate(index.tolist()):
+            mujoco.mj_contactForce(self.model, data, i, self._force)
             forces[k] = self._force[:3]
         # Contact-frame force on geom2 -> world; flipped where the pad is geom2, so it is the
         # force the pad feels from the part.
         world = np.einsum("kji,kj->ki", contacts.frame[index].reshape(-1, 3, 3), forces)
-        pad_is_geom2 = (geom2[index] == left) | (geom2[index] == right)
+        geom, pad_is_geom2 = geom[index], on_pad[index, 1]
         world[pad_is_geom2] *= -1.0
-        pad = np.where(pad_is_geom2, geom2[index], geom1[index]) == right
-        bodies = np.asarray(self.pad_bodies)[pad.astype(int)]
+        pad = np.where(pad_is_geom2, geom[:, 1], geom[:, 0]) == self.pad_geoms[1]
+        bodies = np.where(pad, self.pad_bodies[1], self.pad_bodies[0])
         rot = data.xmat[bodies].reshape(-1, 3, 3)
         local = np.einsum("kji,kj->ki", rot, world)
         rel = np.einsum("kji,kj->ki", rot, contacts.pos[index] - data.xpos[bodies])
         d2 = ((self._taxel_xy[None] - rel[:, None, None, :2]) ** 2).sum(-1)
         weights = np.exp(-d2 / (2 * _SPLAT_SIGMA**2))
         weights *= weights[0].size / (4 * (weights.sum((1, 2), keepdims=True) + 1e-9))
-        flat = weights.reshape(index.size, -1)
-        for p in (0, 1):
-            sel = pad == p
-            if sel.any():
-                normal[p] = np.abs(local[sel, 2]).sum()
-                shear = local[sel, :2].T @ flat[sel]  # [2, taxels]
-                out[p, 1:3] += SHEAR_COMPLIANCE_MM_PER_N * shear.reshape(2, *self.shape)
+        # Each pad's shear in one product: the other pad's contacts enter as exact zeros.
+        per_pad = np.stack([~pad, pad])[:, :, None] * local[None, :, :2]  # [pad, contact, xy]
+        shear = per_pad.transpose(0, 2, 1) @ weights.reshape(index.size, -1)  # [pad, xy, taxels]
+        out[:, 1:3] += SHEAR_COMPLIANCE_MM_PER_N * shear.reshape(2, 2, *self.shape)
+        for p, sel in enumerate((~pad, pad)):
+            normal[p] = np.abs(local[sel, 2]).sum()
 
 
 class PoseCamera:

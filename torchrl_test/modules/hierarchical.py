@@ -20,6 +20,10 @@ same transforms: ``env_transform`` holds them, and
 ``TransformedEnv(env, policy.env_transform.clone())`` is the env it is deployed on (the
 evaluation harness builds it so).
 
+``policy.to(device)`` (e.g. ``"cuda"``) moves the actor and the context window: the env's entries
+are read onto that device and the outputs are written back on the device of the input, so a CPU
+env (the cell) steps a CUDA policy; the env's copy of ``env_transform`` follows the env's device.
+
 Examples:
     >>> import torch
     >>> from torchrl.envs import TransformedEnv
@@ -227,7 +231,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
             raise RuntimeError("record_executed: call the policy on the step first")
         batch = self._window.shape[0]
         self._window.get(self.action_key)[:, -1] = action.reshape(batch, -1).to(self._window.get(self.action_key))
-        self._skill = skill.reshape(batch).long().clone()
+        self._skill = skill.reshape(batch).long().to(self._device, copy=True)
         if self.condition_on_skill:
             self._window.get(self.skill_key)[:, -1] = self._skill
 
@@ -245,25 +249,30 @@ class HierarchicalPolicy(TensorDictModuleBase):
             raise KeyError(f"HierarchicalPolicy: the input has no entry {key!r}{hint}")
         return value
 
+    @property
+    def _device(self) -> torch.device:
+        """Where the window lives: the device the policy was moved to (that of its buffers)."""
+        return self._targets.device
+
     def _init_window(self, td: TensorDictBase, batch: int) -> None:
-        h = self.context_length
-        fields = {key: torch.zeros(batch, h, *self._read(td, key).shape[1:], dtype=self._read(td, key).dtype)
-                  for key in self.observation_keys}
+        h, device = self.context_length, self._device
+        fields = {key: torch.zeros(batch, h, *self._read(td, key).shape[1:], dtype=self._read(td, key).dtype,
+                                   device=device) for key in self.observation_keys}
         window = TensorDict(fields, batch_size=[batch, h])
-        window.set(self.return_to_go_key, torch.zeros(batch, h, 1))
-        window.set(self.skill_key, torch.zeros(batch, h, dtype=torch.long))
-        window.set(self.timestep_key, torch.zeros(batch, h, dtype=torch.long))
-        window.set(self.mask_key, torch.zeros(batch, h, dtype=torch.bool))
-        window.set(self.action_key, torch.zeros(batch, h, self._action_dim(td, window)))
+        window.set(self.return_to_go_key, torch.zeros(batch, h, 1, device=device))
+        window.set(self.skill_key, torch.zeros(batch, h, dtype=torch.long, device=device))
+        window.set(self.timestep_key, torch.zeros(batch, h, dtype=torch.long, device=device))
+        window.set(self.mask_key, torch.zeros(batch, h, dtype=torch.bool, device=device))
+        window.set(self.action_key, torch.zeros(batch, h, self._action_dim(td, window), device=device))
         self._window = window
         # the window's tensors by role (observations by key), rolled and written in place
         self._leaves = {key: window.get(key) for key in self.observation_keys}
         self._leaves.update({role: window.get(key) for role, key in (
             ("return_to_go", self.return_to_go_key), ("skill", self.skill_key), ("timestep", self.timestep_key),
             ("mask", self.mask_key), ("action", self.action_key))})
-        self._skill = torch.full((batch,), self.initial_skill, dtype=torch.long)
+        self._skill = torch.full((batch,), self.initial_skill, dtype=torch.long, device=device)
         self._rtg = self._targets[self._skill].clone()
-        self._reward_sum = torch.zeros(batch)
+        self._reward_sum = torch.zeros(batch, device=device)
 
     def _action_dim(self, td: TensorDictBase, window: TensorDictBase) -> int:
         if self.action_dim is not None:
@@ -308,10 +317,13 @@ class HierarchicalPolicy(TensorDictModuleBase):
             raise ValueError(f"HierarchicalPolicy expects an unbatched or [B] input, got {tuple(tensordict.batch_size)}")
         unbatched = tensordict.batch_dims == 0
         batch = 1 if unbatched else tensordict.batch_size[0]
-        timestep = self._read(tensordict, self.step_count_key).reshape(batch).long()
+        device = self._device
+        timestep = self._read(tensordict, self.step_count_key)
+        out_device = timestep.device  # the outputs go back where the env's entries are
+        timestep = timestep.reshape(batch).long().to(device)
         skill_done = tensordict.get(self.skill_done_key, None) if self.skill_done_key is not None else None
-        skill_done = None if skill_done is None else skill_done.reshape(batch).bool()
-        reward_sum = self._read(tensordict, self.reward_sum_key).reshape(batch).float()
+        skill_done = None if skill_done is None else skill_done.reshape(batch).bool().to(device)
+        reward_sum = self._read(tensordict, self.reward_sum_key).reshape(batch).float().to(device)
         for key in self.frame_keys:  # the env applies this policy's transforms
             self._read(tensordict, key)
         if self._window is None or self._window.shape[0] != batch:
@@ -336,7 +348,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         if any_fresh:
             leaves["mask"] &= ~fresh[:, None]
         for key in self.observation_keys:
-            leaves[key][:, -1] = self._read(tensordict, key)
+            leaves[key][:, -1] = self._read(tensordict, key).to(device)
         leaves["return_to_go"][:, -1, 0] = rtg
         leaves["action"][:, -1] = 0.0  # a_i is not known yet (the z_i token never sees it)
         leaves["timestep"][:, -1] = timestep
@@ -377,7 +389,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         for key in self.record_keys:
             outputs[key] = out.get(key)[:, -1].clone()
         for key, value in outputs.items():
-            tensordict.set(key, value.squeeze(0) if unbatched else value)
+            tensordict.set(key, (value.squeeze(0) if unbatched else value).to(out_device))
         return tensordict
 
 

@@ -7,7 +7,9 @@ vision-noise sweep and its return-to-go sweep (``R_0`` at several quantiles of t
 returns, and the return input held), and writes Table 1 / Table 2 / the sweep (Markdown + CSV),
 the per-skill bar plot of TEST and the demonstrator, the return/steps correlation, the t-SNE of
 TEST's encoder and a few videos into ``results_dir``. Every stage is skipped
-when its output exists, so an interrupted run resumes. Configuration:
+when its output exists, so an interrupted run resumes; each stage's wall time (and whether it was
+reused from disk) goes to the run's record in ``summary.json`` (``runs[*].stages``) and to
+``stages.md``. Configuration:
 ``recipes/config/reproduce.yaml`` (with ``training.yaml`` and ``dataset/square_table.yaml``).
 """
 
@@ -27,13 +29,16 @@ from recipes.utils import (
     check_max_steps,
     check_results_dir,
     checkpoint_path,
+    collection_sessions,
     ensemble_key,
     evaluate_one,
     git_commit,
     load_furniture_modules,
     log,
     make_dataset,
+    markdown_stages,
     row_labels,
+    stage,
     sweep_targets,
     training_sections,
     tsne_figure,
@@ -82,48 +87,62 @@ def check(cfg: Mapping) -> None:
                              f"{list(RETURN_QUANTILES)}")
 
 
-def train_all(cfg: Mapping, root: Path) -> None:
-    """Train every learned method x seed whose policy checkpoint is missing (resuming a stopped one), TEST first."""
+def train_all(cfg: Mapping, root: Path, stages: list | None = None) -> None:
+    """Train every learned method x seed whose policy checkpoint is missing (resuming a stopped one),
+    TEST first. The dataset (collected, or reused from disk) and each training are timed as stages
+    of ``stages`` (:func:`~recipes.utils.stage`; a checkpoint already there is a reused one)."""
     learned = sorted((m for m in cfg["methods"] if get_method(m).learned), key=lambda m: m != "test")
-    pending = [(m, s) for m in learned for s in cfg["seeds"] if not checkpoint_path(root, m, s).exists()]
-    if not pending:
+    if not learned:
         return
-    steps, schema = make_dataset(cfg["dataset"], num_workers=cfg["num_workers"], progress=cfg["progress"])
-    for i, (m, s) in enumerate(pending):
-        start = time.perf_counter()
-        trainer_state = checkpoint_path(root, m, s, kind="trainer")
-        log(f"train {m} seed {s} ({i + 1}/{len(pending)}, {cfg['train']['num_batches']} batches)")
-        train_method(m, steps, checkpoint_path(root, m, s), training_sections(cfg), seed=s, dataset_schema=schema,
-                     progress=cfg["progress"], checkpoint_path=trainer_state,
-                     checkpoint_interval=cfg["checkpoint_interval"], resume=trainer_state.exists())
-        trainer_state.unlink(missing_ok=True)
-        log(f"trained {m} seed {s} in {time.perf_counter() - start:.0f} s")
+    pending = [(m, s) for m in learned for s in cfg["seeds"] if not checkpoint_path(root, m, s).exists()]
+    with stage(stages, "dataset") as record:
+        before, _ = collection_sessions(cfg["dataset"])
+        if pending:
+            steps, schema = make_dataset(cfg["dataset"], num_workers=cfg["num_workers"], progress=cfg["progress"])
+        after, record["collection_s"] = collection_sessions(cfg["dataset"])
+        # reused: not read at all, or read without a collection session of this run
+        record["reused"] = not pending or (after == before and not cfg["dataset"].get("synthetic"))
+    for m in learned:
+        for s in cfg["seeds"]:
+            with stage(stages, f"train {m} seed {s}") as record:
+                if (m, s) not in pending:
+                    record["reused"] = True
+                    continue
+                trainer_state = checkpoint_path(root, m, s, kind="trainer")
+                log(f"train {m} seed {s} ({pending.index((m, s)) + 1}/{len(pending)}, "
+                    f"{cfg['train']['num_batches']} batches)")
+                train_method(m, steps, checkpoint_path(root, m, s), training_sections(cfg), seed=s,
+                             dataset_schema=schema, progress=cfg["progress"], checkpoint_path=trainer_state,
+                             checkpoint_interval=cfg["checkpoint_interval"], resume=trainer_state.exists())
+                trainer_state.unlink(missing_ok=True)
+            log(f"trained {m} seed {s} in {record['seconds']:.0f} s")
 
 
-def evaluate_all(cfg: Mapping, root: Path, states: Mapping[str, list]) -> None:
+def evaluate_all(cfg: Mapping, root: Path, states: Mapping[str, list], stages: list | None = None) -> None:
     """Every method x furniture x seed (and ensemble), then the noise and return-to-go sweeps; the
-    heuristic first (AR's reference)."""
+    heuristic first (AR's reference); each evaluation is timed as a stage of ``stages``."""
     order = sorted(cfg["methods"], key=lambda m: (get_method(m).learned, m != "test"))
     rows = row_labels(cfg)
     for m in order:
         for f in cfg["furniture"]:
             for s in cfg["seeds"]:
-                evaluate_one(cfg, root, m, f, s, states[f])
+                evaluate_one(cfg, root, m, f, s, states[f], stages=stages)
             if ensemble_key(m) in rows:
-                evaluate_one(cfg, root, m, f, tuple(cfg["seeds"]), states[f])
+                evaluate_one(cfg, root, m, f, tuple(cfg["seeds"]), states[f], stages=stages)
     sweep = cfg["noise"]
     if sweep["method"] in cfg["methods"]:
         for f in sweep["furniture"]:
             for level in sweep["levels_cm"]:
                 for s in cfg["seeds"]:
-                    evaluate_one(cfg, root, sweep["method"], f, s, states[f], noise_cm=float(level))
+                    evaluate_one(cfg, root, sweep["method"], f, s, states[f], noise_cm=float(level),
+                                 stages=stages)
     returns, table1_target = cfg["return_sweep"], f"q{float(cfg['policy']['target_quantile']):g}"
     if returns["method"] in cfg["methods"]:
         for target in sweep_targets(cfg):
             if target != table1_target:  # Table 1's row is the sweep's own
                 for s in cfg["seeds"]:
                     evaluate_one(cfg, root, returns["method"], returns["furniture"], s, states[returns["furniture"]],
-                                 target=target)
+                                 target=target, stages=stages)
 
 
 def run(cfg: Mapping) -> dict:
@@ -133,27 +152,31 @@ def run(cfg: Mapping) -> dict:
     root = Path(cfg["results_dir"])
     check_results_dir(cfg, root)
     root.mkdir(parents=True, exist_ok=True)
-    timings, t0 = {}, time.perf_counter()
-    train_all(cfg, root)
+    timings, stages, t0 = {}, [], time.perf_counter()
+    train_all(cfg, root, stages)
     timings["train_s"] = time.perf_counter() - t0
     e = cfg["eval"]
     states = {f: initial_state_list(f, e["episodes"], e["state_seed"]) for f in cfg["furniture"]}
-    evaluate_all(cfg, root, states)
+    evaluate_all(cfg, root, states, stages)
     timings["eval_s"] = time.perf_counter() - t0 - timings["train_s"]
-    report = write_report(cfg, root)
-    tsne_figure(cfg, root, states)
-    videos(cfg, root, states)
+    with stage(stages, "report"):
+        report = write_report(cfg, root)
+    tsne_figure(cfg, root, states, stages=stages)
+    videos(cfg, root, states, stages=stages)
     timings["total_s"] = time.perf_counter() - t0
     summary_path = root / "summary.json"
     previous = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     # invocations that share a folder may run different methods: each run records its own
     runs = previous.get("runs", []) + [{"commit": git_commit(), "methods": list(cfg["methods"]), "timings": timings,
-                                        "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
+                                        "stages": stages, "date": time.strftime("%Y-%m-%d %H:%M:%S")}]
     write_json(summary_path, {"config": cfg, "runs": runs, "references": report["references"]})
+    (root / "stages.md").write_text(markdown_stages(stages, timings["total_s"]))
     for name in ("table1.md", "table2.md", "return_sweep.md", "correlation.md"):
         if (root / name).exists():
             print((root / name).read_text())
-    log(f"done in {timings['total_s']:.0f} s; results in {root}")
+    reused = sum(1 for s in stages if s["reused"])
+    log(f"done in {timings['total_s']:.0f} s ({len(stages)} stages, {reused} reused: {root / 'stages.md'}); "
+        f"results in {root}")
     return report
 
 

@@ -7,6 +7,7 @@ sections every learned method reads (:func:`training_sections`), ``dataset/*.yam
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import time
@@ -52,11 +53,11 @@ from torchrl_test.transforms import suffix_sum
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
-__all__ = ["CONFIG_DIR", "as_dict", "dataset_pieces", "furniture_ranges", "check_max_steps", "check_results_dir", "checkpoint_path", "ensemble_key",
+__all__ = ["CONFIG_DIR", "as_dict", "dataset_pieces", "furniture_ranges", "check_max_steps", "check_results_dir", "checkpoint_path", "collection_sessions", "ensemble_key",
            "eval_path", "evaluate_one", "git_commit", "load_config", "load_evaluations", "load_furniture_modules", "log",
-           "make_dataset", "make_heuristic", "make_policy",
-           "heuristic_config", "policy_name", "row_labels", "skill_embeddings", "sweep_targets", "target_kwargs", "training_sections",
-           "tsne_figure", "videos",
+           "make_dataset", "make_heuristic", "make_policy", "markdown_stages",
+           "heuristic_config", "policy_name", "row_labels", "skill_embeddings", "stage", "sweep_targets", "target_kwargs",
+           "training_sections", "tsne_figure", "videos",
            "write_json", "write_report"]
 
 
@@ -99,6 +100,35 @@ def training_sections(cfg: Mapping) -> dict:
 
 def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+@contextlib.contextmanager
+def stage(stages: list | None, name: str):
+    """Time the block as the stage ``name`` of a run.
+
+    Yields the stage's record ``{"stage": name, "seconds": ..., "reused": False}``, which joins
+    ``stages`` (None: nothing is recorded) with the block's wall time when the block ends without
+    an error. A block that finds its output on disk and does no work sets ``record["reused"] =
+    True``; a block may add entries of its own (the dataset's ``collection_s``).
+    """
+    record = {"stage": name, "seconds": 0.0, "reused": False}
+    start = time.perf_counter()
+    yield record
+    record["seconds"] = round(time.perf_counter() - start, 3)
+    if stages is not None:
+        stages.append(record)
+
+
+def markdown_stages(stages: Sequence[Mapping], total_s: float) -> str:
+    """A run's ``stages`` (:func:`stage`'s records) as a Markdown table, and the run's total wall time."""
+    lines = ["| Stage | Wall time (s) | Reused |", "|---|---|---|"]
+    for s in stages:
+        reused = "yes" if s["reused"] else "no"
+        if s.get("collection_s") is not None:
+            reused += f" (its collection: {s['collection_s']:.0f} s)"
+        lines.append(f"| {s['stage']} | {s['seconds']:.1f} | {reused} |")
+    done = sum(1 for s in stages if s["reused"])
+    return "\n".join(lines) + f"\n\nTotal: {total_s:.0f} s ({len(stages)} stages, {done} reused from disk).\n"
 
 
 def write_json(path: Path, obj) -> None:
@@ -175,6 +205,17 @@ def make_dataset(dataset: Mapping, *, num_workers: int = 1, progress: bool = Tru
                          task=dict(dataset.get("task") or {}), max_steps=dataset.get("max_steps"),
                          vision_noise=dataset.get("vision_noise"), **target)
     return rb[:], int(read_manifest(path)["schema_version"])
+
+
+def collection_sessions(dataset: Mapping) -> tuple[int, float | None]:
+    """How many collection sessions the manifest of the dataset ``dataset`` (a ``dataset/*.yaml``
+    config) records, and their seconds in all (the collection's wall time); ``(0, None)`` for
+    synthetic trajectories or a dataset not collected yet."""
+    path = None if dataset.get("synthetic") else Path(dataset["path"]) / "manifest.json"
+    if path is None or not path.exists():
+        return 0, None
+    sessions = json.loads(path.read_text()).get("sessions", [])
+    return len(sessions), round(sum(float(s["seconds"]) for s in sessions), 3)
 
 
 def _collector_config(dataset: Mapping) -> HeuristicConfig:
@@ -317,35 +358,37 @@ def _executed_actions(policy, rollout: TensorDictBase) -> torch.Tensor:
 
 
 def evaluate_one(cfg: Mapping, root: Path, method: str, furniture: str, seed: int | tuple[int, ...], states: list,
-                 noise_cm: float = 0.0, target: str | None = None) -> None:
+                 noise_cm: float = 0.0, target: str | None = None, stages: list | None = None) -> None:
     """Evaluate ``method``'s ``seed`` (or ensemble) on ``furniture``'s ``states`` (at the
     return-to-go ``target`` of the sweep) into its file, unless the file holds these states (and,
-    for the heuristic, this config) already."""
+    for the heuristic, this config) already; timed as the :func:`stage` ``eval <label>`` of ``stages``."""
     path = eval_path(root, method, furniture, seed, noise_cm, target)
     learned = get_method(method).learned
     max_steps = cfg["eval"].get("max_steps")
+    name = policy_name(seed, sep=" ")
+    label = f"{method} {furniture} {name}" + (f" noise {noise_cm}cm" if noise_cm else "") + (f" {target}" if target else "")
     asked = {"initial_states": json.loads(json.dumps(states))}
     if max_steps is not None:  # null: the env's own cap, as files without the entry were evaluated
         asked["max_steps"] = int(max_steps)
     if not learned:
         asked["heuristic_config"] = json.loads(json.dumps(heuristic_config(cfg["dataset"]), default=float))
-    if path.exists():
-        done = json.loads(path.read_text())
-        if all(done.get(k) == v for k, v in asked.items()):
-            return
-        log(f"{path.name} was evaluated on other initial states or another heuristic config: redoing it")
-    start = time.perf_counter()
-    # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
-    env_seed = cfg["eval"]["env_seed"] + (0 if learned else 1000 * seed)
-    name = policy_name(seed, sep=" ")
-    label = f"{method} {furniture} {name}" + (f" noise {noise_cm}cm" if noise_cm else "") + (f" {target}" if target else "")
-    episodes = evaluate_policy(make_policy(cfg, root, method, seed, furniture, target), furniture, states, seed=env_seed,
-                               vision_noise=noise_cm / 100.0 if noise_cm else None, max_steps=max_steps,
-                               progress=label if cfg["progress"] else False)
-    seconds = time.perf_counter() - start
-    ensemble = {"ensemble": True, "seed": list(seed)} if isinstance(seed, tuple) else {"seed": seed}
-    write_json(path, {"method": method, "furniture": furniture, **ensemble, "noise_cm": noise_cm, "target": target,
-                      "seconds": seconds, **asked, "episodes": episodes})
+    with stage(stages, f"eval {label}") as record:
+        if path.exists():
+            done = json.loads(path.read_text())
+            if all(done.get(k) == v for k, v in asked.items()):
+                record["reused"] = True
+                return
+            log(f"{path.name} was evaluated on other initial states or another heuristic config: redoing it")
+        start = time.perf_counter()
+        # The heuristic's "seed" is its random generator's; a learned policy's is its training seed.
+        env_seed = cfg["eval"]["env_seed"] + (0 if learned else 1000 * seed)
+        episodes = evaluate_policy(make_policy(cfg, root, method, seed, furniture, target), furniture, states,
+                                   seed=env_seed, vision_noise=noise_cm / 100.0 if noise_cm else None,
+                                   max_steps=max_steps, progress=label if cfg["progress"] else False)
+        seconds = time.perf_counter() - start
+        ensemble = {"ensemble": True, "seed": list(seed)} if isinstance(seed, tuple) else {"seed": seed}
+        write_json(path, {"method": method, "furniture": furniture, **ensemble, "noise_cm": noise_cm, "target": target,
+                          "seconds": seconds, **asked, "episodes": episodes})
     asr = np.mean([e["success"] for e in episodes])
     steps = np.mean([e["steps"] for e in episodes])
     log(f"eval {label}: ASR {asr:.2f} AS {steps:.1f} ({seconds:.0f} s)")
@@ -442,18 +485,27 @@ def write_report(cfg: Mapping, root: Path) -> dict:
     return out
 
 
-def tsne_figure(cfg: Mapping, root: Path, states: Mapping[str, list], method: str = "test") -> None:
+def tsne_figure(cfg: Mapping, root: Path, states: Mapping[str, list], method: str = "test",
+                stages: list | None = None) -> None:
     """The t-SNE figures of ``method``'s encoder along its own and the heuristic's episodes.
 
     ``tsne_observation.png`` (the main figure) embeds each step's last observation token, which
     does not read the current step's skill label; ``tsne_skill_token.png`` the skill token, which
     reads it (:func:`~torchrl_test.evaluation.figures.tsne_figures`). The embeddings go to
-    ``tsne_embeddings.npz``.
+    ``tsne_embeddings.npz``. Timed as the :func:`stage` ``t-SNE figures`` of ``stages``.
     """
     paths = [root / name for name in TSNE_FILES.values()]
     n = int(cfg["figures"]["tsne_episodes"])
-    if all(p.exists() for p in paths) or n <= 0 or method not in cfg["methods"]:
+    if n <= 0 or method not in cfg["methods"]:
         return
+    with stage(stages, "t-SNE figures") as record:
+        if all(p.exists() for p in paths):
+            record["reused"] = True
+            return
+        _tsne(cfg, root, states, method, n)
+
+
+def _tsne(cfg: Mapping, root: Path, states: Mapping[str, list], method: str, n: int) -> None:
     policy = make_policy(cfg, root, method, cfg["seeds"][0], cfg["furniture"][0])
     embeddings, skills, furniture, source = {token: [] for token in TSNE_FILES}, [], [], []
     for f in cfg["furniture"]:
@@ -476,8 +528,10 @@ def tsne_figure(cfg: Mapping, root: Path, states: Mapping[str, list], method: st
         log(f"wrote {path}")
 
 
-def videos(cfg: Mapping, root: Path, states: Mapping[str, list], methods: Sequence[str] = ("test", "heuristic")) -> None:
-    """One episode video of each of ``methods`` on each furniture (kept when present)."""
+def videos(cfg: Mapping, root: Path, states: Mapping[str, list], methods: Sequence[str] = ("test", "heuristic"),
+           stages: list | None = None) -> None:
+    """One episode video of each of ``methods`` on each furniture (kept when present), each timed
+    as the :func:`stage` ``video <method> <furniture>`` of ``stages``."""
     if not cfg["figures"]["videos"]:
         return
     for method in methods:
@@ -485,11 +539,13 @@ def videos(cfg: Mapping, root: Path, states: Mapping[str, list], methods: Sequen
             continue
         for f in cfg["furniture"]:
             target = root / "videos" / f"{method}_{f}"
-            if list(target.parent.glob(target.name + ".*")):
-                continue
-            policy = make_policy(cfg, root, method, cfg["seeds"][0], f)
-            env = make_eval_env(f, transform=getattr(policy, "env_transform", None), initial_states=states[f][:1],
-                                seed=cfg["eval"]["env_seed"])
-            written, _ = record_episode(env, policy, target.with_suffix(".mp4"))
-            env.close()
+            with stage(stages, f"video {method} {f}") as record:
+                if list(target.parent.glob(target.name + ".*")):
+                    record["reused"] = True
+                    continue
+                policy = make_policy(cfg, root, method, cfg["seeds"][0], f)
+                env = make_eval_env(f, transform=getattr(policy, "env_transform", None), initial_states=states[f][:1],
+                                    seed=cfg["eval"]["env_seed"])
+                written, _ = record_episode(env, policy, target.with_suffix(".mp4"))
+                env.close()
             log(f"wrote {written}")

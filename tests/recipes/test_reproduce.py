@@ -123,6 +123,36 @@ def test_reproduction_resumes_from_its_outputs(tmp_path, capsys):
     assert read_manifest(tmp_path / "data")["counts"]["episodes"] == 3
 
 
+def test_every_stage_records_its_wall_time_and_a_rerun_its_reused_stages(tmp_path):
+    cfg = tiny(tmp_path)
+    run(cfg)
+    root = tmp_path / "results"
+    record = json.loads((root / "summary.json").read_text())["runs"][-1]
+    names = ["dataset", "train lstm_gmm seed 0", "eval heuristic square_table seed 0",
+             "eval lstm_gmm square_table seed 0", "eval lstm_gmm square_table seed 0 noise 1.0cm", "report"]
+    first = record["stages"]
+    assert [s["stage"] for s in first] == names
+    assert all(s["seconds"] > 0 and not s["reused"] for s in first)  # everything was done by this run
+    assert sum(s["seconds"] for s in first) <= record["timings"]["total_s"]
+    # the collection's own wall time is its manifest's; an evaluation's stage holds its file's rollouts
+    assert first[0]["collection_s"] == read_manifest(tmp_path / "data")["sessions"][0]["seconds"]
+    evaluated = json.loads((root / "eval" / "lstm_gmm__square_table__seed0.json").read_text())["seconds"]
+    assert first[3]["seconds"] >= evaluated
+    table = (root / "stages.md").read_text()
+    assert f"| train lstm_gmm seed 0 | {first[1]['seconds']:.1f} | no |" in table
+    assert f"Total: {record['timings']['total_s']:.0f} s (6 stages, 0 reused from disk)." in table
+    (root / "videos").mkdir()
+    (root / "videos" / "heuristic_square_table.gif").write_bytes(b"")  # a video already there
+    run({**cfg, "figures": {**cfg["figures"], "videos": True}})
+    second = json.loads((root / "summary.json").read_text())["runs"][-1]["stages"]
+    assert [s["stage"] for s in second] == [*names, "video heuristic square_table"]
+    assert [s["reused"] for s in second] == [True] * 5 + [False, True]  # only the report is rebuilt
+    assert second[0]["collection_s"] == first[0]["collection_s"]
+    table = (root / "stages.md").read_text()
+    assert "| dataset |" in table and f"| yes (its collection: {first[0]['collection_s']:.0f} s) |" in table
+    assert "(7 stages, 6 reused from disk)." in table
+
+
 def test_an_interrupted_training_resumes_from_its_trainer_checkpoint(tmp_path, monkeypatch):
     cfg = tiny(tmp_path, "checkpoint_interval=1", "train.num_batches=3")
     root = tmp_path / "results"

@@ -28,6 +28,7 @@ from torchrl_test.envs.embodiment import FloatingDriver, clip_tool_twist
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.geometry import (
     angle_between,
+    cross,
     axis_angle_quat,
     quat_conj,
     quat_mul,
@@ -293,13 +294,13 @@ class AssemblyCell:
         """Project a tool target into the workspace and the rotation limits (tilt and wrist twist)."""
         cfg = self.config
         pos = np.clip(pos, cfg.workspace_low, cfg.workspace_high)
-        quat = quat / np.linalg.norm(quat)
+        quat = quat / vector_norm(quat)
         # Tilt: angle of the tool axis from straight down.
         axis = quat_rotate(quat, [0, 0, 1.0])
         tilt = angle_between(axis, [0, 0, -1.0])
         if tilt > cfg.max_tilt:
-            correction_axis = np.cross(axis, [0, 0, -1.0])
-            norm = np.linalg.norm(correction_axis)
+            correction_axis = cross(axis, [0, 0, -1.0])
+            norm = vector_norm(correction_axis)
             if norm > 1e-9:
                 quat = quat_mul(axis_angle_quat(correction_axis / norm * (tilt - cfg.max_tilt)), quat)
         quat = clip_tool_twist(quat, cfg.wrist_limit)

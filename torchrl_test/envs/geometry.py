@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 __all__ = ["align_axis", "shortest_rotation", "quat_mul", "quat_conj", "quat_rotate", "axis_angle_quat", "rotvec_of", "quat_to_mat", "yaw_of_tool",
-           "angle_between", "normalize", "vector_norm"]
+           "angle_between", "normalize", "vector_norm", "cross"]
 
 
 def normalize(v: np.ndarray) -> np.ndarray:
@@ -34,6 +34,14 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 def vector_norm(v: np.ndarray) -> float:
     """``np.linalg.norm(v)`` of a 1-D vector, computed as it does (``sqrt(v @ v)``, the same bits) without its overhead."""
     return math.sqrt(float(v @ v))
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, computed as it does (each component ``x * y - z * w``, the
+    same bits) without its overhead."""
+    a0, a1, a2 = np.asarray(a, dtype=float).tolist()
+    b0, b1, b2 = np.asarray(b, dtype=float).tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def axis_angle_quat(rotvec: np.ndarray) -> np.ndarray:
@@ -79,11 +87,11 @@ def yaw_of_tool(q: np.ndarray) -> float:
 def shortest_rotation(axis: np.ndarray, target: np.ndarray) -> np.ndarray | None:
     """Rotation vector of the shortest rotation that carries unit vector ``axis`` onto ``target``
     (None when they are parallel or opposite: no single shortest one)."""
-    cross = np.cross(axis, target)
-    norm = vector_norm(cross)
+    turn = cross(axis, target)
+    norm = vector_norm(turn)
     if norm < 1e-9:
         return None
-    return cross / norm * angle_between(axis, target)
+    return turn / norm * angle_between(axis, target)
 
 
 def align_axis(quat: np.ndarray, axis: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -103,8 +103,9 @@ class ObservationLayout:
         for f in self.fields:
             value = parts[f.name]
             # Checked before the assignment, which would broadcast one number over a field.
-            if np.shape(value) not in ((f.size,), () if f.size == 1 else None):
-                raise ValueError(f"{self.modality}.{f.name} must have {f.size} entries, got shape {np.shape(value)}")
+            shape = value.shape if isinstance(value, np.ndarray) else np.shape(value)
+            if shape != (f.size,) and not (f.size == 1 and shape == ()):
+                raise ValueError(f"{self.modality}.{f.name} must have {f.size} entries, got shape {shape}")
             out[self._slices[f.name]] = value
         return out
 

@@ -316,11 +316,18 @@ def hole_pose_world(spec: FurnitureSpec, top_pose: np.ndarray) -> tuple[np.ndarr
     return top_pos + quat_rotate(top_quat, local_pos), quat_mul(top_quat, local_quat)
 
 
-def grasp_candidates(spec: FurnitureSpec, leg_pose: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+#: The four twists of a grasp about the tool axis.
+_QUARTER_TURNS = tuple(axis_angle_quat([0, 0, k * math.pi / 2]) for k in range(4))
+
+
+def grasp_candidates(spec: FurnitureSpec, leg_pose: np.ndarray, geometry: dict | None = None,
+                     ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Grasp point of the leg at ``leg_pose`` and the four tool orientations that grasp it
-    (tool axis down the bar, closing across a pair of faces; one every 90 degrees of twist)."""
-    geo = leg_geometry(spec)
+    (tool axis down the bar, closing across a pair of faces; one every 90 degrees of twist);
+    ``geometry`` is the spec's :func:`leg_geometry` when the caller keeps it."""
+    geo = leg_geometry(spec) if geometry is None else geometry
     leg_pos, leg_quat = np.asarray(leg_pose[:3], float), np.asarray(leg_pose[3:7], float)
     grasp = leg_pos + quat_rotate(leg_quat, geo["grasp_pos"])
     base = quat_mul(quat_mul(leg_quat, geo["bar_quat"]), np.array([0.0, 1.0, 0.0, 0.0]))
-    return grasp, [quat_mul(base, axis_angle_quat([0, 0, k * math.pi / 2])) for k in range(4)]
+    return grasp, [quat_mul(base, turn) for turn in _QUARTER_TURNS]
+

@@ -91,6 +91,7 @@ class JacoDriver(Driver):
         self.target_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "jaco_arm/tool_target")
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
+        self._damping_eye = self.damping**2 * np.eye(6)
         self._prev_pos = None
         self._ready = None
 
@@ -110,7 +111,7 @@ class JacoDriver(Driver):
 
     def _dls(self, twist: np.ndarray) -> np.ndarray:
         jac = self._jacobian()
-        return jac.T @ np.linalg.solve(jac @ jac.T + self.damping**2 * np.eye(6), twist)
+        return jac.T @ np.linalg.solve(jac @ jac.T + self._damping_eye, twist)
 
     def reset(self, pos: np.ndarray, quat: np.ndarray) -> None:
         """Place the arm so the tool is at ``(pos, quat)`` (IK on kinematics only)."""
@@ -142,7 +143,7 @@ class JacoDriver(Driver):
         self._prev_pos, self._prev_quat = np.array(pos, float), np.array(quat, float)
         self._cmd_pos[:], self._cmd_quat[:] = pos, quat
         qdot = self._dls(feedforward + self.gain * self._twist_error(pos, quat))
-        self.cell.data.ctrl[self.actuators] = np.clip(qdot, -MAX_JOINT_SPEED, MAX_JOINT_SPEED)
+        self.cell.data.ctrl[self.actuators] = np.minimum(np.maximum(qdot, -MAX_JOINT_SPEED), MAX_JOINT_SPEED)
 
     def hold(self) -> None:
         super().hold()

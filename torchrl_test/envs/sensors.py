@@ -24,7 +24,7 @@ import math
 import mujoco
 import numpy as np
 
-from torchrl_test.envs.geometry import axis_angle_quat, quat_conj, quat_mul, quat_rotate
+from torchrl_test.envs.geometry import axis_angle_quat, quat_conj, quat_mul, quat_rotate, vector_norm
 
 __all__ = ["TactilePads", "PoseCamera", "HeldPartTracker", "TACTILE_CHANNELS"]
 
@@ -188,7 +188,7 @@ class PoseCamera:
     def tag_visible(self, data, site: int) -> bool:
         """Whether the tag at site id ``site`` faces the camera with a clear line of sight."""
         vec = data.site_xpos[site] - self.camera_pos
-        dist = float(np.linalg.norm(vec))
+        dist = vector_norm(vec)
         normal = data.site_xmat[site].reshape(3, 3)[:, 2]
         if -float(normal @ vec) < self._min_facing * dist:
             return False

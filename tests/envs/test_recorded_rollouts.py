@@ -24,8 +24,8 @@ import pytest
 import torch
 
 from torchrl_test.data import collect_dataset
-from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
 from torchrl_test.data.dataset import read_manifest
+from torchrl_test.data.heuristics import HeuristicConfig, HeuristicPolicy
 from torchrl_test.envs import FurnitureEnv
 
 RECORD = Path(__file__).parent / "data" / "recorded_rollouts.pt"

@@ -28,8 +28,8 @@ from torchrl_test.envs.embodiment import FloatingDriver, clip_tool_twist
 from torchrl_test.envs.furniture import FurnitureSpec, get_furniture
 from torchrl_test.envs.geometry import (
     angle_between,
-    cross,
     axis_angle_quat,
+    cross,
     quat_conj,
     quat_mul,
     quat_rotate,

@@ -24,7 +24,13 @@ import math
 import mujoco
 import numpy as np
 
-from torchrl_test.envs.geometry import axis_angle_quat, quat_conj, quat_mul, quat_rotate, vector_norm
+from torchrl_test.envs.geometry import (
+    axis_angle_quat,
+    quat_conj,
+    quat_mul,
+    quat_rotate,
+    vector_norm,
+)
 
 __all__ = ["TactilePads", "PoseCamera", "HeldPartTracker", "TACTILE_CHANNELS"]
 

@@ -237,7 +237,7 @@ class SkillFSM:
         return lo if lo == hi else math.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * u)
 
     def _leg_near_tool(self, obs) -> bool:
-        grasp, _ = grasp_candidates(self.spec, obs["leg_pose"], self._leg_geometry)
+        grasp, _ = grasp_candidates(self.spec, obs["leg_pose"], geometry=self._leg_geometry)
         return float(np.linalg.norm(grasp - obs["tcp_pos"])) < 0.03
 
     # -- planning ------------------------------------------------------------------------
@@ -266,7 +266,7 @@ class SkillFSM:
         hole_pos, hole_quat = hole_pose_world(spec, obs["top_pose"])
         axis = quat_rotate(hole_quat, [0, 0, 1.0])
         if self.skill == Skill.PICK:
-            grasp, candidates = grasp_candidates(spec, obs["leg_pose"], self._leg_geometry)
+            grasp, candidates = grasp_candidates(spec, obs["leg_pose"], geometry=self._leg_geometry)
             # Grasp at the largest twist below +90 degrees: the most thread per grasp.
             quat = max((q for q in candidates if _twist(q) <= math.pi / 2 + 1e-6), key=_twist)
             if c.grasp_tilt > 0:  # the bar held at a slant in the pads' plane (about the closing axis)
@@ -346,7 +346,7 @@ class SkillFSM:
         # release lands a millimetre higher on the bar each time, and a kicked come-down
         # (perturb_prob) a few millimetres off; after a few regrasps the pads are past the bar's
         # end (tool_around_bar) and the adjust repeats for good.
-        down = grasp_candidates(spec, obs["leg_pose"], self._leg_geometry)[0]
+        down = grasp_candidates(spec, obs["leg_pose"], geometry=self._leg_geometry)[0]
         tool_axis = quat_rotate(tcp_quat, [0, 0, 1.0])
         back = tcp_pos - tool_axis * 0.008
         target_twist = self.cell_config.wrist_limit * (c.adjust_twist + c.adjust_twist_spread * self.rng.random())

@@ -320,7 +320,7 @@ def hole_pose_world(spec: FurnitureSpec, top_pose: np.ndarray) -> tuple[np.ndarr
 _QUARTER_TURNS = tuple(axis_angle_quat([0, 0, k * math.pi / 2]) for k in range(4))
 
 
-def grasp_candidates(spec: FurnitureSpec, leg_pose: np.ndarray, geometry: dict | None = None,
+def grasp_candidates(spec: FurnitureSpec, leg_pose: np.ndarray, *, geometry: dict | None = None,
                      ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Grasp point of the leg at ``leg_pose`` and the four tool orientations that grasp it
     (tool axis down the bar, closing across a pair of faces; one every 90 degrees of twist);

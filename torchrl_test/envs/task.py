@@ -288,7 +288,7 @@ class OneLegAssembly:
 
     def grasp_tool_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Tool pose that grasps the leg where it is now, at the twist nearest the wrist's neutral."""
-        grasp, candidates = grasp_candidates(self.spec, self.cell.body_pose(self.cell.leg_body), self._leg_geometry)
+        grasp, candidates = grasp_candidates(self.spec, self.cell.body_pose(self.cell.leg_body), geometry=self._leg_geometry)
         return grasp, min(candidates, key=lambda q: abs(self.cell.driver.twist_of(q)))
 
     def achieved(self) -> np.ndarray:

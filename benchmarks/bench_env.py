@@ -31,13 +31,16 @@ from torchrl_test.envs import FurnitureEnv
 
 
 class _Replay:
-    """A policy that writes recorded actions in order (the rollout's policy costs ~nothing)."""
+    """A policy that writes recorded actions in order: two ``set`` calls a step, the recorded
+    tensors split beforehand, so the rollout's policy costs next to nothing."""
 
     def __init__(self, actions):
-        self.actions, self.t = actions, 0
+        self.actions, self.skills = actions["action"].unbind(0), actions["skill"].unbind(0)
+        self.t = 0
 
     def __call__(self, td):
-        td.update(self.actions[self.t])
+        td.set("action", self.actions[self.t])
+        td.set("skill", self.skills[self.t])
         self.t += 1
         return td
 

@@ -12,7 +12,9 @@ Printed, per embodiment: control ticks/s and the real-time factor of the env and
 (the controlled moves alone: controller, thread, tactile, camera and safety, over raw physics),
 and ``step_overhead_ms``, what a policy step costs outside the physics' moves, split into the
 task (action decoding, termination, goal, reward), the observation and its TensorDict, and the
-rest (TorchRL's step and rollout bookkeeping).
+rest (TorchRL's step and rollout bookkeeping, the env's input checks). The machine's speed can
+move between runs: compare the ratios, or the milliseconds over a raw physics tick of the same
+run (``10 / raw_real_time_factor`` ms).
 """
 
 from __future__ import annotations
@@ -121,7 +123,7 @@ def bench(embodiment: str, furniture: str = "square_table", episodes: int = 3, s
         "step_overhead_ms": (wall - move) / policy_steps * 1e3,
         "task_ms": (task - move) / policy_steps * 1e3,
         "observation_ms": observe / policy_steps * 1e3,
-        "torchrl_ms": (wall - task - observe) / policy_steps * 1e3,
+        "rest_ms": (wall - task - observe) / policy_steps * 1e3,
         "ticks_per_policy_step": ticks / policy_steps,
     }
 

@@ -116,10 +116,11 @@ class TactilePads:
         weights = np.exp(-d2 / (2 * _SPLAT_SIGMA**2))
         weights *= weights[0].size / (4 * (weights.sum((1, 2), keepdims=True) + 1e-9))
         # Each pad's shear in one product: the other pad's contacts enter as exact zeros.
-        per_pad = np.stack([~pad, pad])[:, :, None] * local[None, :, :2]  # [pad, contact, xy]
+        on = np.stack([~pad, pad])  # [pad, contact]
+        per_pad = on[:, :, None] * local[None, :, :2]  # [pad, contact, xy]
         shear = per_pad.transpose(0, 2, 1) @ weights.reshape(index.size, -1)  # [pad, xy, taxels]
         out[:, 1:3] += SHEAR_COMPLIANCE_MM_PER_N * shear.reshape(2, 2, *self.shape)
-        for p, sel in enumerate((~pad, pad)):
+        for p, sel in enumerate(on):
             normal[p] = np.abs(local[sel, 2]).sum()
 
 

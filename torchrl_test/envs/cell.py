@@ -53,9 +53,6 @@ _EQUALITY_CONSTRAINT = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 _HELIX_SLACK = 2e-4
 
 
-def _norm(v) -> float:
-    return math.sqrt(float(np.dot(v, v)))
-
 #: Orientation of a tool pointing straight down (its +z along world -z), closing along world y.
 TOOL_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
 
@@ -415,8 +412,8 @@ class AssemblyCell:
             if frac >= 1.0:
                 settled = settled + 1 if self._fingers_still() else 0
                 if settled >= 3:
-                    err = _norm(data.site_xpos[self.tcp_site] - pos)
-                    ang = _norm(rotvec_of(quat_mul(self.tcp_quat, quat_conj(quat))))
+                    err = vector_norm(data.site_xpos[self.tcp_site] - pos)
+                    ang = vector_norm(rotvec_of(quat_mul(self.tcp_quat, quat_conj(quat))))
                     if err < cfg.reach_tolerance and ang < cfg.reach_angle_tolerance:
                         return MoveOutcome("reached", tick)
         return MoveOutcome("timeout", max_ticks)
